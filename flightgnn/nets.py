@@ -59,6 +59,7 @@ class ModelConfig:
     pos_scale_m: float = 2.0  # sensing radius R
     vel_scale_m_s: float = 2.0  # terminal speed a_max / k
     log_std_init: float = -0.5
+    node_embed: int = 0  # > 0: x_j = tanh(W node_j + b) of this width instead of the raw scaled features
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -196,11 +197,18 @@ class GraphEncoder(nn.Module):
         self.coupled = coupled
         d = cfg.hidden
         self.ego_embed = _mlp(F_EGO, d, d)
-        self.layer = ECLayer(d, F_NODE, F_EDGE if coupled else 1, cfg.heads, coupled=coupled)
+        self.node_embed = nn.Linear(F_NODE, cfg.node_embed) if cfg.node_embed else None
+        if self.node_embed is not None:
+            nn.init.orthogonal_(self.node_embed.weight, math.sqrt(2))
+            nn.init.zeros_(self.node_embed.bias)
+        node_dim = cfg.node_embed or F_NODE
+        self.layer = ECLayer(d, node_dim, F_EDGE if coupled else 1, cfg.heads, coupled=coupled)
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         x_i = torch.tanh(self.ego_embed(ego * self.ego_scale))
         x_j = nodes * self.node_scale
+        if self.node_embed is not None:
+            x_j = torch.tanh(self.node_embed(x_j))
         e = edges * self.edge_scale
         if not self.coupled:
             e = e[..., F_EDGE - 1:]  # distance only

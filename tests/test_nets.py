@@ -115,10 +115,11 @@ def test_ec_attention_reference_shapes_and_weights_sum_to_one():
     torch.testing.assert_close(ec_attention(q, keys, values, mask, heads=2), torch.ones(2, 8))
 
 
+@pytest.mark.parametrize("node_embed", [False, True])
 @pytest.mark.parametrize("algo", ALGOS)
-def test_networks_shapes_and_action_range(algo):
+def test_networks_shapes_and_action_range(algo, node_embed):
     torch.manual_seed(0)
-    cfg = ModelConfig(algo=algo, hidden=32, heads=4)
+    cfg = ModelConfig(algo=algo, hidden=32, heads=4, node_embed=16 * node_embed)
     actor, critic = build_actor(cfg), build_critic(cfg)
     b, n = 4, 5
     ego, nodes = 10 * torch.randn(b, n, 6), 10 * torch.randn(b, n, K, 14)
@@ -150,3 +151,21 @@ def test_graph_critic_pools_over_uavs_and_is_permutation_equivariant():
         ego2 = ego.clone()
         ego2[:, 1:] += 1.0
         assert not torch.allclose(critic(ego2, nodes, edges, mask)[:, 0], v[:, 0])
+
+
+@pytest.mark.parametrize("algo", ["ec-informappo", "informappo"])
+def test_embedded_nodes_ignore_what_masked_slots_hold(algo):
+    """With node_embed the padding embeds to non-zero vectors; the mask, not the zeros, must hide it."""
+    torch.manual_seed(2)
+    actor = build_actor(ModelConfig(algo=algo, hidden=32, node_embed=16))
+    ego, nodes = torch.randn(3, 5, 6), torch.randn(3, 5, K, 14)
+    edges, mask = torch.randn(3, 5, K, 7), torch.rand(3, 5, K) > 0.5
+    junk_nodes, junk_edges = nodes.clone(), edges.clone()
+    junk_nodes[~mask] = 100.0
+    junk_edges[~mask] = -100.0
+    with torch.no_grad():
+        torch.testing.assert_close(actor(ego, junk_nodes, junk_edges, mask),
+                                   actor(ego, nodes, edges, mask))
+        changed = nodes.clone()
+        changed[mask] += 1.0
+        assert not torch.allclose(actor(ego, changed, edges, mask), actor(ego, nodes, edges, mask))

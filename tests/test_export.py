@@ -24,20 +24,22 @@ from flightgnn.policy_metadata import REQUIRED_KEYS
 from flightgnn.scene import generate_scene
 
 
-def make_checkpoint(path, algo: str, seed: int = 0):
+def make_checkpoint(path, algo: str, seed: int = 0, node_embed: int = 0):
     torch.manual_seed(seed)
-    cfg = ModelConfig(algo=algo)
+    cfg = ModelConfig(algo=algo, node_embed=node_embed)
     actor = build_actor(cfg)
     head = actor.core.head if algo == "rmappo" else actor.head[2]
     torch.nn.init.normal_(head.weight, std=1.0)
     return save_checkpoint(path, {"algo": algo, "model": cfg.to_dict(), "actor": actor.state_dict(), "step": 1234})
 
 
-@pytest.fixture(scope="module", params=["ec-informappo", "informappo"])
+@pytest.fixture(scope="module", params=[("ec-informappo", 0), ("informappo", 0), ("ec-informappo", 32)],
+                ids=["ec-informappo", "informappo", "ec-informappo-node-embed"])
 def exported(request, tmp_path_factory):
-    """(checkpoint, onnx path, ExportReport) of one algorithm."""
-    tmp = tmp_path_factory.mktemp(request.param)
-    ckpt = make_checkpoint(tmp / "actor.pt", request.param)
+    """(checkpoint, onnx path, ExportReport) of one algorithm (and node embedding width)."""
+    algo, node_embed = request.param
+    tmp = tmp_path_factory.mktemp(algo)
+    ckpt = make_checkpoint(tmp / "actor.pt", algo, node_embed=node_embed)
     report = export_onnx(ckpt, tmp / "policy.onnx")
     return ckpt, tmp / "policy.onnx", report
 

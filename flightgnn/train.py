@@ -413,7 +413,7 @@ class Trainer:
         for key in ("critic", "optimizer", "value_norm", "update", "stage", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not a training checkpoint (no {key!r}): cannot resume from it")
-        if ck["algo"] != self.cfg.algo or ck["model"] != self.model_cfg.to_dict():
+        if ck["algo"] != self.cfg.algo or ModelConfig.from_dict(ck["model"]) != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
         self.actor.load_state_dict(ck["actor"])

@@ -41,6 +41,7 @@ from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
+from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
 
 CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "episodes", "ep_reward",
               "success_rate", "collision_rate", "avg_collision_count", "policy_loss", "value_loss", "entropy",
@@ -89,6 +90,7 @@ class TrainConfig:
     model: dict
     stages: tuple[Stage, ...]
     scenario_overrides: dict = field(default_factory=dict)  # e.g. {"num_uavs": 1} (tests only)
+    warm_start: WarmStartConfig | None = None  # behaviour-clone a controller first (flightgnn.warm_start)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -97,6 +99,8 @@ class TrainConfig:
             raise ConfigError("at least one stage is needed")
         if self.total_steps < 1 or self.num_envs < 1 or self.rollout_steps < 1:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
+        if self.warm_start is not None and self.algo == "rmappo":
+            raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
 
     @property
     def steps_per_update(self) -> int:
@@ -114,6 +118,8 @@ class TrainConfig:
         d = dict(d)
         d["ppo"] = PPOConfig(**d["ppo"])
         d["stages"] = tuple(Stage(**s) for s in d["stages"])
+        if d.get("warm_start") is not None:
+            d["warm_start"] = WarmStartConfig(**d["warm_start"])
         return cls(**d)
 
 
@@ -166,7 +172,12 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
     if ppo.get("value_clip", None) in (0, False):
         ppo["value_clip"] = None
     model = dict(data["model"].get(algo, data["model"].get("default", {})))
-    cfg = TrainConfig(algo=algo, ppo=PPOConfig(**ppo), model=model, stages=stages, **run)
+    warm = data.get("warm_start", {}).get(algo)
+    try:
+        warm = WarmStartConfig(**warm) if warm else None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"[warm_start.{algo}]: {exc}") from exc
+    cfg = TrainConfig(algo=algo, ppo=PPOConfig(**ppo), model=model, stages=stages, warm_start=warm, **run)
     ppo_over = {k[4:]: v for k, v in overrides.items() if k.startswith("ppo_")}
     plain = {k: v for k, v in overrides.items() if not k.startswith("ppo_") and v is not None}
     if ppo_over:
@@ -429,6 +440,19 @@ class Trainer:
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")
 
+    def _warm_start(self) -> None:
+        ws, t0 = self.cfg.warm_start, time.perf_counter()
+        obs = {k: v.numpy() for k, v in self.obs.items()}
+        demos, obs = fly_controller(self.env, ws.controller, ws.rounds, self.cfg.ppo.gamma, obs)
+        self.obs = to_torch(obs)
+        fit = behaviour_clone(self.actor, self.critic, self.value_norm, demos, ws, self.gen)
+        self.step += demos.env_steps
+        self.wall_s += time.perf_counter() - t0
+        self.log(f"warm start: cloned {ws.controller} from {demos.env_steps:,} environment steps "
+                 f"(counted in the budget); actor MSE {fit['actor_mse_first']:.4f} -> {fit['actor_mse_last']:.4f}, "
+                 f"value MSE {fit['value_mse_first']:.3f} -> {fit['value_mse_last']:.3f} (normalised), "
+                 f"{time.perf_counter() - t0:.0f} s")
+
     # ------------------------------------------------------------------ curriculum
     def _stage_done(self) -> bool:
         stage = self.cfg.stages[self.stage_idx]
@@ -462,6 +486,8 @@ class Trainer:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
             self._open_env(0)
+            if self.cfg.warm_start is not None:
+                self._warm_start()
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
         logger = _Logs(self.out, self.use_tb)
         bar = _bar(self.cfg.total_steps, self.step, self.progress)

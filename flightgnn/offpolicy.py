@@ -6,7 +6,7 @@ Q_i(o_1..o_N, a_1..a_N | h): a GRU over (o_i, a_i || o_1, a_1 || ... || o_N, a_N
 because rewards are per UAV. With s = reward_scale and primes for target networks:
 
 RMADDPG (Lowe et al. 2017, MADDPG; recurrent as in Wang et al. 2020, R-MADDPG):
-    y_t   = s r_t + gamma Q'(o_{t+1}, mu'(o_{t+1}))
+    y_t   = s r_t + gamma Q'(o_{t+1}, mu'(o_{t+1}))            (n_step > 1: R2D2's n-step form, n_step_targets)
     L_Q   = mean (Q(o_t, a_t) - y_t)^2                       a_t: the executed actions from the replay
     L_mu  = -mean_i Q_i(o_t, a_1 .. mu(o_t,i) .. a_N)        only UAV i's own action carries the gradient
             + action_reg mean(u^2)                           u: the actor's pre-tanh output (Lowe et al.'s code)
@@ -95,6 +95,7 @@ class OffPolicyHyper:
     policy_delay: int  # critic updates per actor (and target) update
     max_grad_norm: float
     action_reg: float  # weight of mean(pre-tanh action^2) in the actor loss (MADDPG's; keeps tanh unsaturated)
+    n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,8 @@ class OffPolicyConfig:
         hp = self.hp
         if hp.seq_len < 1 or hp.burn_in < 0 or hp.batch_size < 1 or hp.policy_delay < 1:
             raise ConfigError("seq_len, batch_size, policy_delay must be >= 1 and burn_in >= 0")
+        if hp.n_step < 1:
+            raise ConfigError(f"n_step must be >= 1, got {hp.n_step}")
         if hp.env_steps_per_update < 1:
             raise ConfigError(f"env_steps_per_update must be >= 1, got {hp.env_steps_per_update}")
 
@@ -176,6 +179,23 @@ def smoothed_target_action(mu: torch.Tensor, noise_std: float, noise_clip: float
 def td_target(rewards: torch.Tensor, next_q: torch.Tensor, gamma: float, reward_scale: float) -> torch.Tensor:
     """y = s r + gamma Q'(next): every step bootstraps (episodes end by truncation only). [..] -> [..]."""
     return reward_scale * rewards + gamma * next_q
+
+
+def n_step_targets(rewards: torch.Tensor, next_q: torch.Tensor, gamma: float, reward_scale: float,
+                   n: int) -> torch.Tensor:
+    """n-step targets over a window of L trained steps: rewards (L, ...) r_t, next_q (L, ...) Q'(o_{t+1}).
+
+    y_t = sum_{k<m} gamma^k s r_{t+k} + gamma^m Q'(o_{t+m}),  m = min(n, L - t): a step near the window's end
+    bootstraps sooner (windows never cross an episode boundary, so every r_{t+k} is of the same episode).
+    n = 1 is `td_target`.
+    """
+    length = rewards.shape[0]
+    y = torch.empty_like(next_q)
+    for t in range(length):
+        m = min(n, length - t)
+        discounts = gamma ** torch.arange(m, dtype=rewards.dtype).reshape((m,) + (1,) * (rewards.dim() - 1))
+        y[t] = reward_scale * (discounts * rewards[t:t + m]).sum(0) + gamma**m * next_q[t + m - 1]
+    return y
 
 
 def own_action_substituted(actions: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
@@ -395,7 +415,8 @@ class OffPolicyTrainer:
                 hs = critic.unroll(obs[:w], joint_of(act), starts[:w])  # states after steps 0..W-1
                 h_prev = hs[b0:] * (~starts[b0 + 1:]).float()[..., None, None]
                 next_q.append(critic.step(obs[b0 + 1:], joint_of(mu_next[b0:]), h_prev))
-            y = td_target(rew[b0:], torch.stack(next_q).min(0).values, hp.gamma, hp.reward_scale)  # (L, B, N)
+            y = n_step_targets(rew[b0:], torch.stack(next_q).min(0).values, hp.gamma, hp.reward_scale,
+                               hp.n_step)  # (L, B, N)
         hs = [critic.unroll(obs[:w], joint_of(act), starts[:w], burn_in=b0) for critic in self.critics]
         qs = [critic.value(h[b0:]) for critic, h in zip(self.critics, hs)]  # (L, B, N) each
         critic_loss = sum((q - y).pow(2).mean() for q in qs)

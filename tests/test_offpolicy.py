@@ -56,6 +56,19 @@ def test_td_target_always_bootstraps():
     torch.testing.assert_close(y, torch.tensor([0.2 + 0.9, -10.0 + 2.7]))
 
 
+def test_n_step_targets_by_hand_and_shorter_at_the_window_end():
+    r, q = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([10.0, 20.0, 30.0, 40.0])  # q[t] = Q'(o_{t+1})
+    y = op.n_step_targets(r, q, gamma=0.5, reward_scale=1.0, n=3)
+    expected = [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 30,  # r0 + g r1 + g^2 r2 + g^3 Q'(o_3)
+                2 + 0.5 * 3 + 0.25 * 4 + 0.125 * 40,
+                3 + 0.5 * 4 + 0.25 * 40,  # two rewards left in the window
+                4 + 0.5 * 40]
+    torch.testing.assert_close(y, torch.tensor(expected))
+    batch_r, batch_q = torch.randn(6, 2, 5), torch.randn(6, 2, 5)
+    torch.testing.assert_close(op.n_step_targets(batch_r, batch_q, 0.99, 0.1, n=1),
+                               op.td_target(batch_r, batch_q, 0.99, 0.1))
+
+
 def test_own_action_substitution_changes_only_the_diagonal():
     buffer = torch.arange(15.0).reshape(5, 3)
     own = -torch.ones(5, 3)

@@ -22,7 +22,10 @@ update's pass (the trained action replaces only the current step's own action).
 
 Status: on the one-UAV tiny task both run correctly (exact resume, tested math) but do not yet learn
 within a CPU minute (tests/test_offpolicy.py marks that test xfail): the critic's action gradient carries
-a state-independent bias that the deterministic actor follows into saturation.
+a state-independent bias that the deterministic actor follows into saturation (bang-bang actions). Neither
+n-step targets (n = 5), exploration noise 0.3, a stronger action regulariser (0.05), a slower actor
+(lr 1e-4) nor a longer warm-up (8k steps) changed that within the test's 32k steps
+(`python tools/offpolicy_tiny.py rmatd3 n_step=5 ...`).
 
 Sequences: burn-in (R2D2, Kapturowski et al. 2019), not stored hidden states. A stored state was produced
 by an older actor, and there are up to six recurrent networks here (actor, critics and their targets)

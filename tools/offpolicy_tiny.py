@@ -1,0 +1,57 @@
+"""Train RMADDPG / RMATD3 on the tiny task (one UAV, no boxes) with hyper-parameter overrides, and print
+the training success rate per logged round: the quick loop for debugging the off-policy baselines.
+
+    python tools/offpolicy_tiny.py rmatd3                                  # the learning test's settings
+    python tools/offpolicy_tiny.py rmatd3 n_step=5 explore_noise=0.3 total_steps=100_000
+
+Any OffPolicyHyper or run field can be overridden as name=value (Python literals). About 2-3 minutes on one
+core for the default 32k steps. Writes its run folder under --out (default /tmp/offpolicy_tiny/...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import time
+
+from flightgnn import offpolicy as op
+from flightgnn.train import Stage
+
+TEST_SETTINGS = dict(total_steps=32_000, num_envs=16, scene_pool=64, pool_refresh=0.1, checkpoint_every_steps=10**9,
+                     scenario_overrides={"num_uavs": 1, "num_obstacles": 0}, warmup_steps=2_000,
+                     env_steps_per_update=16, threads=1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("algo", choices=["rmaddpg", "rmatd3"])
+    ap.add_argument("overrides", nargs="*", help="name=value")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    overrides = {}
+    for item in args.overrides:
+        name, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"override {item!r} is not name=value")
+        overrides[name] = ast.literal_eval(value)
+    cfg = op.load_offpolicy_config(args.algo, (Stage("easy"),), **{**TEST_SETTINGS, **overrides})
+    out = args.out or f"/tmp/offpolicy_tiny/{args.algo}_" + "_".join(args.overrides or ["default"])
+    rows = []
+    t0 = time.perf_counter()
+    trainer = op.OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
+    write = op._Logs.write
+    op._Logs.write = lambda self, row: (rows.append(row), write(self, row))
+    try:
+        trainer.run()
+    finally:
+        op._Logs.write = write
+        trainer.close()
+    print(json.dumps({"algo": args.algo, "overrides": overrides, "wall_s": round(time.perf_counter() - t0, 1),
+                      "steps": [r["step"] for r in rows],
+                      "success_rate": [round(r["success_rate"], 3) for r in rows],
+                      "q_mean": [round(r["q_mean"], 1) for r in rows]}))
+
+
+if __name__ == "__main__":
+    main()

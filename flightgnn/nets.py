@@ -64,6 +64,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
             raise ValueError(f"algo must be one of {list(ALGOS + OFFPOLICY_ALGOS)}, got {self.algo!r}")
+        if isinstance(self.node_embed, bool) or not isinstance(self.node_embed, int) or self.node_embed < 0:
+            raise ValueError(f"node_embed must be a width >= 0 (0: no embedding), got {self.node_embed!r}")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -184,8 +186,9 @@ class ECLayer(nn.Module):
 class GraphEncoder(nn.Module):
     """Per-UAV embedding x'_i from its local graph: (ego, nodes, edges, mask) -> (..., N, d).
 
-    x_i is an MLP embedding of the ego features; x_j are the slot's node features themselves (scaled),
-    so that keys and values are projections of x_j || e_ij (14 + 7 inputs) computed in the fused form.
+    x_i is an MLP embedding of the ego features; x_j are the slot's node features themselves (scaled), or
+    with `node_embed = W` their embedding tanh(W_n x + b_n) of width W, so that keys and values are
+    projections of x_j || e_ij (14 + 7, or W + 7, inputs) computed in the fused form.
     """
 
     def __init__(self, cfg: ModelConfig):

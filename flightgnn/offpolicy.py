@@ -474,7 +474,11 @@ class OffPolicyTrainer:
         for key in ("critics", "actor_target", "critic_optimizer", "update", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not an off-policy training checkpoint (no {key!r}): cannot resume")
-        if ck["algo"] != self.cfg.algo or ModelConfig.from_dict(ck["model"]) != self.model_cfg or ck["num_uavs"] != self.num_uavs:
+        try:
+            saved_model = ModelConfig.from_dict(ck["model"])
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: its model config {ck['model']} is not one this version builds: {exc}") from exc
+        if ck["algo"] != self.cfg.algo or saved_model != self.model_cfg or ck["num_uavs"] != self.num_uavs:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} ({ck['num_uavs']} UAVs) differ "
                                   f"from this run's {self.cfg.algo}/{self.model_cfg.to_dict()} ({self.num_uavs})")
         self.actor.load_state_dict(ck["actor"])

@@ -172,9 +172,13 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
     if ppo.get("value_clip", None) in (0, False):
         ppo["value_clip"] = None
     model = dict(data["model"].get(algo, data["model"].get("default", {})))
-    warm = data.get("warm_start", {}).get(algo)
+    tables = data.get("warm_start", {})
+    unknown = sorted(set(tables) - set(ALGOS))
+    if unknown:
+        raise ConfigError(f"[warm_start.{unknown[0]}]: not an algorithm; expected one of {list(ALGOS)}")
+    warm = tables.get(algo)
     try:
-        warm = WarmStartConfig(**warm) if warm else None
+        warm = WarmStartConfig(**warm) if warm is not None else None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"[warm_start.{algo}]: {exc}") from exc
     cfg = TrainConfig(algo=algo, ppo=PPOConfig(**ppo), model=model, stages=stages, warm_start=warm, **run)
@@ -424,7 +428,11 @@ class Trainer:
         for key in ("critic", "optimizer", "value_norm", "update", "stage", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not a training checkpoint (no {key!r}): cannot resume from it")
-        if ck["algo"] != self.cfg.algo or ModelConfig.from_dict(ck["model"]) != self.model_cfg:
+        try:
+            saved_model = ModelConfig.from_dict(ck["model"])
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: its model config {ck['model']} is not one this version builds: {exc}") from exc
+        if ck["algo"] != self.cfg.algo or saved_model != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
         self.actor.load_state_dict(ck["actor"])
@@ -442,6 +450,7 @@ class Trainer:
 
     def _warm_start(self) -> None:
         ws, t0 = self.cfg.warm_start, time.perf_counter()
+        self.log(f"warm start: flying {ws.controller} for {ws.rounds} episode(s) on each of the {self.cfg.num_envs} scenes")
         obs = {k: v.numpy() for k, v in self.obs.items()}
         demos, obs = fly_controller(self.env, ws.controller, ws.rounds, self.cfg.ppo.gamma, obs)
         self.obs = to_torch(obs)
@@ -451,7 +460,7 @@ class Trainer:
         self.log(f"warm start: cloned {ws.controller} from {demos.env_steps:,} environment steps "
                  f"(counted in the budget); actor MSE {fit['actor_mse_first']:.4f} -> {fit['actor_mse_last']:.4f}, "
                  f"value MSE {fit['value_mse_first']:.3f} -> {fit['value_mse_last']:.3f} (normalised), "
-                 f"{time.perf_counter() - t0:.0f} s")
+                 f"{self.wall_s:.0f} s")
 
     # ------------------------------------------------------------------ curriculum
     def _stage_done(self) -> bool:

@@ -8,9 +8,13 @@ it on. Starting PPO from a clone of the greedy controller puts arrivals in the v
 critic learns what arriving is worth and PPO's job becomes "bend the straight line around obstacles".
 
 What. Fly `controller` for `rounds` whole episodes on every training scene of the first stage, then fit
-the actor's mean to the controller's actions (MSE) and the critic to the discounted Monte-Carlo returns of
-those flights (in value-normalised units), minibatch Adam. The log-std is left as initialised, so PPO still
-explores. The flights are environment steps: the trainer adds them to its step counter.
+the actor's mean to the controller's actions (MSE; targets clipped to +-0.95 so that tanh is not driven
+into saturation, where PPO's gradients would vanish) and the critic to the discounted returns of those
+flights (in value-normalised units), minibatch Adam. Episodes end by truncation only, and PPO bootstraps
+there, so the returns do too: the last step's reward is taken to continue forever, R_T = r_T / (1 - gamma)
+(a UAV hovering at its target earns 2.5 per step, worth 250 at gamma 0.99 — what PPO's critic will learn).
+The log-std is left as initialised, so PPO still explores. The flights are environment steps: the trainer
+adds them to its step counter (and to the first stage's budget).
 """
 
 from __future__ import annotations
@@ -34,11 +38,14 @@ class WarmStartConfig:
     epochs: int = 10
     minibatch: int = 1024  # scene-steps (each with all its UAVs) per Adam step
     lr: float = 1e-3
+    target_clip: float = 0.95  # |cloned action| target bound (tanh outputs)
 
     def __post_init__(self) -> None:
         controllers.get_controller(self.controller)
         if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.lr <= 0:
             raise ValueError(f"warm_start: rounds, epochs, minibatch must be >= 1 and lr > 0, got {self}")
+        if not 0 < self.target_clip < 1:
+            raise ValueError(f"warm_start: target_clip must be in (0, 1), got {self.target_clip}")
 
 
 @dataclass
@@ -58,6 +65,8 @@ def fly_controller(env: BatchedEnv, controller: str, rounds: int, gamma: float,
 
     Returns the demonstrations and the observation after the last auto-reset.
     """
+    if np.any(env.t != 0):
+        raise ValueError("fly_controller needs freshly reset scenes (so that its flights are whole episodes)")
     act_fn = controllers.get_controller(controller)
     t_len = rounds * env.world.time.episode_steps
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
@@ -72,18 +81,25 @@ def fly_controller(env: BatchedEnv, controller: str, rounds: int, gamma: float,
     returns = np.zeros_like(rewards)  # [T, B, N]
     running = np.zeros_like(rewards[0])
     for t in reversed(range(t_len)):
-        running = rewards[t] + gamma * running * ~ends[t][:, None]
+        steady = rewards[t] / (1.0 - gamma)  # the bootstrap at a truncation: R_T = r_T / (1 - gamma)
+        running = np.where(ends[t][:, None], steady, rewards[t] + gamma * running)
         returns[t] = running
-    flat = lambda x: torch.from_numpy(np.ascontiguousarray(x.reshape((-1,) + x.shape[2:])))  # noqa: E731
-    demos = Demonstrations({k: flat(v) for k, v in store.items()}, flat(actions), flat(returns))
+    demos = Demonstrations({k: _flat(v) for k, v in store.items()}, _flat(actions), _flat(returns))
     return demos, obs
+
+
+def _flat(x: np.ndarray) -> torch.Tensor:
+    """[T, B, ...] -> [T * B, ...]."""
+    return torch.from_numpy(np.ascontiguousarray(x.reshape((-1,) + x.shape[2:])))
 
 
 def behaviour_clone(actor: nn.Module, critic: nn.Module, value_norm: ValueNorm, demos: Demonstrations,
                     cfg: WarmStartConfig, gen: torch.Generator) -> dict[str, float]:
-    """Fit actor.mean to the demonstrated actions and critic to their returns; returns first/last losses."""
+    """Fit actor.mean to the demonstrated actions (clipped to +-target_clip) and critic to their returns;
+    returns the first and last epochs' mean losses."""
     value_norm.update(demos.returns)
     target_v = value_norm.normalize(demos.returns)
+    target_a = demos.actions.clamp(-cfg.target_clip, cfg.target_clip)
     params = list(actor.parameters()) + list(critic.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr)
     m = demos.env_steps
@@ -96,7 +112,7 @@ def behaviour_clone(actor: nn.Module, critic: nn.Module, value_norm: ValueNorm, 
             idx = perm[start:start + size]
             o = [demos.obs[k][idx] for k in OBSERVATION_KEYS]
             o = [x.float() for x in o[:3]] + [o[3].bool()]
-            actor_loss = (actor.mean(*o) - demos.actions[idx]).pow(2).mean()
+            actor_loss = (actor.mean(*o) - target_a[idx]).pow(2).mean()
             critic_loss = (critic(*o) - target_v[idx]).pow(2).mean()
             opt.zero_grad(set_to_none=True)
             (actor_loss + critic_loss).backward()

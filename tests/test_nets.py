@@ -169,3 +169,9 @@ def test_embedded_nodes_ignore_what_masked_slots_hold(algo):
         changed = nodes.clone()
         changed[mask] += 1.0
         assert not torch.allclose(actor(ego, changed, edges, mask), actor(ego, nodes, edges, mask))
+
+
+@pytest.mark.parametrize("bad", [-1, True, 2.5])
+def test_node_embed_must_be_a_width(bad):
+    with pytest.raises(ValueError, match="node_embed"):
+        ModelConfig(node_embed=bad)

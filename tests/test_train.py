@@ -122,3 +122,18 @@ def test_corrupt_truncated_and_foreign_checkpoints_give_checkpoint_error(tmp_pat
         (tmp_path / "run").mkdir()
         (tmp_path / "run" / "last.pt").write_bytes(data)
         Trainer(_cfg(), tmp_path / "run", progress=False, tensorboard=False).restore(tmp_path / "run" / "last.pt")
+
+
+def test_resume_from_a_checkpoint_with_an_unknown_model_field_says_so(tmp_path):
+    cfg = _cfg(total_steps=1_000, num_envs=4, scene_pool=8)
+    t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        t.run(max_updates=0)
+    finally:
+        t.close()
+    ck = load_checkpoint(tmp_path / "last.pt")
+    ck["model"]["future_knob"] = 3
+    save_checkpoint(tmp_path / "last.pt", ck)
+    t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    with pytest.raises(CheckpointError, match="future_knob.*not one this version builds"):
+        t.restore(tmp_path / "last.pt")

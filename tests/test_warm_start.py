@@ -5,14 +5,15 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
-from flightgnn.config import ConfigError
+from flightgnn.config import PRESET_DIR, ConfigError
 from flightgnn.controllers import greedy
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import evaluate
 from flightgnn.policy import load_policy
 from flightgnn.train import Stage, Trainer, TrainConfig, load_train_config
-from flightgnn.warm_start import WarmStartConfig, fly_controller
+from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
 
 TINY = {"num_uavs": 2, "num_obstacles": 0}
 
@@ -32,14 +33,18 @@ def test_fly_controller_records_the_controller_and_its_discounted_returns():
     for _ in range(env.world.time.episode_steps):
         obs, r, _, _ = env.step(greedy(obs))
         rewards.append(r)
-    env.close()
     steps = len(rewards)
     assert demos.env_steps == 2 * steps and demos.actions.shape == (2 * steps, 2, 3)
     np.testing.assert_allclose(demos.actions[:2].numpy(), greedy({k: v[:2].numpy() for k, v in demos.obs.items()}),
                                atol=1e-6)
-    expected = sum(0.9**t * rewards[t] for t in range(steps))  # return of step 0, (B, N)
+    # truncation bootstraps with the last reward continued forever: R_{T-1} = r_{T-1} / (1 - gamma)
+    tail = rewards[-1] / (1 - 0.9)
+    expected = sum(0.9**t * rewards[t] for t in range(steps - 1)) + 0.9 ** (steps - 1) * tail  # step 0, (B, N)
     np.testing.assert_allclose(demos.returns[:2].numpy(), expected, rtol=1e-4)
-    np.testing.assert_allclose(demos.returns[-2:].numpy(), rewards[-1], rtol=1e-5)
+    np.testing.assert_allclose(demos.returns[-2:].numpy(), tail, rtol=1e-5)
+    with pytest.raises(ValueError, match="freshly reset"):
+        fly_controller(env, "greedy", 1, 0.9, env.step(greedy(obs))[0])
+    env.close()
 
 
 def test_warm_started_actor_flies_like_greedy_before_any_update(tmp_path):
@@ -63,10 +68,35 @@ def test_warm_start_config_errors_name_the_problem(tmp_path):
         WarmStartConfig(controller="autopilot")
     with pytest.raises(ConfigError, match="rmappo"):
         dataclasses.replace(_cfg(), algo="rmappo")
-    preset = tmp_path / "train.toml"
-    from flightgnn.config import PRESET_DIR
+    with pytest.raises(ValueError, match="target_clip"):
+        WarmStartConfig(target_clip=1.0)
+    base = (PRESET_DIR / "train.toml").read_text()
 
-    text = (PRESET_DIR / "train.toml").read_text() + '\n[warm_start.ec-informappo]\nrounds = 0\n'
-    preset.write_text(text)
+    def load(extra: str):
+        preset = tmp_path / "train.toml"
+        preset.write_text(base + extra)
+        return load_train_config("ec-informappo", (Stage("easy"),), preset=preset)
+
     with pytest.raises(ConfigError, match=r"\[warm_start.ec-informappo\]"):
-        load_train_config("ec-informappo", (Stage("easy"),), preset=preset)
+        load("\n[warm_start.ec-informappo]\nrounds = 0\n")
+    with pytest.raises(ConfigError, match=r"\[warm_start.ec-infomappo\]: not an algorithm"):
+        load("\n[warm_start.ec-infomappo]\n")
+    assert load("\n[warm_start.ec-informappo]\n").warm_start == WarmStartConfig()  # empty table: defaults
+    assert load("").warm_start is None
+
+
+def test_clone_targets_are_clipped_inside_tanh_range():
+    """greedy saturates at +-1; the clone is fitted to +-target_clip so that its tanh stays trainable."""
+    env = BatchedEnv("easy", num_envs=4, **TINY)
+    demos, _ = fly_controller(env, "greedy", 1, 0.99, env.reset(seed=5))
+    env.close()
+    assert (demos.actions.abs() == 1.0).any()
+    cfg = _cfg()
+    trainer = Trainer(cfg, "/nonexistent", progress=False, tensorboard=False, log=lambda s: None)
+    behaviour_clone(trainer.actor, trainer.critic, trainer.value_norm, demos,
+                    WarmStartConfig(epochs=30, minibatch=128), torch.Generator().manual_seed(0))
+    o = [demos.obs[k] for k in ("ego", "nodes", "edges")] + [demos.obs["mask"]]
+    with torch.no_grad():
+        mean = trainer.actor.mean(*o)
+    assert mean.abs().max() < 0.99
+    assert (mean - demos.actions.clamp(-0.95, 0.95)).abs().mean() < 0.05

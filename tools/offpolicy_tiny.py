@@ -5,14 +5,17 @@ the training success rate per logged round: the quick loop for debugging the off
     python tools/offpolicy_tiny.py rmatd3 n_step=5 explore_noise=0.3 total_steps=100_000
 
 Any OffPolicyHyper or run field can be overridden as name=value (Python literals). About 2-3 minutes on one
-core for the default 32k steps. Writes its run folder under --out (default /tmp/offpolicy_tiny/...).
+core for the default 32k steps. Writes its run folder to --out (default: a new temporary folder).
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import csv
 import json
+import math
+import tempfile
 import time
 
 from flightgnn import offpolicy as op
@@ -36,21 +39,23 @@ def main() -> None:
             ap.error(f"override {item!r} is not name=value")
         overrides[name] = ast.literal_eval(value)
     cfg = op.load_offpolicy_config(args.algo, (Stage("easy"),), **{**TEST_SETTINGS, **overrides})
-    out = args.out or f"/tmp/offpolicy_tiny/{args.algo}_" + "_".join(args.overrides or ["default"])
-    rows = []
+    out = args.out or tempfile.mkdtemp(prefix=f"offpolicy_tiny_{args.algo}_")
     t0 = time.perf_counter()
-    trainer = op.OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
-    write = op._Logs.write
-    op._Logs.write = lambda self, row: (rows.append(row), write(self, row))
-    try:
-        trainer.run()
-    finally:
-        op._Logs.write = write
-        trainer.close()
-    print(json.dumps({"algo": args.algo, "overrides": overrides, "wall_s": round(time.perf_counter() - t0, 1),
-                      "steps": [r["step"] for r in rows],
-                      "success_rate": [round(r["success_rate"], 3) for r in rows],
-                      "q_mean": [round(r["q_mean"], 1) for r in rows]}))
+    op.train(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
+    with open(f"{out}/progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    print(json.dumps({"algo": args.algo, "overrides": overrides, "out": out,
+                      "wall_s": round(time.perf_counter() - t0, 1), "steps": [int(r["step"]) for r in rows],
+                      "ep_reward": [number(r["ep_reward"], 1) for r in rows],
+                      "success_rate": [number(r["success_rate"], 3) for r in rows],
+                      "collision_rate": [number(r["collision_rate"], 3) for r in rows],
+                      "q_mean": [number(r["q_mean"], 1) for r in rows]}))
+
+
+def number(text: str, digits: int) -> float | None:
+    """A CSV cell as a rounded float; None for NaN (q_mean before the first update), so the JSON stays valid."""
+    x = float(text)
+    return None if math.isnan(x) else round(x, digits)
 
 
 if __name__ == "__main__":

@@ -60,3 +60,26 @@ def test_budget_scales_steps_and_stage_budgets(table3):
     assert plateau.stages[0].steps == 400_000 and plateau.stages[0].min_steps == 60_000  # 50k rounded to 20k rounds
     op = table3.run_config("RMADDPG", "medium", seed=0, budget=0.01)
     assert op.total_steps == 104_000 and op.stages[0].scenario == "medium"  # whole rounds of 32 x 250 steps
+
+
+def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, capsys):
+    from flightgnn.checkpoint import save_checkpoint
+    from flightgnn.nets import ModelConfig, build_actor
+
+    cfg = ModelConfig(algo="informappo")
+    ckpt = save_checkpoint(tmp_path / "given.pt", {"algo": "informappo", "model": cfg.to_dict(),
+                                                   "actor": build_actor(cfg).state_dict(), "step": 123_000})
+    out = tmp_path / "t3"
+    args = ["--out", str(out), "--algos", "InforMAPPO", "--scenarios", "easy", "--episodes", "2"]
+    assert table3.main(args + ["--use", f"InforMAPPO/easy={ckpt}"]) == 0
+    m = json.loads((out / "table3.json").read_text())["InforMAPPO/easy"]
+    assert m["trained_steps"] == 123_000 and m["checkpoint"] == str(ckpt) and m["episodes"] == 2
+    assert not (out / "runs").exists()  # nothing was trained
+    assert f"InforMAPPO/easy: `{ckpt}`" in (out / "table3.md").read_text()
+    for bad, message in [(f"RMAPPO/easy={ckpt}", "the checkpoint is 'informappo'"),
+                         (f"EC-InforMAPPO-CL/easy={ckpt}", "takes NAME=CHECKPOINT"),
+                         (f"InforMAPPO={ckpt}", "takes NAME/SCENARIO"),
+                         (f"InforMAPPO/easy={tmp_path / 'missing.pt'}", "not found")]:
+        with pytest.raises(SystemExit) as exc:
+            table3.main(args + ["--use", bad])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -20,6 +20,11 @@ cached as OUT/eval/<algo>__<scenario>__seed<k>__<episodes>.npz. Evaluation flies
 (EVAL_SEED_BASE + k) for every policy; metrics pool the episodes of all training seeds, with Wilson /
 normal 95 % intervals (flightgnn.metrics) and the per-seed success rates beside them.
 
+Runs trained elsewhere: `--use NAME/SCENARIO=CHECKPOINT` (a curriculum algorithm: `--use NAME=CHECKPOINT`)
+scores a finished checkpoint instead of training that run, e.g. a long run trained with `flightgnn train`
+and the same presets. Its algorithm must match; the table reports the checkpoint's own step count and the
+JSON names the file. Only with a single training seed.
+
 The paper's numbers: DESIGN.md does not list Table 3, so no paper column is printed unless `--paper
 FILE.json` supplies them as {"<algo>/<scenario>": {"success_rate": ..., ...}}.
 """
@@ -37,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from flightgnn import offpolicy
+from flightgnn.checkpoint import load_checkpoint
 from flightgnn.config import SCENARIOS
 from flightgnn.evaluate import EVAL_SEED_BASE, run_episodes
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
@@ -112,14 +118,51 @@ def _evaluate_cached(path: Path, checkpoint: Path, scenario: str, episodes: int)
     return stats
 
 
+def parse_use(items: list[str], seeds: list[int]) -> dict[str, Path]:
+    """--use NAME/SCENARIO=PATH (or NAME=PATH for a curriculum algorithm) -> {"NAME/SCENARIO" | "NAME": path},
+    each checked: a known algorithm and scenario, an existing checkpoint of the matching trainer algo."""
+    if items and len(seeds) != 1:
+        raise ValueError("--use replaces a run, so it needs a single training seed (--seeds K)")
+    use = {}
+    for item in items:
+        key, sep, path = item.partition("=")
+        name, _, scenario = key.partition("/")
+        if not sep or name not in ALGORITHMS:
+            raise ValueError(f"--use {item!r}: expected NAME/SCENARIO=CHECKPOINT with NAME one of {list(ALGORITHMS)}")
+        curriculum = ALGORITHMS[name][1] is not None
+        if curriculum == bool(scenario) or (scenario and scenario not in SCENARIOS):
+            form = "NAME=CHECKPOINT (one curriculum run)" if curriculum else f"NAME/SCENARIO with SCENARIO in {list(SCENARIOS)}"
+            raise ValueError(f"--use {item!r}: {name} takes {form}")
+        ck = load_checkpoint(path)  # CheckpointError names a missing or broken file
+        if ck.get("algo") != ALGORITHMS[name][0]:
+            raise ValueError(f"--use {item!r}: the checkpoint is {ck.get('algo')!r}, {name} is {ALGORITHMS[name][0]!r}")
+        use[key] = Path(path)
+    return use
+
+
 def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int], budget: float,
               episodes: int, num_envs: int | None = None, scene_pool: int | None = None,
-              threads: int | None = None, paper: dict | None = None) -> dict:
-    """Train (or resume / skip) every run, evaluate, write OUT/table3.md and OUT/table3.json; returns the JSON."""
+              threads: int | None = None, paper: dict | None = None, use: dict[str, Path] | None = None) -> dict:
+    """Train (or resume / skip) every run, evaluate, write OUT/table3.md and OUT/table3.json; returns the JSON.
+    `use` ({"NAME/SCENARIO" or "NAME": checkpoint}, see `parse_use`) scores given checkpoints instead."""
+    use = use or {}
     results: dict[str, dict] = {}
     for name in algos:
         curriculum = ALGORITHMS[name][1] is not None
         for scenario in scenarios:
+            given = use.get(name if curriculum else f"{name}/{scenario}")
+            if given is not None:
+                cache = out / "eval" / f"{name}__{scenario}__given__{episodes}.npz"
+                m = summarize(_evaluate_cached(cache, given, scenario, episodes))
+                m.update(algorithm=name, scenario=scenario, seeds=list(seeds), budget=budget,
+                         trained_steps=int(load_checkpoint(given)["step"]), checkpoint=str(given),
+                         per_seed_success_rate=[m["success_rate"]], episodes_per_seed=episodes,
+                         first_eval_seed=EVAL_SEED_BASE)
+                print(f"{name} {scenario}: scored the given checkpoint {given}", flush=True)
+                if paper and f"{name}/{scenario}" in paper:
+                    m["paper"] = paper[f"{name}/{scenario}"]
+                results[f"{name}/{scenario}"] = m
+                continue
             per_seed = []
             for seed in seeds:
                 run_dir = out / "runs" / name / (CURRICULUM_RUN if curriculum else scenario) / f"seed{seed}"
@@ -187,6 +230,11 @@ def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int
                 row += "".join(f" {100 * p[k]:.1f} |" if k in p else " – |" for k in ("success_rate", "collision_rate"))
             lines.append(row)
         lines.append("")
+    given = {k: m["checkpoint"] for k, m in results.items() if "checkpoint" in m}
+    if given:
+        lines += ["Scored from given checkpoints (`--use`; trained with `flightgnn train` and the same presets, "
+                  "not by this run of the tool):", ""]
+        lines += [f"- {k}: `{path}`" for k, path in given.items()] + [""]
     return "\n".join(lines)
 
 
@@ -203,12 +251,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per run (default: preset's 2; use 1 when the cores are shared)")
     p.add_argument("--paper", type=Path, help='the paper\'s numbers, {"<algo>/<scenario>": {"success_rate": ...}}')
+    p.add_argument("--use", action="append", default=[], metavar="NAME[/SCENARIO]=CHECKPOINT",
+                   help="score this finished checkpoint instead of training the run (repeatable)")
     args = p.parse_args(argv)
     if args.budget <= 0:
         p.error("--budget must be > 0")
+    try:
+        use = parse_use(args.use, args.seeds)
+    except ValueError as exc:  # CheckpointError is a ValueError
+        p.error(str(exc))
     paper = json.loads(args.paper.read_text()) if args.paper else None
     reproduce(args.out, args.algos, args.scenarios, args.seeds, args.budget, args.episodes, args.num_envs,
-              args.scene_pool, args.threads, paper)
+              args.scene_pool, args.threads, paper, use)
     print((args.out / "table3.md").read_text())
     print(f"wrote {args.out / 'table3.md'} and {args.out / 'table3.json'}")
     return 0

@@ -152,7 +152,7 @@ def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int
         for scenario in scenarios:
             given = use.get(name if curriculum else f"{name}/{scenario}")
             if given is not None:
-                cache = out / "eval" / f"{name}__{scenario}__given__{episodes}.npz"
+                cache = out / "eval" / f"{name}__{scenario}__given-{given.stem}__{episodes}.npz"
                 m = summarize(_evaluate_cached(cache, given, scenario, episodes))
                 m.update(algorithm=name, scenario=scenario, seeds=list(seeds), budget=budget,
                          trained_steps=int(load_checkpoint(given)["step"]), checkpoint=str(given),

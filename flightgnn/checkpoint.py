@@ -88,6 +88,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return payload
 
 
+def saved_model_config(payload: dict[str, Any], where: str = "<payload>"):
+    """The ModelConfig a checkpoint was built with; CheckpointError when this version cannot build it."""
+    from flightgnn.nets import ModelConfig
+
+    try:
+        return ModelConfig.from_dict(dict(payload["model"]))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: its model config {payload['model']} is not one this version builds: {exc}") from exc
+
+
 def actor_from_payload(payload: dict[str, Any], where: str = "<payload>") -> tuple[torch.nn.Module, dict]:
     """Rebuild the actor of a loaded checkpoint; returns (module in eval mode, meta)."""
     from flightgnn.nets import ModelConfig, build_actor

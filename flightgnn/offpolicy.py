@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_scenario, load_world, read_toml
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats
@@ -474,11 +474,7 @@ class OffPolicyTrainer:
         for key in ("critics", "actor_target", "critic_optimizer", "update", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not an off-policy training checkpoint (no {key!r}): cannot resume")
-        try:
-            saved_model = ModelConfig.from_dict(ck["model"])
-        except (TypeError, ValueError) as exc:
-            raise CheckpointError(f"{path}: its model config {ck['model']} is not one this version builds: {exc}") from exc
-        if ck["algo"] != self.cfg.algo or saved_model != self.model_cfg or ck["num_uavs"] != self.num_uavs:
+        if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg or ck["num_uavs"] != self.num_uavs:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} ({ck['num_uavs']} UAVs) differ "
                                   f"from this run's {self.cfg.algo}/{self.model_cfg.to_dict()} ({self.num_uavs})")
         self.actor.load_state_dict(ck["actor"])

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from flightgnn import mappo
-from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
@@ -428,11 +428,7 @@ class Trainer:
         for key in ("critic", "optimizer", "value_norm", "update", "stage", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not a training checkpoint (no {key!r}): cannot resume from it")
-        try:
-            saved_model = ModelConfig.from_dict(ck["model"])
-        except (TypeError, ValueError) as exc:
-            raise CheckpointError(f"{path}: its model config {ck['model']} is not one this version builds: {exc}") from exc
-        if ck["algo"] != self.cfg.algo or saved_model != self.model_cfg:
+        if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
         self.actor.load_state_dict(ck["actor"])

@@ -153,33 +153,28 @@ def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int
             given = use.get(name if curriculum else f"{name}/{scenario}")
             if given is not None:
                 cache = out / "eval" / f"{name}__{scenario}__given-{given.stem}__{episodes}.npz"
-                m = summarize(_evaluate_cached(cache, given, scenario, episodes))
-                m.update(algorithm=name, scenario=scenario, seeds=list(seeds), budget=budget,
-                         trained_steps=int(load_checkpoint(given)["step"]), checkpoint=str(given),
-                         per_seed_success_rate=[m["success_rate"]], episodes_per_seed=episodes,
-                         first_eval_seed=EVAL_SEED_BASE)
+                per_seed = [_evaluate_cached(cache, given, scenario, episodes)]
+                trained, extra = int(load_checkpoint(given)["step"]), {"checkpoint": str(given)}
                 print(f"{name} {scenario}: scored the given checkpoint {given}", flush=True)
-                if paper and f"{name}/{scenario}" in paper:
-                    m["paper"] = paper[f"{name}/{scenario}"]
-                results[f"{name}/{scenario}"] = m
-                continue
-            per_seed = []
-            for seed in seeds:
-                run_dir = out / "runs" / name / (CURRICULUM_RUN if curriculum else scenario) / f"seed{seed}"
-                if (run_dir / "final.pt").exists():
-                    print(f"{name} {run_dir.parent.name} seed {seed}: finished, skipped", flush=True)
-                else:
-                    cfg = run_config(name, scenario, seed, budget, num_envs, scene_pool, threads)
-                    print(f"{name} {run_dir.parent.name} seed {seed}: training to {cfg.total_steps:,} steps "
-                          f"in {run_dir}", flush=True)
-                    _train(cfg, run_dir)
-                cache = out / "eval" / f"{name}__{scenario}__seed{seed}__{episodes}.npz"
-                per_seed.append(_evaluate_cached(cache, run_dir / "final.pt", scenario, episodes))
+            else:
+                per_seed = []
+                for seed in seeds:
+                    run_dir = out / "runs" / name / (CURRICULUM_RUN if curriculum else scenario) / f"seed{seed}"
+                    if (run_dir / "final.pt").exists():
+                        print(f"{name} {run_dir.parent.name} seed {seed}: finished, skipped", flush=True)
+                    else:
+                        cfg = run_config(name, scenario, seed, budget, num_envs, scene_pool, threads)
+                        print(f"{name} {run_dir.parent.name} seed {seed}: training to {cfg.total_steps:,} steps "
+                              f"in {run_dir}", flush=True)
+                        _train(cfg, run_dir)
+                    cache = out / "eval" / f"{name}__{scenario}__seed{seed}__{episodes}.npz"
+                    per_seed.append(_evaluate_cached(cache, run_dir / "final.pt", scenario, episodes))
+                trained = run_config(name, scenario, seeds[0], budget, num_envs, scene_pool).total_steps
+                extra = {}
             m = summarize(concat_stats(per_seed))
-            m.update(algorithm=name, scenario=scenario, seeds=list(seeds), budget=budget,
-                     trained_steps=run_config(name, scenario, seeds[0], budget, num_envs, scene_pool).total_steps,
+            m.update(algorithm=name, scenario=scenario, seeds=list(seeds), budget=budget, trained_steps=trained,
                      per_seed_success_rate=[summarize(s)["success_rate"] for s in per_seed],
-                     episodes_per_seed=episodes, first_eval_seed=EVAL_SEED_BASE)
+                     episodes_per_seed=episodes, first_eval_seed=EVAL_SEED_BASE, **extra)
             if paper and f"{name}/{scenario}" in paper:
                 m["paper"] = paper[f"{name}/{scenario}"]
             results[f"{name}/{scenario}"] = m

@@ -98,6 +98,7 @@ class OffPolicyHyper:
     policy_delay: int  # critic updates per actor (and target) update
     max_grad_norm: float
     action_reg: float  # weight of mean(pre-tanh action^2) in the actor loss (MADDPG's; keeps tanh unsaturated)
+    critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, joint action)
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
 
 
@@ -264,69 +265,56 @@ def actor_preactivation(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.
 
 
 class CentralQ(nn.Module):
-    """Centralised recurrent critic Q_i(o_1..o_N, a_1..a_N | h), one value per UAV, shared parameters.
+    """Centralised recurrent critic Q_i(h_t, a_1..a_N), one value per UAV, shared parameters.
 
-    The input of UAV i is z_i = (o_i, a_i || o_1, a_1^(i) || ... || o_N, a_N^(i)), observations scaled as
-    the actor's (`FlatEncoder`), a_j^(i) the action of UAV j shown to UAV i's critic (`joint_of`,
-    `own_action_substituted`); e_i = tanh(W z_i + b) -> GRU cell -> linear head. W z_i is computed blockwise,
-    W = [A_own | B_own | A_1 | B_1 | ... | A_N | B_N]:
+    Recurrent part, over observations only: z_i = (o_i || o_1 || ... || o_N), scaled as the actor's
+    (`FlatEncoder`), e_i = tanh(W z_i + b) -> GRU cell -> h_i. W z_i is computed blockwise,
+    W = [A_own | A_1 | ... | A_N]: W z_i = A_own o_i + sum_j A_j o_j, where the sum is the same for every i
+    (computed once per scene and step): the same numbers as nn.Linear on the explicit concatenation (tested).
+    Value part: Q_i = MLP(h_i || a_i^(i) || a_1^(i) .. a_N^(i)), two ReLU layers of `head_hidden`, where
+    a_j^(i) is the action of UAV j shown to UAV i's critic (`joint_of`, `own_action_substituted`).
 
-        W z_i = A_own o_i + B_own a_i^(i) + sum_j A_j o_j + sum_j B_j a_j^(i)
-
-    where sum_j A_j o_j is the same for every i (computed once per scene and step): the same numbers as
-    nn.Linear on the explicit concatenation (tested), at 1/3 of its cost for N = 5.
+    The actions enter after the recurrence, as in DDPG's critic (Lillicrap et al. 2016: actions join at the
+    second layer) and RDPG's Q(h_t, a_t) (Heess et al. 2015): dQ/da is then an MLP's gradient that can turn
+    with the state, not one tanh layer's seen through a GRU's gates.
     """
 
-    def __init__(self, cfg: ModelConfig, num_uavs: int):
+    def __init__(self, cfg: ModelConfig, num_uavs: int, head_hidden: int):
         super().__init__()
         self.flat = FlatEncoder(cfg)
         self.num_slots, self.num_uavs = cfg.num_slots, num_uavs
-        self.in_features = (num_uavs + 1) * (self.flat.size + ACTION_DIM)
-        self.weight = nn.Parameter(torch.empty(cfg.hidden, self.in_features))
+        self.weight = nn.Parameter(torch.empty(cfg.hidden, (num_uavs + 1) * self.flat.size))
         self.bias = nn.Parameter(torch.zeros(cfg.hidden))
         nn.init.orthogonal_(self.weight, math.sqrt(2))
         self.gru = nn.GRUCell(cfg.hidden, cfg.hidden)
-        self.head = nn.Linear(cfg.hidden, 1)
+        self.q = nn.Sequential(nn.Linear(cfg.hidden + self.flat.size + (num_uavs + 1) * ACTION_DIM, head_hidden), nn.ReLU(),
+                               nn.Linear(head_hidden, head_hidden), nn.ReLU(), nn.Linear(head_hidden, 1))
 
-    def embed(self, flat_obs: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
-        """e_i: flat_obs (..., N, F), joint (..., N, N, 3) -> (..., N, hidden)."""
+    def embed(self, flat_obs: torch.Tensor) -> torch.Tensor:
+        """e_i: flat_obs (..., N, F) -> (..., N, hidden)."""
         n, f, d = self.num_uavs, self.flat.size, self.weight.shape[0]
         x = self.flat(*split_flat(flat_obs, self.num_slots))  # (..., N, f) scaled
-        blocks = self.weight.reshape(d, n + 1, f + ACTION_DIM)
-        a_w, b_w = blocks[..., :f], blocks[..., f:]  # (d, N+1, f), (d, N+1, 3): [:, 0] own, [:, 1 + j] UAV j
-        own_act = joint.diagonal(dim1=-3, dim2=-2).movedim(-1, -2)  # (..., N, 3): a_i^(i)
-        out = x @ a_w[:, 0].T + own_act @ b_w[:, 0].T  # (..., N, d)
-        out = out + torch.einsum("...jf,djf->...d", x, a_w[:, 1:]).unsqueeze(-2)  # shared by every i
-        out = out + torch.einsum("...ijc,djc->...id", joint, b_w[:, 1:])
+        blocks = self.weight.reshape(d, n + 1, f)  # [:, 0] own, [:, 1 + j] UAV j
+        out = x @ blocks[:, 0].T + torch.einsum("...jf,djf->...d", x, blocks[:, 1:]).unsqueeze(-2)
         return torch.tanh(out + self.bias)
 
-    def embed_reference(self, flat_obs: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+    def embed_reference(self, flat_obs: torch.Tensor) -> torch.Tensor:
         """`embed` as nn.Linear on the explicit concatenation z_i (for tests)."""
         x = self.flat(*split_flat(flat_obs, self.num_slots))
-        pairs = torch.cat([x.unsqueeze(-3).expand(joint.shape[:-1] + x.shape[-1:]), joint], dim=-1)  # [i, j]
-        own = pairs.diagonal(dim1=-3, dim2=-2).movedim(-1, -2)
-        z = torch.cat([own, pairs.flatten(-2)], dim=-1)
+        z = torch.cat([x, x.flatten(-2).unsqueeze(-2).expand(x.shape[:-1] + (-1,))], dim=-1)
         return torch.tanh(z @ self.weight.T + self.bias)
 
-    def unroll(self, flat_obs, joint, starts, burn_in: int = 0) -> torch.Tensor:
-        """States after each step from a zero state: (T, B, N, F), (T, B, N, N, 3), starts (T, B) ->
-        (T, B, N, hidden); the first `burn_in` steps without gradient."""
-        return _burn_in_then_train(lambda ts: self.embed(flat_obs[ts], joint[ts]), self.gru, starts, burn_in)
+    def unroll(self, flat_obs: torch.Tensor, starts: torch.Tensor, burn_in: int = 0) -> torch.Tensor:
+        """States after each step from a zero state: (T, B, N, F), starts (T, B) -> (T, B, N, hidden); the
+        first `burn_in` steps without gradient."""
+        return _burn_in_then_train(lambda ts: self.embed(flat_obs[ts]), self.gru, starts, burn_in)
 
-    def step(self, flat_obs, joint, h_prev) -> torch.Tensor:
-        """Q after one more step from given states h_prev (..., N, hidden) -> (..., N)."""
-        e = self.embed(flat_obs, joint)
-        h = self.gru(e.reshape(-1, e.shape[-1]), h_prev.reshape(-1, h_prev.shape[-1]))
-        return self.value(h.reshape(e.shape))
-
-    def value(self, h: torch.Tensor) -> torch.Tensor:
-        return self.head(h).squeeze(-1)
-
-
-def _states_before(hs: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
-    """The state entering each step from the states after each step: (T, B, N, d) -> (T, B, N, d)."""
-    prev = torch.cat([torch.zeros_like(hs[:1]), hs[:-1]])
-    return prev * (~starts).to(hs.dtype)[..., None, None]
+    def value(self, flat_obs: torch.Tensor, h: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+        """Q from the current observations (..., N, F), states h (..., N, hidden) and the joint actions shown
+        to each UAV (..., N, N, 3) -> (..., N)."""
+        x = self.flat(*split_flat(flat_obs, self.num_slots))  # (..., N, f): own observation, scaled
+        own = joint.diagonal(dim1=-3, dim2=-2).movedim(-1, -2)  # (..., N, 3): a_i^(i)
+        return self.q(torch.cat([h, x, own, joint.flatten(-2)], dim=-1)).squeeze(-1)
 
 
 # ---------------------------------------------------------------------------------------------- trainer
@@ -346,7 +334,8 @@ class OffPolicyTrainer:
                                      log_std_init=math.log(hp.explore_noise), **cfg.model)
         self.actor = build_actor(self.model_cfg)
         self.actor.log_std.requires_grad_(False)  # the exploration noise, stored for --stochastic
-        self.critics = nn.ModuleList(CentralQ(self.model_cfg, self.num_uavs) for _ in range(1 + hp.twin_critics))
+        self.critics = nn.ModuleList(CentralQ(self.model_cfg, self.num_uavs, hp.critic_hidden)
+                                     for _ in range(1 + hp.twin_critics))
         self.actor_target, self.critics_target = copy.deepcopy(self.actor), copy.deepcopy(self.critics)
         for p in [*self.actor_target.parameters(), *self.critics_target.parameters()]:
             p.requires_grad_(False)
@@ -410,18 +399,14 @@ class OffPolicyTrainer:
         obs, act, rew, starts = batch["obs"], batch["actions"], batch["rewards"], batch["starts"]
         b0, w = hp.burn_in, hp.burn_in + hp.seq_len  # obs (W+1, B, N, F), act (W, B, N, 3), rew (W, B, N)
         with torch.no_grad():
-            mu_next = unroll_actor(self.actor_target, obs, starts)[1:]  # a' at o_{t+1}: (W, B, N, 3)
+            mu_next = unroll_actor(self.actor_target, obs, starts)[b0 + 1:]  # a' at o_{t+1}: (L, B, N, 3)
             if hp.target_noise > 0:
                 mu_next = smoothed_target_action(mu_next, hp.target_noise, hp.target_noise_clip, self.gen)
-            next_q = []
-            for critic in self.critics_target:  # history with the executed actions, then a' at t+1
-                hs = critic.unroll(obs[:w], joint_of(act), starts[:w])  # states after steps 0..W-1
-                h_prev = hs[b0:] * (~starts[b0 + 1:]).float()[..., None, None]
-                next_q.append(critic.step(obs[b0 + 1:], joint_of(mu_next[b0:]), h_prev))
-            y = n_step_targets(rew[b0:], torch.stack(next_q).min(0).values, hp.gamma, hp.reward_scale,
-                               hp.n_step)  # (L, B, N)
-        hs = [critic.unroll(obs[:w], joint_of(act), starts[:w], burn_in=b0) for critic in self.critics]
-        qs = [critic.value(h[b0:]) for critic, h in zip(self.critics, hs)]  # (L, B, N) each
+            next_q = torch.stack([critic.value(obs[b0 + 1:], critic.unroll(obs, starts)[b0 + 1:], joint_of(mu_next))
+                                  for critic in self.critics_target]).min(0).values  # Q'(o_{t+1}, a'): (L, B, N)
+            y = n_step_targets(rew[b0:], next_q, hp.gamma, hp.reward_scale, hp.n_step)  # (L, B, N)
+        hs = [critic.unroll(obs[:w], starts[:w], burn_in=b0)[b0:] for critic in self.critics]  # (L, B, N, d)
+        qs = [critic.value(obs[b0:w], h, joint_of(act[b0:])) for critic, h in zip(self.critics, hs)]  # (L, B, N) each
         critic_loss = sum((q - y).pow(2).mean() for q in qs)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -429,19 +414,18 @@ class OffPolicyTrainer:
         self.critic_opt.step()
         self.updates += 1
         if self.updates % hp.policy_delay == 0:
-            h_prev = _states_before(hs[0].detach(), starts[:w])[b0:]
-            self.last_actor_loss = self._actor_update(obs[:w], act, starts[:w], h_prev)
+            self.last_actor_loss = self._actor_update(obs[:w], act[b0:], starts[:w], hs[0].detach())
             polyak_update(self.actor_target, self.actor, hp.tau)
             polyak_update(self.critics_target, self.critics, hp.tau)
         return {"critic_loss": critic_loss.item() / len(qs), "actor_loss": self.last_actor_loss,
                 "q_mean": qs[0].mean().item() / hp.reward_scale}
 
-    def _actor_update(self, obs: torch.Tensor, act: torch.Tensor, starts: torch.Tensor, h_prev: torch.Tensor) -> float:
-        """-mean_i Q_1(o, a_1 .. mu(o_i) .. a_N) over the trained steps. h_prev (L, B, N, d): critic 1's states
-        entering each trained step, from the executed history (its pass in this update, before its step)."""
+    def _actor_update(self, obs: torch.Tensor, act: torch.Tensor, starts: torch.Tensor, h: torch.Tensor) -> float:
+        """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps. act (L, B, N, 3) the executed
+        actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update, detached)."""
         b0, critic = self.cfg.hp.burn_in, self.critics[0]
         pre = actor_preactivation(self.actor, obs, starts, burn_in=b0)[b0:]  # (L, B, N, 3)
-        q = critic.step(obs[b0:], own_action_substituted(act[b0:], torch.tanh(pre)), h_prev)
+        q = critic.value(obs[b0:], h, own_action_substituted(act, torch.tanh(pre)))
         loss = -q.mean() + self.cfg.hp.action_reg * pre.pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward(inputs=self.actor_params)

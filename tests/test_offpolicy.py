@@ -81,9 +81,9 @@ def test_own_action_substitution_changes_only_the_diagonal():
 
 # ---------------------------------------------------------------------------------------------- networks
 def test_blockwise_critic_embedding_equals_linear_on_the_concatenation():
-    critic = op.CentralQ(ModelConfig(algo="rmatd3"), num_uavs=5)
-    obs, joint = torch.randn(3, 4, 5, F), torch.rand(3, 4, 5, 5, 3) * 2 - 1
-    torch.testing.assert_close(critic.embed(obs, joint), critic.embed_reference(obs, joint), atol=1e-5, rtol=1e-5)
+    critic = op.CentralQ(ModelConfig(algo="rmatd3"), num_uavs=5, head_hidden=32)
+    obs = torch.randn(3, 4, 5, F)
+    torch.testing.assert_close(critic.embed(obs), critic.embed_reference(obs), atol=1e-5, rtol=1e-5)
 
 
 def test_unroll_actor_matches_stepping_the_actor_with_resets():

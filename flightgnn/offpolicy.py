@@ -2,7 +2,8 @@
 
 Both learn one deterministic recurrent actor a_i = mu(o_i | h_i), shared by all UAVs (`flightgnn.nets.
 RecurrentActor`: MLP + GRU on the flat padded observation, tanh output), and centralised recurrent critics
-Q_i(o_1..o_N, a_1..a_N | h): a GRU over (o_i, a_i || o_1, a_1 || ... || o_N, a_N), one value per UAV
+Q_i(h_i, o_i, a_1..a_N) (`CentralQ`: a GRU over the joint observations (o_i || o_1 || ... || o_N), the joint
+action joining after it, as in DDPG's and RDPG's critics), one value per UAV
 because rewards are per UAV. With s = reward_scale and primes for target networks:
 
 RMADDPG (Lowe et al. 2017, MADDPG; recurrent as in Wang et al. 2020, R-MADDPG):
@@ -16,16 +17,11 @@ RMATD3 (Fujimoto et al. 2018, TD3; Ackermann et al. 2019, MATD3) adds
     delayed updates     the actor and the targets move once every `policy_delay` critic updates.
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
-Recurrent critics condition on the executed history: Q'(o_{t+1}, a') is one target-critic step from its
-state after the executed a_t, and the actor loss is one step of critic 1 from its states of the same
-update's pass (the trained action replaces only the current step's own action).
+The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state
+after o_{t+1} and the actor loss reads critic 1's states of the same update's pass (detached); the trained
+action replaces only the current step's own action.
 
-Status: on the one-UAV tiny task both run correctly (exact resume, tested math) but do not yet learn
-within a CPU minute (tests/test_offpolicy.py marks that test xfail): the critic's action gradient carries
-a state-independent bias that the deterministic actor follows into saturation (bang-bang actions). Neither
-n-step targets (n = 5), exploration noise 0.3, a stronger action regulariser (0.05), a slower actor
-(lr 1e-4) nor a longer warm-up (8k steps) changed that within the test's 32k steps
-(`python tools/offpolicy_tiny.py rmatd3 n_step=5 ...`).
+Status: see the README ("Off-policy baselines") for what they learn on the tiny task and on easy.
 
 Sequences: burn-in (R2D2, Kapturowski et al. 2019), not stored hidden states. A stored state was produced
 by an older actor, and there are up to six recurrent networks here (actor, critics and their targets)

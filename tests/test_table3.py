@@ -76,6 +76,13 @@ def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, cap
     assert m["trained_steps"] == 123_000 and m["checkpoint"] == str(ckpt) and m["episodes"] == 2
     assert not (out / "runs").exists()  # nothing was trained
     assert f"InforMAPPO/easy: `{ckpt}`" in (out / "table3.md").read_text()
+
+    # --given-only: the cell without a checkpoint is listed as not run, and nothing is trained
+    assert table3.main(args[:3] + ["InforMAPPO", "RMAPPO"] + args[4:] + ["--use", f"InforMAPPO/easy={ckpt}",
+                                                                         "--given-only"]) == 0
+    assert set(json.loads((out / "table3.json").read_text())) == {"InforMAPPO/easy"}
+    assert "Not run (`--given-only`, no checkpoint given): RMAPPO/easy." in (out / "table3.md").read_text()
+    assert not (out / "runs").exists()
     for bad, message in [(f"RMAPPO/easy={ckpt}", "the checkpoint is 'informappo'"),
                          (f"EC-InforMAPPO-CL/easy={ckpt}", "takes NAME=CHECKPOINT"),
                          (f"InforMAPPO={ckpt}", "takes NAME/SCENARIO"),

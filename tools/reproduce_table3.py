@@ -23,7 +23,8 @@ normal 95 % intervals (flightgnn.metrics) and the per-seed success rates beside 
 Runs trained elsewhere: `--use NAME/SCENARIO=CHECKPOINT` (a curriculum algorithm: `--use NAME=CHECKPOINT`)
 scores a finished checkpoint instead of training that run, e.g. a long run trained with `flightgnn train`
 and the same presets. Its algorithm must match; the table reports the checkpoint's own step count and the
-JSON names the file. Only with a single training seed.
+JSON names the file. Only with a single training seed. With `--given-only` nothing is trained: the table
+holds the given checkpoints' cells (and runs already finished under OUT), and lists the other cells as not run.
 
 The paper's numbers: DESIGN.md does not list Table 3, so no paper column is printed unless `--paper
 FILE.json` supplies them as {"<algo>/<scenario>": {"success_rate": ..., ...}}.
@@ -142,11 +143,14 @@ def parse_use(items: list[str], seeds: list[int]) -> dict[str, Path]:
 
 def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int], budget: float,
               episodes: int, num_envs: int | None = None, scene_pool: int | None = None,
-              threads: int | None = None, paper: dict | None = None, use: dict[str, Path] | None = None) -> dict:
+              threads: int | None = None, paper: dict | None = None, use: dict[str, Path] | None = None,
+              given_only: bool = False) -> dict:
     """Train (or resume / skip) every run, evaluate, write OUT/table3.md and OUT/table3.json; returns the JSON.
-    `use` ({"NAME/SCENARIO" or "NAME": checkpoint}, see `parse_use`) scores given checkpoints instead."""
+    `use` ({"NAME/SCENARIO" or "NAME": checkpoint}, see `parse_use`) scores given checkpoints instead;
+    `given_only` trains nothing and leaves out every cell without a given checkpoint or a finished run."""
     use = use or {}
     results: dict[str, dict] = {}
+    not_run: list[str] = []
     for name in algos:
         curriculum = ALGORITHMS[name][1] is not None
         for scenario in scenarios:
@@ -158,8 +162,12 @@ def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int
                 print(f"{name} {scenario}: scored the given checkpoint {given}", flush=True)
             else:
                 per_seed = []
-                for seed in seeds:
-                    run_dir = out / "runs" / name / (CURRICULUM_RUN if curriculum else scenario) / f"seed{seed}"
+                run_dirs = [out / "runs" / name / (CURRICULUM_RUN if curriculum else scenario) / f"seed{seed}"
+                            for seed in seeds]
+                if given_only and not all((d / "final.pt").exists() for d in run_dirs):
+                    not_run.append(f"{name}/{scenario}")
+                    continue
+                for seed, run_dir in zip(seeds, run_dirs):
                     if (run_dir / "final.pt").exists():
                         print(f"{name} {run_dir.parent.name} seed {seed}: finished, skipped", flush=True)
                     else:
@@ -179,7 +187,7 @@ def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int
                 m["paper"] = paper[f"{name}/{scenario}"]
             results[f"{name}/{scenario}"] = m
     write_json(out / "table3.json", results)
-    (out / "table3.md").write_text(markdown(results, scenarios, budget, seeds, episodes, paper is not None))
+    (out / "table3.md").write_text(markdown(results, scenarios, budget, seeds, episodes, paper is not None, not_run))
     return results
 
 
@@ -195,7 +203,7 @@ def _num(m: dict, key: str, fmt: str) -> str:
 
 
 def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int], episodes: int,
-             with_paper: bool) -> str:
+             with_paper: bool, not_run: list[str] = ()) -> str:
     """Table 3 as Markdown: one table per scenario, one row per algorithm."""
     lines = [
         "# Table 3 (reproduction)",
@@ -230,6 +238,8 @@ def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int
         lines += ["Scored from given checkpoints (`--use`; trained with `flightgnn train` and the same presets, "
                   "not by this run of the tool):", ""]
         lines += [f"- {k}: `{path}`" for k, path in given.items()] + [""]
+    if not_run:
+        lines += [f"Not run (`--given-only`, no checkpoint given): {', '.join(not_run)}.", ""]
     return "\n".join(lines)
 
 
@@ -248,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paper", type=Path, help='the paper\'s numbers, {"<algo>/<scenario>": {"success_rate": ...}}')
     p.add_argument("--use", action="append", default=[], metavar="NAME[/SCENARIO]=CHECKPOINT",
                    help="score this finished checkpoint instead of training the run (repeatable)")
+    p.add_argument("--given-only", action="store_true",
+                   help="train nothing: score the --use checkpoints (and finished runs), list the other cells as not run")
     args = p.parse_args(argv)
     if args.budget <= 0:
         p.error("--budget must be > 0")
@@ -257,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(exc))
     paper = json.loads(args.paper.read_text()) if args.paper else None
     reproduce(args.out, args.algos, args.scenarios, args.seeds, args.budget, args.episodes, args.num_envs,
-              args.scene_pool, args.threads, paper, use)
+              args.scene_pool, args.threads, paper, use, args.given_only)
     print((args.out / "table3.md").read_text())
     print(f"wrote {args.out / 'table3.md'} and {args.out / 'table3.json'}")
     return 0

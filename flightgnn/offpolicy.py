@@ -479,7 +479,8 @@ class OffPolicyTrainer:
 
     # ------------------------------------------------------------------ loop
     def run(self, resume: bool = False) -> dict:
-        """Train to total_steps; returns the last logged row."""
+        """Train to total_steps, rounded up to the end of the episode round then running (checkpoints fall
+        on episode ends, so the run always ends with final.pt); returns the last logged row."""
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
         last = self.out / "last.pt"
@@ -491,13 +492,13 @@ class OffPolicyTrainer:
             self._open_env()
             self.replay.begin(self.obs)
         (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-        logger = _Logs(self.out, self.use_tb, fields=OFFPOLICY_CSV_FIELDS)
+        logger = _Logs(self.out, self.use_tb, fields=OFFPOLICY_CSV_FIELDS, from_step=self.step)
         bar = _bar(cfg.total_steps, self.step, self.progress)
         episodes, diags, row, since_ckpt = [], [], {}, 0
         at_episode_end = True  # a fresh start and a restored checkpoint both sit right after a reset
         t_mark, steps_mark, updates_mark = time.perf_counter(), self.step, self.updates
         try:
-            while self.step < cfg.total_steps:
+            while self.step < cfg.total_steps or not at_episode_end:  # end on a round's end, so final.pt
                 t0 = time.perf_counter()
                 dones, finished = self.env_step()
                 if self.ready():

@@ -494,7 +494,7 @@ class Trainer:
             if self.cfg.warm_start is not None:
                 self._warm_start()
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
-        logger = _Logs(self.out, self.use_tb)
+        logger = _Logs(self.out, self.use_tb, from_step=self.step)
         bar = _bar(self.cfg.total_steps, self.step, self.progress)
         since_ckpt, episodes, diag_rows, row = 0, [], [], {}
         t_mark, steps_mark = time.perf_counter(), self.step
@@ -562,10 +562,21 @@ def episode_row(stats: EpisodeStats, step: int, update: int, stage: int, scenari
 
 
 class _Logs:
-    """progress.csv (appended across resumes) and TensorBoard scalars under tb/; `fields` are the CSV columns."""
+    """progress.csv (appended across resumes) and TensorBoard scalars under tb/; `fields` are the CSV columns.
 
-    def __init__(self, out: Path, tensorboard: bool, fields: tuple[str, ...] = CSV_FIELDS):
+    Rows of an existing progress.csv past `from_step` (the step the run starts or resumes at) are dropped
+    first: they were logged after the last checkpoint of an interrupted run, which the resumed run logs
+    again, so each step appears once."""
+
+    def __init__(self, out: Path, tensorboard: bool, fields: tuple[str, ...] = CSV_FIELDS, from_step: int = 0):
         path = out / "progress.csv"
+        if path.exists() and path.stat().st_size:
+            with path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= from_step]
+            with path.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(rows)
         new = not path.exists() or path.stat().st_size == 0
         self._file = path.open("a", newline="")
         self._csv = csv.DictWriter(self._file, fieldnames=fields)

@@ -143,21 +143,25 @@ def _params(t):
 
 
 def test_resume_keeps_the_replay_and_reproduces_the_run(tmp_path):
-    cfg = _cfg(total_steps=1_500)  # checkpoint at 1000 (episode end); the run stops mid-episode at 1500
+    first = _trainer(_cfg(total_steps=1_000), tmp_path / "b")  # the first half: last.pt + replay at 1000
+    first.run()
+    first.close()
+    cfg = _cfg(total_steps=1_500)  # not a whole round: runs on to the round's end at 2000 and writes final.pt
     a = _trainer(cfg, tmp_path / "a")
     a.run()
-    assert load_checkpoint(tmp_path / "a" / "last.pt")["step"] == 1_000
+    assert a.step == 2_000 and load_checkpoint(tmp_path / "a" / "final.pt")["step"] == 2_000
     expected, updates = _params(a), a.updates
     a.close()
-    (tmp_path / "b").mkdir()
-    for name in ("last.pt", op.REPLAY_FILE):
-        (tmp_path / "b" / name).write_bytes((tmp_path / "a" / name).read_bytes())
+    with open(tmp_path / "b" / "progress.csv", "a") as f:  # a row the interrupted run logged after its checkpoint
+        f.write("1500" + "," * (len(op.OFFPOLICY_CSV_FIELDS) - 1) + "\n")
     logs = []
     b = _trainer(cfg, tmp_path / "b", logs)
     b.run(resume=True)
+    with open(tmp_path / "b" / "progress.csv") as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [1_000, 2_000]  # each step once
     assert any("resumed from" in s and "step 1,000" in s for s in logs), logs
     assert any("replay buffer restored" in s for s in logs), logs
-    assert b.step == 1_500 and b.updates == updates
+    assert b.step == 2_000 and b.updates == updates
     torch.testing.assert_close(_params(b), expected, rtol=0, atol=0)
     b.close()
 

@@ -122,6 +122,16 @@ def actor_from_payload(payload: dict[str, Any], where: str = "<payload>") -> tup
     return actor, meta
 
 
+def save_policy_only(src: str | Path, dst: str | Path) -> Path:
+    """Write the deployable part of checkpoint `src` to `dst`: REQUIRED_KEYS plus "stage" and "train_config"
+    (what evaluation, ONNX export and the Table 3 tool read), without critics, optimisers, replay or RNG
+    state. A few hundred kB instead of MBs, for shipping; it cannot be resumed."""
+    payload = load_checkpoint(src)
+    actor_from_payload(payload, str(src))  # refuse a checkpoint whose actor does not rebuild
+    keep = {k: payload[k] for k in (*REQUIRED_KEYS, "stage", "train_config") if k in payload}
+    return save_checkpoint(dst, keep)
+
+
 def load_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
     """(actor, meta) from a checkpoint file. actor.forward(ego, nodes, edges, mask) -> (B, N, 3) in [-1, 1].
 

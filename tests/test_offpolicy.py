@@ -136,6 +136,15 @@ def test_checkpoint_is_read_by_load_policy_and_evaluate(tmp_path, algo):
     assert m["episodes"] == 2
     assert np.isclose(policy.actor.log_std.exp().mean().item(), t.cfg.hp.explore_noise)  # --stochastic noise
 
+    # the shipped form: actor only, a fraction of the size, the same actions, and not resumable
+    from flightgnn.checkpoint import CheckpointError, save_policy_only
+
+    small = save_policy_only(tmp_path / "final.pt", tmp_path / "policy.pt")
+    assert small.stat().st_size < 0.5 * (tmp_path / "final.pt").stat().st_size
+    assert m == evaluate(load_policy(small), "easy", 2, num_envs=2, scene_pool=None, num_uavs=2, num_obstacles=2)
+    with pytest.raises(CheckpointError, match="not an off-policy training checkpoint"):
+        _trainer(t.cfg, tmp_path / "x").restore(small)
+
 
 def _params(t):
     return torch.cat([p.detach().flatten() for m in (t.actor, t.critics, t.actor_target, t.critics_target)

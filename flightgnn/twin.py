@@ -460,7 +460,7 @@ def format_report(report: dict) -> str:
              f"   (target <= {report['targets']['open_loop_max_position_error_m']:.0e} m)",
              f"  UAVs contact-free all episode             {ol['uavs_contact_free_whole_episode']} of {ol['uavs']}",
              f"  first contact on the same step            {100 * ol['first_contact_same_step_fraction']:.1f} % of UAVs",
-             f"  first-contact step, median                " + ", ".join(
+             "  first-contact step, median                " + ", ".join(
                  f"{k} {v}" for k, v in ol["first_contact_step_median"].items()),
              "  median |Δp| k steps after first contact   " + ", ".join(
                  f"k={k}: {v:.2e} m" for k, v in ol["divergence_after_contact_median_m"].items()),
@@ -471,7 +471,7 @@ def format_report(report: dict) -> str:
         scale, unit = (100, " pp") if k.endswith("rate") else (1, "")
         lo, hi = d["ci95"]
         lines.append(f"    {k:22s} {scale * d['pybullet_minus_mujoco']:+9.2f}{unit}  [{scale * lo:+.2f}, {scale * hi:+.2f}]")
-    lines.append(f"  UAVs with different outcomes: " + ", ".join(f"{k} {v}" for k, v in cl["discordant_uavs"].items()))
+    lines.append("  UAVs with different outcomes: " + ", ".join(f"{k} {v}" for k, v in cl["discordant_uavs"].items()))
     if "contact_response" in report:
         lines += ["", "head-on contact rebound (restitution mean [min, max], depth, steps in contact):"]
         for kind, rows in report["contact_response"].items():

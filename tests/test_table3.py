@@ -81,7 +81,8 @@ def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, cap
     assert table3.main(args[:3] + ["InforMAPPO", "RMAPPO"] + args[4:] + ["--use", f"InforMAPPO/easy={ckpt}",
                                                                          "--given-only"]) == 0
     assert set(json.loads((out / "table3.json").read_text())) == {"InforMAPPO/easy"}
-    assert "Not run (`--given-only`, no checkpoint given): RMAPPO/easy." in (out / "table3.md").read_text()
+    md = (out / "table3.md").read_text()
+    assert "Not run (`--given-only`, no checkpoint given): RMAPPO/easy." in md and "Given checkpoints only" in md
     assert not (out / "runs").exists()
     for bad, message in [(f"RMAPPO/easy={ckpt}", "the checkpoint is 'informappo'"),
                          (f"EC-InforMAPPO-CL/easy={ckpt}", "takes NAME=CHECKPOINT"),

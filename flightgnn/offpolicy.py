@@ -21,7 +21,7 @@ The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads th
 after o_{t+1} and the actor loss reads critic 1's states of the same update's pass (detached); the trained
 action replaces only the current step's own action.
 
-Status: see the README ("Off-policy baselines") for what they learn on the tiny task and on easy.
+Status: the README ("The off-policy baselines learn") gives what they learn on the tiny task and on easy.
 
 Sequences: burn-in (R2D2, Kapturowski et al. 2019), not stored hidden states. A stored state was produced
 by an older actor, and there are up to six recurrent networks here (actor, critics and their targets)
@@ -94,7 +94,7 @@ class OffPolicyHyper:
     policy_delay: int  # critic updates per actor (and target) update
     max_grad_norm: float
     action_reg: float  # weight of mean(pre-tanh action^2) in the actor loss (MADDPG's; keeps tanh unsaturated)
-    critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, joint action)
+    critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, own observation, joint action)
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
 
 
@@ -267,7 +267,8 @@ class CentralQ(nn.Module):
     (`FlatEncoder`), e_i = tanh(W z_i + b) -> GRU cell -> h_i. W z_i is computed blockwise,
     W = [A_own | A_1 | ... | A_N]: W z_i = A_own o_i + sum_j A_j o_j, where the sum is the same for every i
     (computed once per scene and step): the same numbers as nn.Linear on the explicit concatenation (tested).
-    Value part: Q_i = MLP(h_i || a_i^(i) || a_1^(i) .. a_N^(i)), two ReLU layers of `head_hidden`, where
+    Value part: Q_i = MLP(h_i || x_i || a_i^(i) || a_1^(i) .. a_N^(i)), x_i the own scaled observation, two
+    ReLU layers of `head_hidden`, where
     a_j^(i) is the action of UAV j shown to UAV i's critic (`joint_of`, `own_action_substituted`).
 
     The actions enter after the recurrence, as in DDPG's critic (Lillicrap et al. 2016: actions join at the
@@ -457,10 +458,14 @@ class OffPolicyTrainer:
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg or ck["num_uavs"] != self.num_uavs:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} ({ck['num_uavs']} UAVs) differ "
                                   f"from this run's {self.cfg.algo}/{self.model_cfg.to_dict()} ({self.num_uavs})")
-        self.actor.load_state_dict(ck["actor"])
-        self.critics.load_state_dict(ck["critics"])
-        self.actor_target.load_state_dict(ck["actor_target"])
-        self.critics_target.load_state_dict(ck["critics_target"])
+        try:
+            self.actor.load_state_dict(ck["actor"])
+            self.critics.load_state_dict(ck["critics"])
+            self.actor_target.load_state_dict(ck["actor_target"])
+            self.critics_target.load_state_dict(ck["critics_target"])
+        except RuntimeError as e:  # e.g. a critic saved by an older CentralQ
+            raise CheckpointError(f"{path}: its networks do not fit this run's ({str(e).splitlines()[0]}): "
+                                  f"cannot resume") from None
         self.actor_opt.load_state_dict(ck["actor_optimizer"])
         self.critic_opt.load_state_dict(ck["critic_optimizer"])
         self.gen.set_state(ck["rng"]["torch"])

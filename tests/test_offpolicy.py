@@ -144,6 +144,11 @@ def test_checkpoint_is_read_by_load_policy_and_evaluate(tmp_path, algo):
     assert m == evaluate(load_policy(small), "easy", 2, num_envs=2, scene_pool=None, num_uavs=2, num_obstacles=2)
     with pytest.raises(CheckpointError, match="not an off-policy training checkpoint"):
         _trainer(t.cfg, tmp_path / "x").restore(small)
+    full = load_checkpoint(tmp_path / "final.pt")  # a critic of another shape (an older CentralQ, say)
+    full["critics"] = {k: v[..., :1] for k, v in full["critics"].items()}
+    torch.save(full, tmp_path / "old.pt")
+    with pytest.raises(CheckpointError, match="networks do not fit this run's"):
+        _trainer(t.cfg, tmp_path / "x").restore(tmp_path / "old.pt")
 
 
 def _params(t):
@@ -215,7 +220,7 @@ def test_cli_trains_resumes_and_rejects_a_curriculum(tmp_path, capsys):
 def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, algo):
     """32k steps from scratch (~3 min): the deterministic policy closes most of the ~7 m to the target and
     rarely collides (measured: RMADDPG 0.61 m closest, 25 % collisions; RMATD3 1.10 m, 6 %, over 32 episodes;
-    the untrained actor: 7.22 m, it barely moves). Success (d < 0.1 m) takes longer: README, "Off-policy baselines"."""
+    the untrained actor: 7.22 m, it barely moves). Success (d < 0.1 m) takes longer: README, "The off-policy baselines learn"."""
     tiny = _tool("offpolicy_tiny")
     cfg = op.load_offpolicy_config(algo, (Stage("easy"),), **tiny.TEST_SETTINGS)
     t = _trainer(cfg, tmp_path)

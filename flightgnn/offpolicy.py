@@ -531,8 +531,7 @@ class OffPolicyTrainer:
                 if since_ckpt >= cfg.checkpoint_every_steps or self.step >= cfg.total_steps:
                     self.save()
                     since_ckpt = 0
-            if self.step >= cfg.total_steps and at_episode_end:
-                self.save("final.pt")
+            self.save("final.pt")  # the loop ends only at total_steps on an episode end
         finally:
             logger.close()
             if bar is not None:

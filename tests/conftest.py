@@ -1,4 +1,5 @@
-"""Shared fixtures: the world of DESIGN §3, hand-built scenes, and a BatchedEnv that flies them.
+"""Shared fixtures: the world of DESIGN §3, hand-built scenes, a BatchedEnv that flies them, and the
+scripts under tools/ as modules (`load_tool`).
 
 BatchedEnv has no public "fly this scene" entry point; `hand_env` swaps the env's `scenes` attribute (a
 `SceneSource`) for `FixedScenes`, a duck-typed stand-in that hands out the given scenes in order, so the
@@ -6,6 +7,9 @@ normal reset path (`physics.set_scenes`, obstacle tables, targets) loads them.
 """
 
 from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +22,19 @@ from flightgnn.scene import Scene
 @pytest.fixture(scope="session")
 def world():
     return load_world()
+
+
+@pytest.fixture(scope="session")
+def load_tool():
+    """name -> the module tools/<name>.py (the tools are scripts, not a package)."""
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "tools" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load
 
 
 class FixedScenes:

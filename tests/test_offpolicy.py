@@ -3,9 +3,7 @@ evaluator reads, exact resume with the replay kept (or a logged message that it 
 and a short learning run per algorithm on the tiny scenario."""
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,14 +18,6 @@ from flightgnn.train import Stage
 
 K = 13
 F = F_EGO + K * (F_NODE + 1)
-
-
-def _tool(name):
-    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _cfg(algo="rmatd3", **kw):
@@ -217,11 +207,11 @@ def test_cli_trains_resumes_and_rejects_a_curriculum(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------------------------- learning
 @pytest.mark.parametrize("algo", ["rmaddpg", "rmatd3"])
-def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, algo):
+def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, load_tool, algo):
     """32k steps from scratch (~3 min): the deterministic policy closes most of the ~7 m to the target and
     rarely collides (measured: RMADDPG 0.61 m closest, 25 % collisions; RMATD3 1.10 m, 6 %, over 32 episodes;
     the untrained actor: 7.22 m, it barely moves). Success (d < 0.1 m) takes longer: README, "The off-policy baselines learn"."""
-    tiny = _tool("offpolicy_tiny")
+    tiny = load_tool("offpolicy_tiny")
     cfg = op.load_offpolicy_config(algo, (Stage("easy"),), **tiny.TEST_SETTINGS)
     t = _trainer(cfg, tmp_path)
     try:

@@ -1,21 +1,14 @@
 """tools/reproduce_table3.py at a tiny budget: Markdown + JSON written, finished runs and evaluations skipped,
 an unfinished run resumed."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture
-def table3():
-    spec = importlib.util.spec_from_file_location("reproduce_table3", ROOT / "tools" / "reproduce_table3.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def table3(load_tool):
+    return load_tool("reproduce_table3")
 
 
 def test_tiny_budget_writes_the_table_and_resumption_skips_finished_runs(tmp_path, table3, monkeypatch, capsys):

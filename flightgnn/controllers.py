@@ -1,14 +1,25 @@
-"""Scripted controllers: floors that every learned policy must beat.
+"""Scripted controllers: baselines that every learned policy is compared with, and teachers to learn from.
 
-`greedy`: a proportional-derivative "fly straight at the target" law on the observation alone,
-u = clip(kp * (p_target - p) - kd * v, -1, 1). It ignores obstacles and other UAVs.
+- `greedy`: a proportional-derivative "fly straight at the target" law on the observation alone,
+  u = clip(kp * (p_target - p) - kd * v, -1, 1). It ignores obstacles and other UAVs: the floor.
+- `hover`: zero command (drag brings the UAV to rest).
+- `reactive` (`flightgnn.reactive`): observation only, with a little per-UAV memory; flies around
+  what it sees with a braking-distance safety filter.
+- `planner` (`flightgnn.planner`): privileged — it reads the scene, plans paths on a clearance grid and
+  tracks them with the same kind of local safety layer.
+
+`get_controller(name)` returns a policy callable `obs -> actions (B, N, 3)`; the stateful ones are fresh
+objects with `reset(num_envs)` (and the planner `bind(env)`), which `flightgnn.evaluate` calls.
 """
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
-CONTROLLERS = ("greedy", "hover")
+CONTROLLERS = ("greedy", "hover", "reactive", "planner")
+PRIVILEGED = ("planner",)  # they read the scene: they need `bind(env)` before flying
 
 
 def greedy(obs: dict[str, np.ndarray], kp: float = 1.5, kd: float = 0.6) -> np.ndarray:
@@ -22,9 +33,18 @@ def hover(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.zeros(obs["ego"].shape[:-1] + (3,))
 
 
-def get_controller(name: str):
+def get_controller(name: str) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
+    """The controller called `name` (a new object for the stateful ones)."""
     if name == "greedy":
         return greedy
     if name == "hover":
         return hover
+    if name == "reactive":
+        from flightgnn.reactive import ReactiveController
+
+        return ReactiveController()
+    if name == "planner":
+        from flightgnn.planner import PlannerController
+
+        return PlannerController()
     raise ValueError(f"unknown controller {name!r}: expected one of {list(CONTROLLERS)}")

@@ -1,7 +1,9 @@
 """Run a policy over seeded episodes on the batched environment and score it (DESIGN §9 metrics).
 
 A policy is any callable `obs dict (B, N, ...) -> actions (B, N, 3)`; if it has a `reset(num_envs)`
-method (recurrent policies), that is called at the start of every batch of episodes. Episode k of an evaluation that
+method (recurrent policies, controllers with memory), that is called at the start of every batch of
+episodes; if it has a `bind(env)` method (privileged controllers that read the scene), that is called once
+with the `BatchedEnv` it will fly. Episode k of an evaluation that
 starts at `seed` flies the scene generated with seed `seed + k`; evaluation seeds start at
 EVAL_SEED_BASE so they never meet the training scene seeds (which count up from 0).
 """
@@ -29,6 +31,8 @@ def run_episodes(policy: Policy, scenario: str = "hard", episodes: int = 100, *,
     finished: list[EpisodeStats] = []
     tracks: list[np.ndarray] = []
     with BatchedEnv(scenario, num_envs=num_envs, backend=backend, **env_kwargs) as env:
+        if hasattr(policy, "bind"):
+            policy.bind(env)
         bar = _progress(episodes, progress)
         obs = env.reset(seed=seed)
         while sum(len(s.returns) for s in finished) < episodes:

@@ -11,9 +11,11 @@ from flightgnn.controllers import CONTROLLERS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="easy", help=f"one of {list(SCENARIOS)} or a scenario .toml")
-    p.add_argument("--controller", default="greedy", choices=CONTROLLERS)
+    p.add_argument("--controller", default="greedy", choices=CONTROLLERS,
+                   help="scripted controller to fly (default: %(default)s); reactive reads the observation only, "
+                        "planner reads the scene (privileged)")
     p.add_argument("--checkpoint", type=Path, help="fly a trained policy instead of the controller")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--episodes", type=int, default=20, help="seeded episodes to fly (default: %(default)s)")
     p.add_argument("--seed", type=int, default=None, help="first scene seed (default: the evaluation seeds)")
     p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"))
     p.add_argument("--num-envs", type=int, default=50, help="scenes stepped together")

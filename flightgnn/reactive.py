@@ -1,0 +1,231 @@
+"""The reactive controller: collision-free flight from the observation alone (no scene access).
+
+It reads only the observation dict of `flightgnn.observation` — the same input as the policy, so the
+bridge could fly it — plus a little per-UAV memory (a side preference and a stall escape). Per control
+step, vectorised over (B, N):
+
+1. Nominal velocity towards the target: v_nom = v_max · ĝ, slowed for arrival by the braking profile
+   |v_nom| ≤ sqrt(2 · a_arrive · d) (and ∝ d near the target, so it settles instead of orbiting).
+2. Sliding: where an observed obstacle point is closer than `slide_range_m` and lies ahead (towards the
+   goal), a sideways component along the blocking face is added, towards the side that the goal's
+   lateral offset prefers or, if the goal is dead ahead, the UAV's fixed side preference, plus a small
+   upward bias. Without it a UAV that meets a face head-on stops against it.
+3. Stall escape: if the distance to the target has not improved by `stall_progress_m` over
+   `stall_steps` control steps, the UAV commits for `escape_steps` to the freest of a fixed set of
+   directions (free distance along the direction from the observed obstacle points, favouring the goal
+   side and penalising going back), then returns to step 1.
+4. Safety filter in velocity space. For every observed obstacle point (box or wall) and every observed
+   UAV, with unit vector n towards it and clearance c (surface to surface), the approach speed is
+   limited by the distance that can still be braked:  v·n ≤ sqrt(2 · a_brake · (c − margin)),
+   and inside the margin the limit turns negative (an outward push, `push_gain` per metre of
+   intrusion). For a UAV, the limit applies to the closing speed (v − v_j)·n with the larger margin
+   `uav_margin_m`, and a right-hand rule adds a sideways component for UAVs closing head-on. The
+   limits are applied as sequential half-space projections, `filter_passes` times over all points.
+5. Acceleration out: drag compensation plus a velocity gain, u = (k·v_cmd + gain·(v_cmd − v)) / a_max,
+   clipped to [−1, 1].
+
+Everything is numpy; the memory lives in the controller object and is cleared by `reset(num_envs)`
+(the evaluator calls it at the start of each batch of episodes) or per slot by `reset_slots(done)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightgnn.config import WorldConfig, load_world
+
+# node feature layout of flightgnn.observation: type one-hot (4: uav, box, wall, target) | p_j - p_i (3)
+# | v_j - v_i (3) | attribute (3) | distance (1)
+_UAV, _BOX, _WALL = 0, 1, 2
+_REL_POS = slice(4, 7)
+_REL_VEL = slice(7, 10)
+
+
+@dataclass(frozen=True)
+class ReactiveConfig:
+    v_max_m_s: float = 1.75  # cruise speed (terminal speed at full thrust is 2 m/s)
+    a_arrive_m_s2: float = 1.2  # braking profile towards the target
+    arrive_gain_1_s: float = 2.0  # |v_nom| <= gain * d near the target
+    a_brake_m_s2: float = 1.5  # assumed braking for the safety limit (actual: 3 m/s² + drag)
+    margin_m: float = 0.12  # clearance kept from boxes and walls
+    uav_margin_m: float = 0.2  # clearance kept from other UAVs
+    push_gain_1_s: float = 4.0  # outward speed per metre inside the margin
+    filter_passes: int = 3
+    slide_range_m: float = 0.8  # obstacles nearer than this (clearance) make the UAV slide
+    slide_speed_m_s: float = 0.8
+    up_bias: float = 0.3  # share of the slide direction given to climbing
+    head_on_cos: float = 0.7  # a UAV closing within this cosine of dead ahead gets the right-hand rule
+    right_hand_m_s: float = 0.5
+    stall_steps: int = 25
+    stall_progress_m: float = 0.15
+    escape_steps: int = 30
+    escape_speed_m_s: float = 1.2
+    velocity_gain_1_s: float = 8.0
+    alternate_sides: bool = False  # side preference +1/-1 by UAV index; False: +1 for all (a function of the observation)
+
+
+def _unit(v: np.ndarray, eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, eps), n[..., 0]
+
+
+def _directions() -> np.ndarray:
+    """26 unit directions: the faces, edges and corners of a cube. (26, 3)"""
+    d = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+                 np.float64)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+_DIRS = _directions()
+
+
+def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Observed points to keep clear of: offsets (B, N, K, 3), clearances (B, N, K), is-UAV (B, N, K),
+    their velocities relative to the ego (B, N, K, 3). Masked-out slots and the target get +inf clearance."""
+    nodes, mask = obs["nodes"].astype(np.float64), obs["mask"]
+    is_uav = nodes[..., _UAV] > 0.5
+    is_obst = is_uav | (nodes[..., _BOX] > 0.5) | (nodes[..., _WALL] > 0.5)
+    offset = nodes[..., _REL_POS]
+    dist = np.linalg.norm(offset, axis=-1)
+    clearance = dist - np.where(is_uav, 2 * radius_m, radius_m)
+    clearance = np.where(mask & is_obst, clearance, np.inf)
+    return offset, clearance, is_uav, nodes[..., _REL_VEL]
+
+
+def safety_filter(obs: dict[str, np.ndarray], v_des: np.ndarray, cfg: ReactiveConfig = ReactiveConfig(),
+                  world: WorldConfig | None = None) -> np.ndarray:
+    """Project desired velocities (B, N, 3) onto the braking limits of every observed point (step 4)."""
+    world = world or load_world()
+    offset, clearance, is_uav, rel_vel = obstacle_points(obs, world.uav.radius_m)
+    n, _ = _unit(offset)  # (B, N, K, 3) towards the point
+    margin = np.where(is_uav, cfg.uav_margin_m, cfg.margin_m)
+    room = clearance - margin
+    limit = np.where(room > 0, np.sqrt(2 * cfg.a_brake_m_s2 * np.maximum(room, 0.0)), cfg.push_gain_1_s * room)
+    # a UAV's limit is on the closing speed (v - v_j)·n: v·n <= limit + v_j·n, with v_j = v_i + rel_vel
+    v_own = obs["ego"][..., 3:6].astype(np.float64)
+    limit = limit + np.where(is_uav, np.einsum("...kc,...kc->...k", v_own[..., None, :] + rel_vel, n), 0.0)
+    active = np.isfinite(clearance)
+    v = np.array(v_des, np.float64)
+    for _ in range(cfg.filter_passes):
+        for k in range(n.shape[-2]):
+            nk = n[..., k, :]
+            excess = np.einsum("...c,...c->...", v, nk) - limit[..., k]
+            excess = np.where(active[..., k] & (excess > 0), excess, 0.0)
+            v = v - excess[..., None] * nk
+    return v
+
+
+class ReactiveController:
+    """Observation-only controller with per-UAV memory (see the module docstring)."""
+
+    def __init__(self, cfg: ReactiveConfig | None = None, world: WorldConfig | None = None):
+        self.cfg = cfg or ReactiveConfig()
+        self.world = world or load_world()
+        self._shape: tuple[int, int] | None = None
+
+    def reset(self, num_envs: int | None = None) -> None:
+        self._shape = None
+
+    def _init_memory(self, b: int, n: int) -> None:
+        self._shape = (b, n)
+        self.side = np.ones((b, n))  # (B, N) the side to slide to when the goal is dead ahead
+        self.best_dist = np.full((b, n), np.inf)
+        self.since_progress = np.zeros((b, n), np.int64)
+        self.escape_left = np.zeros((b, n), np.int64)
+        self.escape_dir = np.zeros((b, n, 3))
+        self.reset_slots(np.ones(b, bool))
+
+    def reset_slots(self, done: np.ndarray) -> None:
+        """Clear the memory of the scenes that start a new episode: done (B,) bool."""
+        if self._shape is None:
+            return
+        n = self._shape[1]
+        self.side[done] = np.where(np.arange(n) % 2 == 0, 1.0, -1.0) if self.cfg.alternate_sides else 1.0
+        self.best_dist[done] = np.inf
+        self.since_progress[done] = 0
+        self.escape_left[done] = 0
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        cfg, world = self.cfg, self.world
+        ego = obs["ego"].astype(np.float64)
+        b, n = ego.shape[:2]
+        if self._shape != (b, n):
+            self._init_memory(b, n)
+        goal, v = ego[..., :3], ego[..., 3:6]
+        g_hat, dist = _unit(goal)
+        speed = np.minimum.reduce([np.full_like(dist, cfg.v_max_m_s), np.sqrt(2 * cfg.a_arrive_m_s2 * dist),
+                                   cfg.arrive_gain_1_s * dist])
+        v_nom = g_hat * speed[..., None]
+
+        offset, clearance, is_uav, _ = obstacle_points(obs, world.uav.radius_m)
+        v_nom = v_nom + self._slide(offset, clearance, is_uav, g_hat, dist)
+        v_nom = self._stall_escape(v_nom, offset, clearance, g_hat, dist)
+        v_nom = v_nom + self._right_hand(obs, offset, is_uav, v)
+
+        v_cmd = safety_filter(obs, v_nom, cfg, world)
+        accel = world.uav.drag_1_s * v_cmd + cfg.velocity_gain_1_s * (v_cmd - v)
+        return np.clip(accel / world.uav.accel_max_m_s2, -1.0, 1.0)
+
+    def _slide(self, offset, clearance, is_uav, g_hat, dist) -> np.ndarray:
+        """Sideways velocity along the nearest blocking face ahead (step 2). (B, N, 3)"""
+        cfg = self.cfg
+        near = np.where(is_uav, np.inf, clearance)
+        k = np.argmin(near, axis=-1)  # (B, N) the nearest box or wall point
+        c = np.take_along_axis(near, k[..., None], -1)[..., 0]
+        n_hat, _ = _unit(np.take_along_axis(offset, k[..., None, None], -2)[..., 0, :])  # towards the face
+        ahead = np.einsum("...c,...c->...", g_hat, n_hat)  # > 0: the face is between UAV and goal
+        lateral = g_hat - ahead[..., None] * n_hat  # the goal's component along the face
+        lat_hat, lat_norm = _unit(lateral)
+        # dead ahead: the fixed side preference picks a horizontal direction along the face
+        side_dir, _ = _unit(np.cross(n_hat, np.array([0.0, 0.0, 1.0])) * self.side[..., None])
+        pick = np.where((lat_norm < 0.2)[..., None], side_dir, lat_hat)
+        up = np.array([0.0, 0.0, 1.0]) - n_hat[..., 2:3] * n_hat  # climbing, along the face
+        direction, _ = _unit(pick + cfg.up_bias * up)
+        blocked = (c < cfg.slide_range_m) & (ahead > 0.3) & (dist > c + 0.1)
+        weight = np.clip(1.0 - c / cfg.slide_range_m, 0.0, 1.0) * ahead
+        return direction * (cfg.slide_speed_m_s * weight * blocked)[..., None]
+
+    def _stall_escape(self, v_nom, offset, clearance, g_hat, dist) -> np.ndarray:
+        """Commit to the freest direction after a stall (step 3). (B, N, 3)"""
+        cfg = self.cfg
+        improved = dist < self.best_dist - cfg.stall_progress_m
+        self.best_dist = np.where(improved, dist, self.best_dist)
+        self.since_progress = np.where(improved, 0, self.since_progress + 1)
+        stalled = (self.since_progress >= cfg.stall_steps) & (self.escape_left == 0) & (dist > 0.3)
+        if stalled.any():
+            self.escape_dir[stalled] = self._freest(offset, clearance, g_hat)[stalled]
+            self.escape_left[stalled] = cfg.escape_steps
+            self.side[stalled] *= -1.0  # the side that stalled is not tried first again
+            self.since_progress[stalled] = 0
+            self.best_dist[stalled] = dist[stalled]
+        escaping = self.escape_left > 0
+        self.escape_left = np.maximum(self.escape_left - 1, 0)
+        ended = escaping & (self.escape_left == 0)  # progress is measured again from where the detour ends
+        self.best_dist[ended] = dist[ended]
+        self.since_progress[ended] = 0
+        return np.where(escaping[..., None], self.escape_dir * cfg.escape_speed_m_s, v_nom)
+
+    def _freest(self, offset, clearance, g_hat) -> np.ndarray:
+        """For each UAV, the direction of _DIRS with the most free distance, scored with the goal. (B, N, 3)"""
+        radius = self.world.uav.radius_m
+        along = np.einsum("...kc,dc->...dk", offset, _DIRS)  # (B, N, D, K) distance along each direction
+        across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
+        blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius + 0.25)
+        free = np.where(blocks, along, 2.0).min(axis=-1)  # (B, N, D)
+        goal_cos = np.einsum("...c,dc->...d", g_hat, _DIRS)
+        score = np.minimum(free, 2.0) + 0.6 * goal_cos - 1.5 * (goal_cos < -0.2)
+        return _DIRS[np.argmax(score, axis=-1)]
+
+    def _right_hand(self, obs, offset, is_uav, v) -> np.ndarray:
+        """Sideways velocity to the right of UAVs that close head-on. (B, N, 3)"""
+        cfg = self.cfg
+        rel_vel = obs["nodes"][..., _REL_VEL].astype(np.float64)
+        n_hat, dist = _unit(offset)
+        closing = -np.einsum("...kc,...kc->...k", rel_vel, n_hat)  # > 0: approaching
+        c_hat, _ = _unit(-rel_vel)
+        head_on = np.einsum("...kc,...kc->...k", c_hat, n_hat) > cfg.head_on_cos
+        active = is_uav & obs["mask"] & (closing > 0.2) & head_on & (dist < 1.5)
+        right, _ = _unit(np.cross(n_hat, np.array([0.0, 0.0, 1.0])))  # right of the line of sight (ENU)
+        return (right * active[..., None]).sum(axis=-2) * cfg.right_hand_m_s

@@ -60,12 +60,22 @@ class ModelConfig:
     vel_scale_m_s: float = 2.0  # terminal speed a_max / k
     log_std_init: float = -0.5
     node_embed: int = 0  # > 0: x_j = tanh(W node_j + b) of this width instead of the raw scaled features
+    # InforMARL-style encoder (all off by default, which is the shipped paper network):
+    entity_mlp: int = 0  # > 0: x_j = MLP(LayerNorm(node_j || ego_i)), two ReLU layers of this width
+    layers: int = 1  # EC layers stacked on the ego (each a fresh query from the updated x_i)
+    head_ego: bool = False  # the actor and critic heads read the ego embedding beside the aggregate
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
             raise ValueError(f"algo must be one of {list(ALGOS + OFFPOLICY_ALGOS)}, got {self.algo!r}")
-        if isinstance(self.node_embed, bool) or not isinstance(self.node_embed, int) or self.node_embed < 0:
-            raise ValueError(f"node_embed must be a width >= 0 (0: no embedding), got {self.node_embed!r}")
+        for name in ("node_embed", "entity_mlp"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be a width >= 0 (0: none), got {value!r}")
+        if self.node_embed and self.entity_mlp:
+            raise ValueError("node_embed and entity_mlp are two ways to embed the nodes: set one of them")
+        if isinstance(self.layers, bool) or not isinstance(self.layers, int) or self.layers < 1:
+            raise ValueError(f"layers must be an integer >= 1, got {self.layers!r}")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -186,9 +196,14 @@ class ECLayer(nn.Module):
 class GraphEncoder(nn.Module):
     """Per-UAV embedding x'_i from its local graph: (ego, nodes, edges, mask) -> (..., N, d).
 
-    x_i is an MLP embedding of the ego features; x_j are the slot's node features themselves (scaled), or
-    with `node_embed = W` their embedding tanh(W_n x + b_n) of width W, so that keys and values are
-    projections of x_j || e_ij (14 + 7, or W + 7, inputs) computed in the fused form.
+    x_i is an MLP embedding of the ego features. The slots' x_j are, by the config:
+    - the node features themselves (scaled): the paper network;
+    - `node_embed = W`: tanh(W_n node_j + b_n) of width W;
+    - `entity_mlp = W`: InforMARL's entity embedding, MLP(LayerNorm(node_j || ego_i)) with two ReLU layers
+      of width W, so that every slot is read in the ego's frame of mind (where it is going, how fast);
+    keys and values are then projections of x_j || e_ij in the fused form. `layers` EC layers run in
+    sequence on the ego, each querying the same slots with the x_i the previous one produced.
+    `out_dim` is d, or 2d with `head_ego` (x'_i || x_i, the aggregate beside the ego embedding).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -197,25 +212,44 @@ class GraphEncoder(nn.Module):
         self.register_buffer("ego_scale", _scale(_EGO_KIND, cfg), persistent=False)
         self.register_buffer("node_scale", _scale(_NODE_KIND, cfg), persistent=False)
         self.register_buffer("edge_scale", _scale(_EDGE_KIND, cfg), persistent=False)
-        self.coupled = coupled
+        self.coupled, self.head_ego = coupled, cfg.head_ego
         d = cfg.hidden
         self.ego_embed = _mlp(F_EGO, d, d)
         self.node_embed = nn.Linear(F_NODE, cfg.node_embed) if cfg.node_embed else None
         if self.node_embed is not None:
             nn.init.orthogonal_(self.node_embed.weight, math.sqrt(2))
             nn.init.zeros_(self.node_embed.bias)
-        node_dim = cfg.node_embed or F_NODE
-        self.layer = ECLayer(d, node_dim, F_EDGE if coupled else 1, cfg.heads, coupled=coupled)
+        self.entity = None
+        if cfg.entity_mlp:
+            w = cfg.entity_mlp
+            self.entity = nn.Sequential(nn.LayerNorm(F_NODE + F_EGO), nn.Linear(F_NODE + F_EGO, w), nn.ReLU(),
+                                        nn.Linear(w, w), nn.ReLU())
+            for lin in (self.entity[1], self.entity[3]):
+                nn.init.orthogonal_(lin.weight, math.sqrt(2))
+                nn.init.zeros_(lin.bias)
+        node_dim = cfg.node_embed or cfg.entity_mlp or F_NODE
+        edge_dim = F_EDGE if coupled else 1
+        first = ECLayer(d, node_dim, edge_dim, cfg.heads, coupled=coupled)
+        self.layer = first  # the name older checkpoints use for the (only) layer
+        self.more_layers = nn.ModuleList(ECLayer(d, node_dim, edge_dim, cfg.heads, coupled=coupled)
+                                         for _ in range(cfg.layers - 1))
+        self.out_dim = 2 * d if cfg.head_ego else d
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
-        x_i = torch.tanh(self.ego_embed(ego * self.ego_scale))
+        ego_s = ego * self.ego_scale
+        x_i = torch.tanh(self.ego_embed(ego_s))
         x_j = nodes * self.node_scale
         if self.node_embed is not None:
             x_j = torch.tanh(self.node_embed(x_j))
+        if self.entity is not None:
+            x_j = self.entity(torch.cat([x_j, ego_s.unsqueeze(-2).expand(x_j.shape[:-1] + (F_EGO,))], dim=-1))
         e = edges * self.edge_scale
         if not self.coupled:
             e = e[..., F_EDGE - 1:]  # distance only
-        return self.layer(x_i, x_j, e, mask)
+        x = self.layer(x_i, x_j, e, mask)
+        for layer in self.more_layers:
+            x = layer(x, x_j, e, mask)
+        return torch.cat([x, x_i], dim=-1) if self.head_ego else x
 
 
 class GraphActor(nn.Module):
@@ -226,7 +260,7 @@ class GraphActor(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.head = _mlp(cfg.hidden, cfg.hidden, ACTION_DIM, out_gain=0.01)
+        self.head = _mlp(self.encoder.out_dim, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
 
     def mean(self, ego, nodes, edges, mask) -> torch.Tensor:
@@ -245,7 +279,7 @@ class GraphCritic(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.head = _mlp(2 * cfg.hidden, cfg.hidden, 1)
+        self.head = _mlp(2 * self.encoder.out_dim, cfg.hidden, 1)
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)

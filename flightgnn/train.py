@@ -37,6 +37,7 @@ import torch
 from flightgnn import mappo
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
+from flightgnn.distill import DistillConfig, distill
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
@@ -91,6 +92,7 @@ class TrainConfig:
     stages: tuple[Stage, ...]
     scenario_overrides: dict = field(default_factory=dict)  # e.g. {"num_uavs": 1} (tests only)
     warm_start: WarmStartConfig | None = None  # behaviour-clone a controller first (flightgnn.warm_start)
+    distill: DistillConfig | None = None  # DAgger from a scripted teacher first (flightgnn.distill)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -101,6 +103,10 @@ class TrainConfig:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
         if self.warm_start is not None and self.algo == "rmappo":
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
+        if self.distill is not None and self.algo == "rmappo":
+            raise ConfigError("distill fits a feed-forward actor; rmappo's is recurrent")
+        if self.distill is not None and self.warm_start is not None:
+            raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
 
     @property
     def steps_per_update(self) -> int:
@@ -120,6 +126,8 @@ class TrainConfig:
         d["stages"] = tuple(Stage(**s) for s in d["stages"])
         if d.get("warm_start") is not None:
             d["warm_start"] = WarmStartConfig(**d["warm_start"])
+        if d.get("distill") is not None:
+            d["distill"] = DistillConfig(**{**d["distill"], "beta": tuple(d["distill"].get("beta", ()))})
         return cls(**d)
 
 
@@ -181,7 +189,13 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
         warm = WarmStartConfig(**warm) if warm is not None else None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"[warm_start.{algo}]: {exc}") from exc
-    cfg = TrainConfig(algo=algo, ppo=PPOConfig(**ppo), model=model, stages=stages, warm_start=warm, **run)
+    dist = data.get("distill")
+    try:
+        dist = DistillConfig(**{**dist, "beta": tuple(dist.get("beta", DistillConfig.beta))}) if dist is not None else None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"[distill]: {exc}") from exc
+    cfg = TrainConfig(algo=algo, ppo=PPOConfig(**ppo), model=model, stages=stages, warm_start=warm, distill=dist,
+                      **run)
     ppo_over = {k[4:]: v for k, v in overrides.items() if k.startswith("ppo_")}
     plain = {k: v for k, v in overrides.items() if not k.startswith("ppo_") and v is not None}
     if ppo_over:
@@ -458,6 +472,25 @@ class Trainer:
                  f"value MSE {fit['value_mse_first']:.3f} -> {fit['value_mse_last']:.3f} (normalised), "
                  f"{self.wall_s:.0f} s")
 
+    def _distill(self) -> None:
+        dc, t0 = self.cfg.distill, time.perf_counter()
+        self.log(f"distill: {dc.rounds} DAgger round(s) from the {dc.teacher} controller on the {self.cfg.num_envs} "
+                 f"training scenes of {self.cfg.stages[0].scenario}")
+        obs = {k: v.numpy() for k, v in self.obs.items()}
+        obs, env_steps, history = distill(self.env, obs, self.actor, self.critic, self.value_norm, dc,
+                                          self.cfg.ppo.gamma, self.cfg.seed, log=self.log)
+        self.obs = to_torch(obs)
+        self.step += env_steps
+        self.wall_s += time.perf_counter() - t0
+        with (self.out / "distill.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=sorted({k for row in history for k in row}))
+            writer.writeheader()
+            writer.writerows(history)
+        self.save()
+        self.save("distilled.pt")
+        self.log(f"distill: done, {env_steps:,} environment steps (counted in the budget), {self.wall_s:.0f} s; "
+                 f"wrote {self.out / 'distill.csv'}, {self.out / 'distilled.pt'} (before PPO) and last.pt")
+
     # ------------------------------------------------------------------ curriculum
     def _stage_done(self) -> bool:
         stage = self.cfg.stages[self.stage_idx]
@@ -493,6 +526,8 @@ class Trainer:
             self._open_env(0)
             if self.cfg.warm_start is not None:
                 self._warm_start()
+            if self.cfg.distill is not None:
+                self._distill()
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
         logger = _Logs(self.out, self.use_tb, from_step=self.step)
         bar = _bar(self.cfg.total_steps, self.step, self.progress)
@@ -500,7 +535,10 @@ class Trainer:
         t_mark, steps_mark = time.perf_counter(), self.step
         updates = 0
         try:
-            while self.step < self.cfg.total_steps and (max_updates is None or updates < max_updates):
+            # past total_steps the loop runs on to the end of the episodes under way, so that every run ends
+            # on a checkpoint (checkpoints fall on episode ends)
+            while ((self.step < self.cfg.total_steps or not bool(self.prev_done.all()))
+                   and (max_updates is None or updates < max_updates)):
                 t0 = time.perf_counter()
                 ro = self.collect()
                 diag_rows.append(self.learn(ro))
@@ -532,6 +570,9 @@ class Trainer:
                 self.save()
                 if self.step >= self.cfg.total_steps:
                     self.save("final.pt")
+                    if self.step > self.cfg.total_steps:
+                        self.log(f"ran on past --total-steps {self.cfg.total_steps:,} to step {self.step:,}, the end "
+                                 f"of the episodes under way (checkpoints fall on episode ends)")
         finally:
             logger.close()
             if bar is not None:

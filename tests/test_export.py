@@ -24,22 +24,23 @@ from flightgnn.policy_metadata import REQUIRED_KEYS
 from flightgnn.scene import generate_scene
 
 
-def make_checkpoint(path, algo: str, seed: int = 0, node_embed: int = 0):
+def make_checkpoint(path, algo: str, seed: int = 0, **model):
     torch.manual_seed(seed)
-    cfg = ModelConfig(algo=algo, node_embed=node_embed)
+    cfg = ModelConfig(algo=algo, **model)
     actor = build_actor(cfg)
     head = actor.core.head if algo == "rmappo" else actor.head[2]
     torch.nn.init.normal_(head.weight, std=1.0)
     return save_checkpoint(path, {"algo": algo, "model": cfg.to_dict(), "actor": actor.state_dict(), "step": 1234})
 
 
-@pytest.fixture(scope="module", params=[("ec-informappo", 0), ("informappo", 0), ("ec-informappo", 32)],
-                ids=["ec-informappo", "informappo", "ec-informappo-node-embed"])
+@pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
+                                        ("ec-informappo", {"entity_mlp": 32, "layers": 2, "head_ego": True})],
+                ids=["ec-informappo", "informappo", "ec-informappo-node-embed", "ec-informappo-entity-mlp"])
 def exported(request, tmp_path_factory):
-    """(checkpoint, onnx path, ExportReport) of one algorithm (and node embedding width)."""
-    algo, node_embed = request.param
+    """(checkpoint, onnx path, ExportReport) of one algorithm (and encoder options)."""
+    algo, model = request.param
     tmp = tmp_path_factory.mktemp(algo)
-    ckpt = make_checkpoint(tmp / "actor.pt", algo, node_embed=node_embed)
+    ckpt = make_checkpoint(tmp / "actor.pt", algo, **model)
     report = export_onnx(ckpt, tmp / "policy.onnx")
     return ckpt, tmp / "policy.onnx", report
 

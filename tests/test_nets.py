@@ -175,3 +175,27 @@ def test_embedded_nodes_ignore_what_masked_slots_hold(algo):
 def test_node_embed_must_be_a_width(bad):
     with pytest.raises(ValueError, match="node_embed"):
         ModelConfig(node_embed=bad)
+
+
+@pytest.mark.parametrize("bad", [{"entity_mlp": -1}, {"layers": 0}, {"entity_mlp": 16, "node_embed": 16}])
+def test_encoder_options_are_checked(bad):
+    with pytest.raises(ValueError, match="entity_mlp|layers|node_embed"):
+        ModelConfig(**bad)
+
+
+def test_entity_encoder_reads_every_slot_in_the_egos_frame():
+    """entity_mlp embeds node_j || ego_i: the same node seen by two egos with other velocities embeds
+    differently, and stacked layers and the ego beside the aggregate change the head's input width."""
+    cfg = ModelConfig(hidden=32, heads=4, entity_mlp=16, layers=2, head_ego=True)
+    actor = build_actor(cfg)
+    assert actor.encoder.out_dim == 64 and len(actor.encoder.more_layers) == 1
+    ego = torch.zeros(1, 2, 6)
+    ego[0, 1, 3] = 1.5  # UAV 1 moves
+    nodes = torch.zeros(1, 2, 13, 14)
+    nodes[..., 0, 0], nodes[..., 0, 4] = 1.0, 0.7  # the same neighbour node for both
+    mask = torch.zeros(1, 2, 13, dtype=torch.bool)
+    mask[..., 0] = mask[..., 12] = True
+    edges = torch.zeros(1, 2, 13, 7)
+    out = actor.encoder(ego, nodes, edges, mask)
+    assert out.shape == (1, 2, 64)
+    assert not torch.allclose(out[0, 0], out[0, 1])

@@ -56,9 +56,9 @@ def _params(trainer):
 
 def test_resume_continues_step_counter_and_reproduces_the_next_update(tmp_path):
     # 5 updates of 4 scenes x 50 steps tile one 250-step episode; the checkpoint falls at its end
-    cfg = _cfg(total_steps=1_200, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000)
+    cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000)
     a = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
-    a.run()  # 6 updates: checkpoint after update 5 (step 1000), then one more update mid-episode
+    a.run(max_updates=6)  # checkpoint after update 5 (step 1000), then one more update mid-episode
     assert a.step == 1_200
     ck = load_checkpoint(tmp_path / "a" / "last.pt")
     assert ck["step"] == 1_000 and ck["update"] == 5
@@ -69,7 +69,7 @@ def test_resume_continues_step_counter_and_reproduces_the_next_update(tmp_path):
     (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
     logs = []
     b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=logs.append)
-    b.run(resume=True)
+    b.run(resume=True, max_updates=1)
     assert any("resumed from" in line and "step 1,000" in line for line in logs), logs
     assert b.step == 1_200 and b.update == 6
     torch.testing.assert_close(_params(b), expected, rtol=0, atol=0)
@@ -137,3 +137,18 @@ def test_resume_from_a_checkpoint_with_an_unknown_model_field_says_so(tmp_path):
     t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
     with pytest.raises(CheckpointError, match="future_knob.*not one this version builds"):
         t.restore(tmp_path / "last.pt")
+
+
+def test_total_steps_that_is_not_a_whole_round_still_ends_on_final(tmp_path):
+    """4 scenes x 50 steps per update, 250-step episodes: a round is 5 updates (1,000 steps). 1,100 steps
+    run on to the end of the second round and write final.pt there, saying so."""
+    cfg = _cfg(total_steps=1_100, num_envs=4, scene_pool=8, checkpoint_every_steps=10**9)
+    logs = []
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=logs.append)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    assert trainer.step == 2_000
+    assert load_checkpoint(tmp_path / "final.pt")["step"] == 2_000
+    assert any("ran on past --total-steps 1,100 to step 2,000" in line for line in logs), logs

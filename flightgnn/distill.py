@@ -1,0 +1,235 @@
+"""Expert distillation: behaviour cloning plus DAgger from a scripted teacher, before PPO fine-tuning.
+
+Why. The observation carries what collision-free flight needs — the reactive controller flies hard scenes
+from it alone — but PPO from scratch does not find that behaviour. Plain behaviour cloning of the teacher's
+flights fails too (measured: ~11 % success on hard): the states where avoidance matters are a small share of
+the data, and the student leaves the teacher's state distribution at once. DAgger (Ross et al. 2011) fixes the
+second: the student flies, the teacher labels every state the student visits, and the student is refitted on
+everything gathered so far. A loss weight on states near obstacles fixes the first.
+
+Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole episode per round):
+1. every scene is flown by the teacher with probability beta[r] (0 once the schedule has ended), else by the
+   student's deterministic mean; the teacher is called on every state either way, its memory advancing
+   along the flight actually flown, and its action is the label;
+2. the round's (observation, label, weight) UAV-steps go into a FIFO buffer of at most `buffer_size`
+   UAV-steps (this bounds memory: ~1.2 kB a UAV-step);
+3. the student's mean is fitted to the labels (clipped to +-target_clip, so tanh is not driven into
+   saturation) by weighted MSE, `epochs` passes over the buffer; weight 1 + near_weight where the nearest
+   observed obstacle or UAV is closer than near_m (surface clearance).
+Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
+fitted to the discounted returns of the student's own flights (as warm_start does), and the log-std is set
+to `log_std_after`, so that PPO fine-tuning starts from the distilled policy with little exploration noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from flightgnn import controllers
+from flightgnn.env import BatchedEnv
+from flightgnn.mappo import ValueNorm
+from flightgnn.metrics import EpisodeStats, summarize
+from flightgnn.observation import OBSERVATION_KEYS
+from flightgnn.reactive import obstacle_points
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    teacher: str = "reactive"  # flightgnn.controllers name: reactive (same observation) or planner (privileged)
+    rounds: int = 20  # DAgger rounds, one episode on every training scene each
+    beta: tuple[float, ...] = (1.0, 0.5, 0.25)  # P(the teacher flies a scene) in round r; 0 after the list
+    buffer_size: int = 1_000_000  # UAV-steps kept (FIFO)
+    epochs: int = 2  # passes over the buffer after each round
+    minibatch: int = 4096  # UAV-steps per Adam step
+    lr: float = 1e-3
+    lr_final: float | None = None  # the learning rate falls linearly to this over the rounds (None: constant)
+    near_weight: float = 4.0
+    near_m: float = 0.5
+    target_clip: float = 0.95
+    log_std_after: float | None = -1.6  # None: keep the actor's log-std
+    critic_epochs: int = 5
+
+    def __post_init__(self) -> None:
+        if self.teacher not in controllers.CONTROLLERS or self.teacher in ("greedy", "hover"):
+            raise ValueError(f"distill: teacher must be 'reactive' or 'planner', got {self.teacher!r}")
+        if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.buffer_size < 1 or self.lr <= 0:
+            raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
+        if any(not 0.0 <= b <= 1.0 for b in self.beta):
+            raise ValueError(f"distill: every beta must be in [0, 1], got {self.beta}")
+        if not 0 < self.target_clip < 1:
+            raise ValueError(f"distill: target_clip must be in (0, 1), got {self.target_clip}")
+
+    def beta_at(self, round_idx: int) -> float:
+        return self.beta[round_idx] if round_idx < len(self.beta) else 0.0
+
+
+@dataclass
+class Buffer:
+    """FIFO of UAV-steps: observation slots, teacher labels (M, 3) and loss weights (M,), in numpy."""
+
+    capacity: int
+    obs: dict[str, np.ndarray] = field(default_factory=dict)
+    labels: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    size: int = 0
+    head: int = 0  # next slot to overwrite
+
+    def add(self, obs: dict[str, np.ndarray], labels: np.ndarray, weights: np.ndarray) -> None:
+        """obs values (M, ...) per UAV-step; beyond capacity the oldest are overwritten."""
+        m = len(labels)
+        if self.labels is None:
+            self.obs = {k: np.empty((self.capacity,) + v.shape[1:], v.dtype) for k, v in obs.items()}
+            self.labels = np.empty((self.capacity, 3), np.float32)
+            self.weights = np.empty(self.capacity, np.float32)
+        keep = slice(max(0, m - self.capacity), m)
+        idx = (self.head + np.arange(keep.stop - keep.start)) % self.capacity
+        for k, v in obs.items():
+            self.obs[k][idx] = v[keep]
+        self.labels[idx], self.weights[idx] = labels[keep], weights[keep]
+        self.head = int((self.head + len(idx)) % self.capacity)
+        self.size = min(self.capacity, self.size + len(idx))
+
+
+def near_weights(obs: dict[str, np.ndarray], cfg: DistillConfig, radius_m: float) -> np.ndarray:
+    """1 + near_weight where the nearest observed obstacle or UAV is within near_m: (..., N)."""
+    _, clearance, _, _ = obstacle_points(obs, radius_m)
+    return 1.0 + cfg.near_weight * (clearance.min(axis=-1) < cfg.near_m)
+
+
+def _per_uav(x: np.ndarray) -> np.ndarray:
+    """(T, B, N, ...) -> (T * B * N, ...)."""
+    return x.reshape((-1,) + x.shape[3:])
+
+
+@torch.no_grad()
+def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, teacher, beta: float,
+              cfg: DistillConfig, rng: np.random.Generator, gamma: float):
+    """One episode on every slot of `env` (just reset), teacher-labelled (see the module docstring, step 1).
+
+    Returns (per-UAV-step obs, labels, weights), the student-flown scenes' EpisodeStats (None if all were
+    the teacher's), the discounted returns (T, B, N), and the observation after the auto-reset.
+    """
+    if np.any(env.t != 0):
+        raise ValueError("fly_round needs freshly reset scenes (rounds are whole episodes)")
+    t_len, b = env.world.time.episode_steps, env.num_envs
+    by_teacher = rng.random(b) < beta  # (B,)
+    if hasattr(teacher, "bind"):
+        teacher.bind(env)
+    if hasattr(teacher, "reset"):
+        teacher.reset(b)
+    store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
+    labels = np.empty((t_len, b, env.num_uavs, 3), np.float32)
+    rewards = np.empty((t_len, b, env.num_uavs), np.float32)
+    for t in range(t_len):
+        for k in OBSERVATION_KEYS:
+            store[k][t] = obs[k]
+        labels[t] = teacher(obs)
+        o = [torch.from_numpy(obs[k]) for k in OBSERVATION_KEYS]
+        student = actor.mean(*o).numpy()
+        act = np.where(by_teacher[:, None, None], labels[t], student)
+        obs, rewards[t], done, info = env.step(act)
+    weights = near_weights(store, cfg, env.world.uav.radius_m)
+    flat = {k: _per_uav(v) for k, v in store.items()}
+    ep = info.episodes
+    mine = ~by_teacher
+    student_stats = None if not mine.any() else EpisodeStats(ep.returns[mine], ep.collisions[mine],
+                                                               ep.arrived[mine], ep.scene_seeds[mine])
+    returns = np.zeros_like(rewards)
+    running = rewards[-1] / (1.0 - gamma)  # truncation bootstraps: the last reward taken to continue
+    returns[-1] = running
+    for t in reversed(range(t_len - 1)):
+        running = rewards[t] + gamma * running
+        returns[t] = running
+    return (flat, _per_uav(labels), _per_uav(weights).astype(np.float32)), student_stats, returns, store, obs
+
+
+def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
+              gen: torch.Generator) -> float:
+    """`epochs` passes of weighted MSE between actor.mean and the clipped labels; returns the last pass's loss."""
+    loss_sum, count = 0.0, 0
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(buffer.size, generator=gen).numpy()
+        loss_sum, count = 0.0, 0
+        for start in range(0, buffer.size, cfg.minibatch):
+            idx = np.sort(perm[start:start + cfg.minibatch])
+            o = [torch.from_numpy(buffer.obs[k][idx]) for k in OBSERVATION_KEYS]
+            # the buffer holds single UAVs: give them a UAV axis of 1 for the networks' (..., N, ...) shapes
+            o = [x.unsqueeze(1) for x in o]
+            target = torch.from_numpy(buffer.labels[idx]).clamp(-cfg.target_clip, cfg.target_clip)
+            w = torch.from_numpy(buffer.weights[idx])
+            err = (actor.mean(*o)[:, 0] - target).pow(2).sum(-1)
+            loss = (w * err).sum() / w.sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            loss_sum += loss.item()
+            count += 1
+    return loss_sum / max(count, 1)
+
+
+def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.ndarray], returns: np.ndarray,
+               epochs: int, minibatch_scenes: int, lr: float, gen: torch.Generator) -> float:
+    """Fit the centralised critic to the returns (T, B, N) of one round's flights (store: (T, B, N, ...))."""
+    flat = {k: torch.from_numpy(np.ascontiguousarray(v.reshape((-1,) + v.shape[2:]))) for k, v in store.items()}
+    ret = torch.from_numpy(returns.reshape((-1,) + returns.shape[2:]))
+    value_norm.update(ret)
+    target = value_norm.normalize(ret)
+    opt = torch.optim.Adam(critic.parameters(), lr=lr)
+    m = len(ret)
+    loss = torch.zeros(())
+    for _ in range(epochs):
+        perm = torch.randperm(m, generator=gen)
+        for start in range(0, m, minibatch_scenes):
+            idx = perm[start:start + minibatch_scenes]
+            loss = (critic(*[flat[k][idx] for k in OBSERVATION_KEYS]) - target[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    return float(loss.item())
+
+
+def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, critic: nn.Module,
+            value_norm: ValueNorm, cfg: DistillConfig, gamma: float, seed: int, log=print):
+    """Run the DAgger rounds on `env` (just reset; `obs` its observation). Returns (observation after the
+    last auto-reset, environment steps flown, a list of per-round log dicts)."""
+    teacher = controllers.get_controller(cfg.teacher)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    buffer = Buffer(cfg.buffer_size)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    env_steps, history = 0, []
+    store = returns = None
+    for r in range(cfg.rounds):
+        beta = cfg.beta_at(r)
+        if cfg.lr_final is not None:
+            frac = r / max(cfg.rounds - 1, 1)
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
+        data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
+        env_steps += env.num_envs * env.world.time.episode_steps
+        buffer.add(*data)
+        loss = fit_actor(actor, buffer, cfg, opt, gen)
+        row = {"round": r, "beta": beta, "env_steps": env_steps, "buffer": buffer.size, "loss": loss}
+        if stats is not None:
+            m = summarize(stats)
+            row.update(student_success=m["success_rate"], student_collision=m["collision_rate"],
+                       student_episodes=m["episodes"])
+        history.append(row)
+        flown = (f"student (before refit) success {row['student_success']:.3f}, collisions "
+                 f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
+                 else "teacher only")
+        log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {buffer.size:,} UAV-steps, weighted MSE {loss:.4f}")
+    if cfg.critic_epochs:
+        # the last round's flights with the refitted student would need another round; the returns of the
+        # last flights (mostly the student's) are what PPO's critic starts from
+        v_loss = fit_critic(critic, value_norm, store, returns, cfg.critic_epochs, 256, cfg.lr, gen)
+        log(f"distill: critic fitted to the last round's returns, normalised MSE {v_loss:.3f}")
+    if cfg.log_std_after is not None:
+        with torch.no_grad():
+            actor.log_std.fill_(cfg.log_std_after)
+    return obs, env_steps, history
+

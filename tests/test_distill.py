@@ -1,0 +1,99 @@
+"""flightgnn.distill: the bounded buffer, DAgger labelling the learner's own states, a falling BC loss, and
+`flightgnn train` with a [distill] table (steps counted, distilled.pt, final.pt)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from flightgnn.config import PRESET_DIR, ConfigError
+from flightgnn.distill import Buffer, DistillConfig, fit_actor, fly_round
+from flightgnn.env import BatchedEnv
+from flightgnn.nets import ModelConfig, build_actor
+from flightgnn.reactive import ReactiveController
+from flightgnn.train import Stage, Trainer, load_train_config
+
+
+class Hover(torch.nn.Module):
+    """A 'student' whose mean is always 0: under it, a UAV never leaves its start."""
+
+    def mean(self, ego, nodes, edges, mask):
+        return torch.zeros(ego.shape[:-1] + (3,))
+
+
+def test_buffer_keeps_the_newest_within_its_capacity():
+    buf = Buffer(capacity=5)
+    for start in (0, 3, 6):
+        x = np.arange(start, start + 3, dtype=np.float32)
+        buf.add({"ego": x[:, None]}, np.repeat(x[:, None], 3, 1), x)
+    assert buf.size == 5
+    assert sorted(buf.weights.tolist()) == [4, 5, 6, 7, 8]
+    buf.add({"ego": np.arange(10, 18, dtype=np.float32)[:, None]}, np.zeros((8, 3), np.float32), np.arange(10, 18))
+    assert sorted(buf.weights.tolist()) == [13, 14, 15, 16, 17]
+
+
+def test_dagger_labels_the_learners_states_not_the_experts():
+    """beta = 0: the student (hovering) flies, so every stored state is at rest at its start, while the
+    teacher's labels on those states command flight to the target; beta = 1: the teacher flies."""
+    cfg = DistillConfig(rounds=1)
+    rng = np.random.default_rng(0)
+    with BatchedEnv("easy", num_envs=2, nthread=1) as env:
+        obs = env.reset(seed=0)
+        (data, labels, weights), stats, returns, _, obs = fly_round(env, obs, Hover(), ReactiveController(), 0.0,
+                                                                    cfg, rng, 0.99)
+        assert np.abs(data["ego"][:, 3:]).max() == 0.0  # the learner's states: no velocity, ever
+        assert np.abs(labels).max(axis=-1).mean() > 0.5  # the expert says: go
+        assert stats is not None and stats.arrived.sum() == 0 and len(stats.returns) == 2
+        assert labels.shape == (250 * 2 * 5, 3) and weights.shape == (250 * 2 * 5,) and returns.shape == (250, 2, 5)
+        (data, labels, _), stats, _, _, _ = fly_round(env, obs, Hover(), ReactiveController(), 1.0, cfg, rng, 0.99)
+        assert stats is None and np.abs(data["ego"][:, 3:]).max() > 1.0  # the teacher flew
+
+
+def test_behaviour_cloning_loss_falls_on_a_fixed_batch():
+    cfg = DistillConfig(rounds=1, epochs=1, minibatch=512, lr=2e-3)
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        data, *_ = fly_round(env, env.reset(seed=0), Hover(), ReactiveController(), 1.0, cfg,
+                             np.random.default_rng(0), 0.99)
+    buf = Buffer(capacity=10_000)
+    buf.add(*data)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True))
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(0)
+    losses = [fit_actor(actor, buf, cfg, opt, gen) for _ in range(6)]
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_distill_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="teacher"):
+        DistillConfig(teacher="greedy")
+    with pytest.raises(ValueError, match="beta"):
+        DistillConfig(beta=(1.5,))
+
+
+def test_train_with_distill_counts_the_flights_and_ends_on_final(tmp_path):
+    preset = PRESET_DIR / "train_distill.toml"
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), preset, total_steps=1_100, num_envs=4, scene_pool=8,
+                            checkpoint_every_steps=10**9, threads=1)
+    cfg = dataclasses.replace(cfg, distill=DistillConfig(rounds=2, buffer_size=3_000, epochs=1),
+                              model={"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True})
+    logs = []
+    trainer = Trainer(cfg, tmp_path / "run", progress=False, tensorboard=False, log=logs.append)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    # 2 rounds x 4 scenes x 250 steps = 2000 environment steps of distillation, already past 1,100: no PPO
+    assert trainer.step == 2_000
+    rows = list(csv.DictReader((tmp_path / "run" / "distill.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [1_000, 2_000]
+    assert int(rows[-1]["buffer"]) == 3_000  # bounded
+    for name in ("distilled.pt", "last.pt", "final.pt"):
+        assert (tmp_path / "run" / name).exists(), name
+    assert any("counted in the budget" in line for line in logs)
+    with pytest.raises(ConfigError, match="distill"):
+        load_train_config("rmappo", (Stage("easy"),), preset)

@@ -206,9 +206,10 @@ def test_cli_trains_resumes_and_rejects_a_curriculum(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------- learning
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["rmaddpg", "rmatd3"])
 def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, load_tool, algo):
-    """32k steps from scratch (~3 min): the deterministic policy closes most of the ~7 m to the target and
+    """32k steps from scratch (~3 min each, so `-m slow`, outside the default suite): the deterministic policy closes most of the ~7 m to the target and
     rarely collides (measured: RMADDPG 0.61 m closest, 25 % collisions; RMATD3 1.10 m, 6 %, over 32 episodes;
     the untrained actor: 7.22 m, it barely moves). Success (d < 0.1 m) takes longer: README, "The off-policy baselines learn"."""
     tiny = load_tool("offpolicy_tiny")

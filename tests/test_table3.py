@@ -84,3 +84,17 @@ def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, cap
         with pytest.raises(SystemExit) as exc:
             table3.main(args + ["--use", bad])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_controllers_are_rows_of_their_own_that_train_nothing(tmp_path, table3, monkeypatch):
+    args = ["--out", str(tmp_path), "--algos", "RMAPPO", "--scenarios", "easy", "--given-only", "--episodes", "2",
+            "--controllers", "greedy", "reactive"]
+    assert table3.main(args) == 0
+    data = json.loads((tmp_path / "table3.json").read_text())
+    assert set(data) == {"controller:greedy/easy", "controller:reactive/easy"}
+    assert data["controller:reactive/easy"]["controller"] == "reactive"
+    assert data["controller:reactive/easy"]["collision_rate"] == 0.0
+    md = (tmp_path / "table3.md").read_text()
+    assert "| reactive controller |" in md and "train nothing" in md and "RMAPPO/easy" in md  # RMAPPO: not run
+    monkeypatch.setattr(table3, "run_episodes", lambda *a, **k: pytest.fail("a cached evaluation was rerun"))
+    assert table3.main(args) == 0

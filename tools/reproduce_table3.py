@@ -26,6 +26,10 @@ and the same presets. Its algorithm must match; the table reports the checkpoint
 JSON names the file. Only with a single training seed. With `--given-only` nothing is trained: the table
 holds the given checkpoints' cells (and runs already finished under OUT), and lists the other cells as not run.
 
+Scripted controllers (`--controllers greedy reactive planner`) are flown on every scenario as rows of
+their own, marked as controllers: they train nothing (the planner reads the scene, the others only the
+observation), so they are references, not Table 3 algorithms. Their evaluations are cached like the rest.
+
 The paper's numbers: DESIGN.md does not list Table 3, so no paper column is printed unless `--paper
 FILE.json` supplies them as {"<algo>/<scenario>": {"success_rate": ..., ...}}.
 """
@@ -45,6 +49,7 @@ import numpy as np
 from flightgnn import offpolicy
 from flightgnn.checkpoint import load_checkpoint
 from flightgnn.config import SCENARIOS
+from flightgnn.controllers import CONTROLLERS, get_controller
 from flightgnn.evaluate import EVAL_SEED_BASE, run_episodes
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
 from flightgnn.policy import load_policy
@@ -105,12 +110,14 @@ def _train(cfg, out: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
-def _evaluate_cached(path: Path, checkpoint: Path, scenario: str, episodes: int) -> EpisodeStats:
+def _evaluate_cached(path: Path, checkpoint: Path | None, scenario: str, episodes: int,
+                     controller: str | None = None) -> EpisodeStats:
+    """Fly a checkpoint (or the named controller) over the evaluation seeds, cached in `path`."""
     if path.exists():
         d = np.load(path)
         return EpisodeStats(d["returns"], d["collisions"], d["arrived"], d["scene_seeds"])
-    stats, _ = run_episodes(load_policy(checkpoint), scenario, episodes, seed=EVAL_SEED_BASE,
-                            num_envs=min(100, episodes))
+    policy = get_controller(controller) if controller else load_policy(checkpoint)
+    stats, _ = run_episodes(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, returns=stats.returns, collisions=stats.collisions, arrived=stats.arrived,
@@ -144,7 +151,7 @@ def parse_use(items: list[str], seeds: list[int]) -> dict[str, Path]:
 def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int], budget: float,
               episodes: int, num_envs: int | None = None, scene_pool: int | None = None,
               threads: int | None = None, paper: dict | None = None, use: dict[str, Path] | None = None,
-              given_only: bool = False) -> dict:
+              given_only: bool = False, controllers: tuple[str, ...] = ()) -> dict:
     """Train (or resume / skip) every run, evaluate, write OUT/table3.md and OUT/table3.json; returns the JSON.
     `use` ({"NAME/SCENARIO" or "NAME": checkpoint}, see `parse_use`) scores given checkpoints instead;
     `given_only` trains nothing and leaves out every cell without a given checkpoint or a finished run."""
@@ -186,6 +193,15 @@ def reproduce(out: Path, algos: list[str], scenarios: list[str], seeds: list[int
             if paper and f"{name}/{scenario}" in paper:
                 m["paper"] = paper[f"{name}/{scenario}"]
             results[f"{name}/{scenario}"] = m
+    for name in controllers:
+        for scenario in scenarios:
+            cache = out / "eval" / f"controller-{name}__{scenario}__{episodes}.npz"
+            m = summarize(_evaluate_cached(cache, None, scenario, episodes, controller=name))
+            m.update(algorithm=f"{name} controller", scenario=scenario, controller=name, trained_steps=0,
+                     per_seed_success_rate=[m["success_rate"]], episodes_per_seed=episodes,
+                     first_eval_seed=EVAL_SEED_BASE)
+            results[f"controller:{name}/{scenario}"] = m
+            print(f"{name} controller {scenario}: flown", flush=True)
     write_json(out / "table3.json", results)
     (out / "table3.md").write_text(markdown(results, scenarios, budget, seeds, episodes, paper is not None, not_run))
     return results
@@ -229,7 +245,7 @@ def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int
                 continue
             row = (f"| {m['algorithm']} | {_pct(m, 'success_rate')} | {_pct(m, 'collision_rate')} | "
                    f"{_num(m, 'avg_reward', '.1f')} | {_num(m, 'avg_collision_count', '.2f')} | "
-                   f"{m['trained_steps']:,} | {', '.join(f'{100 * s:.1f}' for s in m['per_seed_success_rate'])} |")
+                   f"{'controller' if 'controller' in m else format(m['trained_steps'], ',')} | {', '.join(f'{100 * s:.1f}' for s in m['per_seed_success_rate'])} |")
             if with_paper:
                 p = m.get("paper", {})
                 row += "".join(f" {100 * p[k]:.1f} |" if k in p else " – |" for k in ("success_rate", "collision_rate"))
@@ -240,6 +256,10 @@ def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int
         lines += ["Scored from given checkpoints (`--use`; trained with `flightgnn train` and the same presets, "
                   "not by this run of the tool):", ""]
         lines += [f"- {k}: `{path}`" for k, path in given.items()] + [""]
+    if any("controller" in m for m in results.values()):
+        lines += ["Controller rows train nothing: `reactive` reads only the observation (with per-UAV memory), "
+                  "`planner` reads the scene (privileged), `greedy` flies straight at the target "
+                  "(flightgnn/controllers.py). References, not the paper's algorithms.", ""]
     if not_run:
         lines += [f"Not run (`--given-only`, no checkpoint given): {', '.join(not_run)}.", ""]
     return "\n".join(lines)
@@ -262,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="score this finished checkpoint instead of training the run (repeatable)")
     p.add_argument("--given-only", action="store_true",
                    help="train nothing: score the --use checkpoints (and finished runs), list the other cells as not run")
+    p.add_argument("--controllers", nargs="*", default=[], choices=[c for c in CONTROLLERS if c != "hover"],
+                   help="scripted controllers flown as reference rows, e.g. greedy reactive planner (default: none)")
     args = p.parse_args(argv)
     if args.budget <= 0:
         p.error("--budget must be > 0")
@@ -271,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(exc))
     paper = json.loads(args.paper.read_text()) if args.paper else None
     reproduce(args.out, args.algos, args.scenarios, args.seeds, args.budget, args.episodes, args.num_envs,
-              args.scene_pool, args.threads, paper, use, args.given_only)
+              args.scene_pool, args.threads, paper, use, args.given_only, tuple(args.controllers))
     print((args.out / "table3.md").read_text())
     print(f"wrote {args.out / 'table3.md'} and {args.out / 'table3.json'}")
     return 0

@@ -1,0 +1,127 @@
+"""The learning ladder: PPO from scratch on rungs of rising difficulty, per learner variant, to find where
+learning breaks and what each change does (issue: "a learner that works").
+
+    python tools/ladder.py --rungs tiny one-uav-easy --variants paper entropy encoder --steps 200k
+    python tools/ladder.py --summary                 # the table of everything under results/ladder/
+
+Rungs (the world is never changed, only how many UAVs and boxes a scene has):
+    tiny          1 UAV, no boxes      (fly across the arena and stop on the target)
+    one-uav-easy  1 UAV, 15 boxes
+    easy          5 UAVs, 15 boxes     (the paper's easy)
+    medium        5 UAVs, 30 boxes
+    hard          5 UAVs, 45 boxes
+Variants change only what the paper leaves open (the network around the EC layer, exploration, epochs);
+lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
+    paper    presets/train.toml as shipped
+    entropy  + entropy bonus 0.01 (MAPPO/InforMARL's default)
+    encoder  + InforMARL-style encoder: entity MLP with LayerNorm on node || ego, the ego beside the aggregate
+    both     entropy + encoder
+Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
+over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
+results/ladder/<rung>__<variant>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
+from flightgnn.metrics import write_json
+from flightgnn.policy import load_policy
+from flightgnn.train import Stage, Trainer, load_train_config, parse_steps
+
+RUNGS = {
+    "tiny": ("easy", {"num_uavs": 1, "num_obstacles": 0}),
+    "one-uav-easy": ("easy", {"num_uavs": 1}),
+    "easy": ("easy", {}),
+    "medium": ("medium", {}),
+    "hard": ("hard", {}),
+}
+ENCODER = {"hidden": 64, "heads": 4, "log_std_init": -0.5, "entity_mlp": 64, "head_ego": True}
+VARIANTS = {
+    "paper": {},
+    "entropy": {"ppo_ent_coef": 0.01},
+    "encoder": {"model": ENCODER},
+    "both": {"ppo_ent_coef": 0.01, "model": ENCODER},
+}
+OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
+
+
+def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
+             threads: int = 2) -> dict:
+    """Train one (rung, variant) from scratch and evaluate it; returns the result dict."""
+    scenario, overrides = RUNGS[rung]
+    cfg = load_train_config("ec-informappo", (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
+                            scenario_overrides=overrides, checkpoint_every_steps=10**12, **VARIANTS[variant])
+    out = runs_dir / f"{rung}__{variant}"
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    train_s = time.perf_counter() - t0
+    with (out / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
+                 num_envs=min(100, episodes), **overrides)
+    return {"rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
+            "success_rate": m["success_rate"], "success_rate_ci95": m["success_rate_ci95"],
+            "collision_rate": m["collision_rate"], "collision_rate_ci95": m["collision_rate_ci95"],
+            "arrival_rate": m["arrival_rate"], "avg_reward": m["avg_reward"], "episodes": m["episodes"],
+            "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate",
+                                                                        "entropy", "action_std")},
+            "variant_overrides": VARIANTS[variant]}
+
+
+def summary(folder: Path = OUT) -> str:
+    """A Markdown table of every result under `folder`, rungs in ladder order."""
+    results = [json.loads(p.read_text()) for p in sorted(folder.glob("*__*.json"))]
+    order = {r: i for i, r in enumerate(RUNGS)}
+    results.sort(key=lambda r: (order.get(r["rung"], 99), r["variant"], r["steps"]))
+    lines = ["| rung | variant | steps | success | collisions | arrival | final action std | train time |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        std = r["training_curve"]["action_std"][-1] if r["training_curve"]["action_std"] else float("nan")
+        lines.append(f"| {r['rung']} | {r['variant']} | {r['steps']:,} | {100 * r['success_rate']:.1f} % | "
+                     f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {std:.2f} | "
+                     f"{r['train_s'] / 60:.1f} min |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rungs", nargs="+", default=list(RUNGS), choices=list(RUNGS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--steps", default="200k", help="environment steps per run (default: %(default)s)")
+    ap.add_argument("--episodes", type=int, default=200, help="evaluation episodes per run (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed (default: %(default)s)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
+    ap.add_argument("--runs", type=Path, default=Path("runs/ladder"), help="run folders (default: %(default)s)")
+    ap.add_argument("--force", action="store_true", help="rerun results that exist")
+    ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
+    args = ap.parse_args()
+    if not args.summary:
+        steps = parse_steps(args.steps)
+        for rung in args.rungs:
+            for variant in args.variants:
+                path = OUT / f"{rung}__{variant}.json"
+                if path.exists() and not args.force:
+                    print(f"{path.name}: exists (--force reruns)")
+                    continue
+                result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads)
+                write_json(path, result)
+                print(f"{rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
+                      f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)
+    table = summary()
+    (OUT / "ladder.md").parent.mkdir(parents=True, exist_ok=True)
+    (OUT / "ladder.md").write_text(table + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -193,27 +193,32 @@ def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.nda
 
 
 def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, critic: nn.Module,
-            value_norm: ValueNorm, cfg: DistillConfig, gamma: float, seed: int, log=print):
-    """Run the DAgger rounds on `env` (just reset; `obs` its observation). Returns (observation after the
-    last auto-reset, environment steps flown, a list of per-round log dicts)."""
+            value_norm: ValueNorm, cfg: DistillConfig, gamma: float, seed: int, log=print,
+            start_round: int = 0, on_round=None) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """Run DAgger rounds start_round .. rounds-1 on `env` (just reset; `obs` its observation).
+
+    After every round, `on_round(round_idx, env_steps, obs, row)` is called (the trainer counts the steps
+    and checkpoints there: the scenes have just been reset). A run resumed at `start_round` starts with
+    an empty buffer and a fresh optimiser. Returns the observation after the last auto-reset and the
+    per-round log rows."""
     teacher = controllers.get_controller(cfg.teacher)
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng([seed, start_round])
+    gen = torch.Generator().manual_seed(seed * 1000 + start_round)
     buffer = Buffer(cfg.buffer_size)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
-    env_steps, history = 0, []
+    history = []
     store = returns = None
-    for r in range(cfg.rounds):
+    round_steps = env.num_envs * env.world.time.episode_steps
+    for r in range(start_round, cfg.rounds):
         beta = cfg.beta_at(r)
         if cfg.lr_final is not None:
             frac = r / max(cfg.rounds - 1, 1)
             for group in opt.param_groups:
                 group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
-        env_steps += env.num_envs * env.world.time.episode_steps
         buffer.add(*data)
         loss = fit_actor(actor, buffer, cfg, opt, gen)
-        row = {"round": r, "beta": beta, "env_steps": env_steps, "buffer": buffer.size, "loss": loss}
+        row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size, "loss": loss}
         if stats is not None:
             m = summarize(stats)
             row.update(student_success=m["success_rate"], student_collision=m["collision_rate"],
@@ -223,13 +228,20 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                  f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
                  else "teacher only")
         log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {buffer.size:,} UAV-steps, weighted MSE {loss:.4f}")
+        if r == cfg.rounds - 1:
+            finish(actor, critic, value_norm, cfg, store, returns, gen, log)
+        if on_round is not None:
+            on_round(r, round_steps, obs, row)
+    return obs, history
+
+
+def finish(actor: nn.Module, critic: nn.Module, value_norm: ValueNorm, cfg: DistillConfig,
+           store: dict[str, np.ndarray], returns: np.ndarray, gen: torch.Generator, log=print) -> None:
+    """After the last round: fit the critic to that round's returns (the flights of the student, mostly)
+    so PPO's critic does not start from nothing, and set the exploration noise for fine-tuning."""
     if cfg.critic_epochs:
-        # the last round's flights with the refitted student would need another round; the returns of the
-        # last flights (mostly the student's) are what PPO's critic starts from
         v_loss = fit_critic(critic, value_norm, store, returns, cfg.critic_epochs, 256, cfg.lr, gen)
         log(f"distill: critic fitted to the last round's returns, normalised MSE {v_loss:.3f}")
     if cfg.log_std_after is not None:
         with torch.no_grad():
             actor.log_std.fill_(cfg.log_std_after)
-    return obs, env_steps, history
-

@@ -281,6 +281,7 @@ class Trainer:
         self.obs: dict[str, torch.Tensor] | None = None
         self.actor_h = self.critic_h = None
         self.prev_done: torch.Tensor | None = None
+        self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -431,6 +432,7 @@ class Trainer:
                       "start_step": self.stage_start, "success_history": list(self.success_history)},
             "train_config": self.cfg.to_dict(), "wall_s": self.wall_s,
             "rng": {"torch": self.gen.get_state()}, "env": _scene_source_state(self.env),
+            "distill_round": self.distill_round,
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -454,6 +456,8 @@ class Trainer:
         st = ck["stage"]
         self.stage_idx, self.stage_start = int(st["index"]), int(st["start_step"])
         self.success_history = list(st["success_history"])
+        done = self.cfg.distill.rounds if self.cfg.distill is not None else 0  # older checkpoints: after distilling
+        self.distill_round = int(ck.get("distill_round", done))
         self._open_env(self.stage_idx, env_state=ck["env"])
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")
@@ -472,24 +476,36 @@ class Trainer:
                  f"value MSE {fit['value_mse_first']:.3f} -> {fit['value_mse_last']:.3f} (normalised), "
                  f"{self.wall_s:.0f} s")
 
-    def _distill(self) -> None:
-        dc, t0 = self.cfg.distill, time.perf_counter()
-        self.log(f"distill: {dc.rounds} DAgger round(s) from the {dc.teacher} controller on the {self.cfg.num_envs} "
-                 f"training scenes of {self.cfg.stages[0].scenario}")
+    def _distill(self, start_round: int = 0) -> None:
+        """DAgger rounds (flightgnn.distill) before PPO; last.pt after every round, so a run interrupted
+        during distillation resumes at its next round (with an empty buffer)."""
+        dc = self.cfg.distill
+        self.log(f"distill: rounds {start_round}..{dc.rounds - 1} of DAgger from the {dc.teacher} controller on "
+                 f"the {self.cfg.num_envs} training scenes of {self.cfg.stages[0].scenario}")
+        path = self.out / "distill.csv"
+        fields = ("round", "beta", "env_steps", "buffer", "loss", "student_success", "student_collision",
+                  "student_episodes", "step", "wall_s")
+        if start_round == 0 or not path.exists():
+            path.write_text(",".join(fields) + "\n")
+        t0 = time.perf_counter()
+
+        def on_round(r: int, env_steps: int, obs: dict, row: dict) -> None:
+            nonlocal t0
+            self.step += env_steps
+            self.wall_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            self.obs = to_torch(obs)
+            self.distill_round = r + 1
+            with path.open("a", newline="") as f:
+                csv.DictWriter(f, fieldnames=fields).writerow({**row, "step": self.step, "wall_s": round(self.wall_s, 1)})
+            self.save()
+
         obs = {k: v.numpy() for k, v in self.obs.items()}
-        obs, env_steps, history = distill(self.env, obs, self.actor, self.critic, self.value_norm, dc,
-                                          self.cfg.ppo.gamma, self.cfg.seed, log=self.log)
-        self.obs = to_torch(obs)
-        self.step += env_steps
-        self.wall_s += time.perf_counter() - t0
-        with (self.out / "distill.csv").open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=sorted({k for row in history for k in row}))
-            writer.writeheader()
-            writer.writerows(history)
-        self.save()
+        distill(self.env, obs, self.actor, self.critic, self.value_norm, dc, self.cfg.ppo.gamma, self.cfg.seed,
+                log=self.log, start_round=start_round, on_round=on_round)
         self.save("distilled.pt")
-        self.log(f"distill: done, {env_steps:,} environment steps (counted in the budget), {self.wall_s:.0f} s; "
-                 f"wrote {self.out / 'distill.csv'}, {self.out / 'distilled.pt'} (before PPO) and last.pt")
+        self.log(f"distill: done at step {self.step:,} (the flights count in the budget), {self.wall_s:.0f} s; wrote "
+                 f"{path}, {self.out / 'distilled.pt'} (before PPO) and last.pt")
 
     # ------------------------------------------------------------------ curriculum
     def _stage_done(self) -> bool:
@@ -520,6 +536,8 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
+            if self.cfg.distill is not None and self.distill_round < self.cfg.distill.rounds:
+                self._distill(start_round=self.distill_round)
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")

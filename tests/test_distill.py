@@ -15,6 +15,8 @@ from flightgnn.distill import Buffer, DistillConfig, fit_actor, fly_round
 from flightgnn.env import BatchedEnv
 from flightgnn.nets import ModelConfig, build_actor
 from flightgnn.reactive import ReactiveController
+import flightgnn.train as train_mod
+from flightgnn.checkpoint import load_checkpoint
 from flightgnn.train import Stage, Trainer, load_train_config
 
 
@@ -90,10 +92,44 @@ def test_train_with_distill_counts_the_flights_and_ends_on_final(tmp_path):
     # 2 rounds x 4 scenes x 250 steps = 2000 environment steps of distillation, already past 1,100: no PPO
     assert trainer.step == 2_000
     rows = list(csv.DictReader((tmp_path / "run" / "distill.csv").open()))
-    assert [int(r["env_steps"]) for r in rows] == [1_000, 2_000]
+    assert [int(r["step"]) for r in rows] == [1_000, 2_000]
     assert int(rows[-1]["buffer"]) == 3_000  # bounded
     for name in ("distilled.pt", "last.pt", "final.pt"):
         assert (tmp_path / "run" / name).exists(), name
-    assert any("counted in the budget" in line for line in logs)
+    assert any("the flights count in the budget" in line for line in logs)
     with pytest.raises(ConfigError, match="distill"):
         load_train_config("rmappo", (Stage("easy"),), preset)
+
+
+def test_distillation_interrupted_after_a_round_resumes_at_the_next(tmp_path, monkeypatch):
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), PRESET_DIR / "train_distill.toml", total_steps=1_000,
+                            num_envs=4, scene_pool=8, checkpoint_every_steps=10**9, threads=1)
+    cfg = dataclasses.replace(cfg, distill=DistillConfig(rounds=2, buffer_size=3_000, epochs=1),
+                              model={"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True})
+    real = train_mod.distill
+
+    def interrupted(*args, on_round, **kwargs):
+        def once(*a):
+            on_round(*a)
+            raise KeyboardInterrupt  # the session ends right after round 0's checkpoint
+
+        return real(*args, on_round=once, **kwargs)
+
+    monkeypatch.setattr(train_mod, "distill", interrupted)
+    first = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    first.close()
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert (ck["distill_round"], ck["step"]) == (1, 1_000)
+    monkeypatch.setattr(train_mod, "distill", real)
+    logs = []
+    second = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=logs.append)
+    try:
+        second.run(resume=True)
+    finally:
+        second.close()
+    assert any("rounds 1..1" in line for line in logs), logs
+    assert second.step == 2_000 and (tmp_path / "final.pt").exists()
+    rows = list(csv.DictReader((tmp_path / "distill.csv").open()))
+    assert [int(r["round"]) for r in rows] == [0, 1]

@@ -456,8 +456,8 @@ class Trainer:
         st = ck["stage"]
         self.stage_idx, self.stage_start = int(st["index"]), int(st["start_step"])
         self.success_history = list(st["success_history"])
-        done = self.cfg.distill.rounds if self.cfg.distill is not None else 0  # older checkpoints: after distilling
-        self.distill_round = int(ck.get("distill_round", done))
+        saved = (ck.get("train_config") or {}).get("distill") or {}
+        self.distill_round = int(ck.get("distill_round", saved.get("rounds", 0)))  # older checkpoints: all done
         self._open_env(self.stage_idx, env_state=ck["env"])
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")

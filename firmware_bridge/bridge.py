@@ -40,7 +40,6 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -730,9 +729,6 @@ class Bridge:
             self._flight_log.write("event", event=event, t_s=round(self.clock.now(), 4), **fields)
 
 
-def run_bridge(config_path: str | Path, install_signal_handlers: bool = True) -> BridgeReport:
-    """Load bridge.toml, fly, and return the report (what `flightgnn bridge --config` does)."""
-    from firmware_bridge.config import load_bridge_config
-
-    bridge = Bridge(load_bridge_config(config_path))
-    return bridge.run(install_signal_handlers=install_signal_handlers)
+def run_bridge(config: BridgeConfig, install_signal_handlers: bool = True) -> BridgeReport:
+    """Fly a loaded bridge.toml and return the report (what `flightgnn bridge --config` does)."""
+    return Bridge(config).run(install_signal_handlers=install_signal_handlers)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from flightgnn.config import ConfigError
+from flightgnn.paths import write_atomic
 
 AUTOPILOTS = ("ardupilot", "px4")
 SETPOINT_MODES = ("accel", "velaccel")
@@ -259,11 +260,10 @@ def bridge_toml(scene: str | Path, policy: str | Path, vehicles: list[dict], sig
 
 
 def write_bridge_config(path: str | Path, *args: Any, **kwargs: Any) -> Path:
-    """Write `bridge_toml(*args, **kwargs)` to `path` and return it."""
+    """Write `bridge_toml(*args, **kwargs)` to `path` atomically (creating missing folders) and return it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(bridge_toml(*args, **kwargs))
-    return path
+    return write_atomic(path, bridge_toml(*args, **kwargs))
 
 
 __all__ = ["BridgeConfig", "BridgeConfigError", "SigningConfig", "VehicleConfig", "load_bridge_config",

@@ -33,6 +33,7 @@ from firmware_bridge.flightlog import flight_tracks
 from firmware_bridge.policy_runtime import OnnxPolicy
 from firmware_bridge.scripted_policy import write_greedy_policy
 from flightgnn.config import load_world
+from flightgnn.metrics import title_metrics
 from flightgnn.scene import Scene, generate_scene
 
 SHIPPED_ONNX = Path(__file__).resolve().parents[1] / "models" / "policies" / "ec_informappo_cl.onnx"
@@ -124,6 +125,5 @@ def _draw(scene: Scene, picture: Path, tracks: np.ndarray, label: str, metrics: 
     from flightgnn.render import plot_flight_png
 
     flown = dataclasses.replace(scene, starts_m=scene.starts_m[:n], targets_m=scene.targets_m[:n])
-    title = (f"bridge + endpoint, {label}: {scene.scenario} seed {scene.seed} — "
-             f"{metrics['arrival_rate'] * n:.0f}/{n} arrived, {metrics['avg_collision_count']:.0f} collisions")
+    title = f"bridge + endpoint, {label}: {scene.scenario} seed {scene.seed} — {title_metrics(metrics)}"
     return plot_flight_png(flown, picture, {"MAVLink flight (telemetry)": tracks}, title=title)

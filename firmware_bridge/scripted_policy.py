@@ -14,6 +14,7 @@ import numpy as np
 
 from flightgnn.config import WorldConfig, load_world
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE
+from flightgnn.paths import atomic_path
 from flightgnn.policy_metadata import OUTPUT_NAME, policy_metadata
 
 
@@ -63,7 +64,6 @@ def write_greedy_policy(path: str | Path, world: WorldConfig | None = None, kp: 
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    onnx.save(greedy_graph(world or load_world(), kp, kd), str(tmp))
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        onnx.save(greedy_graph(world or load_world(), kp, kd), str(tmp))
     return path

@@ -18,12 +18,12 @@ deterministic action in [-1, 1] (float32 inputs, bool mask).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from flightgnn.paths import atomic_path
 
 CHECKPOINT_FORMAT = "flightgnn-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -47,20 +47,11 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """torch.save `obj` to a temp file beside `path`, fsync, then rename: a crash never leaves a half file."""
+    """torch.save `obj` through `flightgnn.paths.atomic_path`: a crash never leaves a half file or a temp file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
     return path
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from torch import nn
 from flightgnn.checkpoint import load_actor
 from flightgnn.config import SCENARIOS, WorldConfig, load_world
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE, NODE_TYPES
+from flightgnn.paths import atomic_path
 from flightgnn.policy_metadata import INPUT_NAMES, OUTPUT_NAME, metadata_problems, policy_metadata
 
 OPSET = 18
@@ -105,17 +105,12 @@ def _export(module: nn.Module, meta: dict, checkpoint: Path, out: Path, world: W
         entry.key, entry.value = key, value
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(out) as tmp:  # verified before it replaces `out`
         import onnx
 
         onnx.save(model, tmp)
         diff_random, n_random = verify_onnx(tmp, module, random_observations(world, seed), tolerance, "random")
         diff_real, n_real = verify_onnx(tmp, module, real_observations(module, world, seed), tolerance, "real")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return ExportReport(out, meta["algo"], meta["step"], diff_random, diff_real, n_random, n_real, metadata)
 
 

@@ -19,6 +19,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from flightgnn.paths import write_atomic
+
 
 METRIC_KEYS = ("success_rate", "collision_rate", "avg_reward", "avg_collision_count", "episodes")
 _Z = 1.96
@@ -81,29 +83,61 @@ def summarize(stats: EpisodeStats) -> dict:
     }
 
 
+SMALL_SAMPLE_EPISODES = 10  # below this many episodes a rate is also shown as k/n
+
+
+def _rate_cell(m: Mapping, key: str) -> str:
+    """"72.0% [58.3, 82.5]" (the Wilson interval as the JSON holds it); "5/5 = 100.0% [56.6, 100.0]" for
+    fewer than SMALL_SAMPLE_EPISODES episodes, where the counts say more than the percentage."""
+    lo, hi = m[f"{key}_ci95"]
+    cell = f"{100 * m[key]:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+    n = m["episodes"] * m["uavs_per_episode"]
+    if 0 < m["episodes"] < SMALL_SAMPLE_EPISODES and n:
+        cell = f"{round(m[key] * n)}/{n} = {cell}"
+    return cell
+
+
+def _mean_cell(m: Mapping, key: str, digits: int) -> str:
+    """"189.2 [180.3, 198.1]"; one episode has no interval (the JSON's zero-width one is not shown)."""
+    lo, hi = m[f"{key}_ci95"]
+    interval = f"[{lo:.{digits}f}, {hi:.{digits}f}]" if m["episodes"] > 1 else "[n/a]"
+    return f"{m[key]:.{digits}f} {interval}"
+
+
+_WIDTHS = (28, 28, 24, 21, 8)  # success, collision rate, avg reward, avg coll. count, episodes
+NAME_WIDTH = 24
+
+
+def table_header(name_width: int = NAME_WIDTH) -> str:
+    """The two header lines of `format_table` (for printing rows as they come)."""
+    titles = ("success", "collision rate", "avg reward", "avg coll. count", "episodes")
+    header = " ".join([f"{'[95% CI]':{name_width}s}", *(f"{t:>{w}s}" for t, w in zip(titles, _WIDTHS))])
+    return header + "\n" + "-" * len(header)
+
+
+def table_row(name: str, m: Mapping, name_width: int = NAME_WIDTH) -> str:
+    """One row of `format_table`: the paper's four metrics of one metrics dict, with their intervals."""
+    cells = (_rate_cell(m, "success_rate"), _rate_cell(m, "collision_rate"), _mean_cell(m, "avg_reward", 1),
+             _mean_cell(m, "avg_collision_count", 3), str(m["episodes"]))
+    return " ".join([f"{name:{name_width}s}", *(f"{c:>{w}s}" for c, w in zip(cells, _WIDTHS))])
+
+
 def format_table(rows: Mapping[str, Mapping]) -> str:
-    """A plain-text table, one row per named metrics dict."""
-    header = f"{'':24s} {'success':>17s} {'collision rate':>17s} {'avg reward':>20s} {'avg coll. count':>17s} {'episodes':>8s}"
-    lines = [header, "-" * len(header)]
-    for name, m in rows.items():
-        s_lo, s_hi = m["success_rate_ci95"]
-        c_lo, c_hi = m["collision_rate_ci95"]
-        r_lo, r_hi = m["avg_reward_ci95"]
-        n_lo, n_hi = m["avg_collision_count_ci95"]
-        lines.append(
-            f"{name:24s} {100 * m['success_rate']:6.1f}% ±{50 * (s_hi - s_lo):4.1f}pp"
-            f" {100 * m['collision_rate']:6.1f}% ±{50 * (c_hi - c_lo):4.1f}pp"
-            f" {m['avg_reward']:10.1f} ±{(r_hi - r_lo) / 2:7.1f}"
-            f" {m['avg_collision_count']:8.3f} ±{(n_hi - n_lo) / 2:6.3f} {m['episodes']:8d}"
-        )
-    return "\n".join(lines)
+    """A plain-text table, one row per named metrics dict; intervals are the 95 % ones the JSON holds."""
+    width = max([NAME_WIDTH, *map(len, rows)])
+    return "\n".join([table_header(width), *(table_row(name, m, width) for name, m in rows.items())])
+
+
+def title_metrics(m: Mapping) -> str:
+    """"success 4/5, collision rate 1/5, avg coll. count 3.0": a flight's metrics in the table's words, for the
+    title of its picture (counts over all UAVs of all its episodes)."""
+    n = m["episodes"] * m["uavs_per_episode"]
+    return (f"success {round(m['success_rate'] * n)}/{n}, collision rate {round(m['collision_rate'] * n)}/{n}, "
+            f"avg coll. count {m['avg_collision_count']:.1f}")
 
 
 def write_json(path: str | Path, obj: Mapping) -> Path:
-    """Write JSON atomically (temp file + rename)."""
+    """Write JSON atomically (`flightgnn.paths.write_atomic`), creating missing folders."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
-    return path
+    return write_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

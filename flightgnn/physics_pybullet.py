@@ -37,14 +37,43 @@ match MuJoCo's. Contacts are frictionless, as MuJoCo's condim=1.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+import sys
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
-import pybullet as p
 
 from flightgnn.config import WorldConfig
 from flightgnn.geometry import wall_boxes
 from flightgnn.scene import Scene
+
+
+@contextlib.contextmanager
+def _c_stderr_silenced() -> Iterator[None]:
+    """Point file descriptor 2 at /dev/null for the block: pybullet's C code prints a "pybullet build
+    time" banner there when it is imported, which would land in the middle of a command's output."""
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr at all: nothing to protect
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)  # anything C buffered goes to /dev/null too
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+with _c_stderr_silenced():
+    import pybullet as p
 
 
 @dataclass(frozen=True)

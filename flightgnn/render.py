@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightgnn.paths import atomic_path
 from flightgnn.scene import Scene
 
 
@@ -26,7 +27,8 @@ def render_scene_png(scene: Scene, path: str | Path, width: int = 960, height: i
     from PIL import Image
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp)
     return path, "mujoco"
 
 
@@ -83,8 +85,18 @@ def plot_flight_png(scene: Scene, path: str | Path, tracks_m: dict[str, np.ndarr
     ax.set_xlabel("x east [m]"), ax.set_ylabel("y north [m]"), ax.set_zlabel("z up [m]")
     ax.set_title(title or f"{scene.scenario} scene, seed {scene.seed}")
     ax.legend(loc="upper left", fontsize=8)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Save a matplotlib figure as PNG atomically (creating missing folders) and close it, even on failure."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return path

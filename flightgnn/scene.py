@@ -19,7 +19,8 @@ import numpy as np
 from scipy import ndimage
 
 from flightgnn.config import ScenarioConfig, WorldConfig, load_scenario, load_world
-from flightgnn.geometry import wall_boxes
+from flightgnn.geometry import box_clearance, wall_boxes
+from flightgnn.paths import write_atomic
 
 MJCF_DIR = Path(__file__).resolve().parent.parent / "models" / "mjcf"
 SCENE_FORMAT_VERSION = 1
@@ -69,13 +70,10 @@ class Scene:
         return _scene_to_mjcf(self, world or load_world())
 
     def save(self, path: str | Path, world: WorldConfig | None = None) -> Path:
-        """Write the MJCF file atomically (temp file + rename)."""
+        """Write the MJCF file atomically (`flightgnn.paths.write_atomic`), creating missing folders."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_mjcf(world))
-        tmp.replace(path)
-        return path
+        return write_atomic(path, self.to_mjcf(world))
 
 
 # ----------------------------------------------------------------------------------------------- sampling
@@ -211,26 +209,38 @@ def _place_in_slab(cfg, lo, hi, r, axis, side, boxes: BoxSet, rng) -> np.ndarray
     return np.array(points)
 
 
+def _voxel_axes(scene: Scene, voxel_m: float) -> list[np.ndarray]:
+    """Voxel centre coordinates along x, y, z."""
+    lo, hi = scene.arena_low_m, scene.arena_high_m
+    shape = np.floor((hi - lo) / voxel_m + 1e-9).astype(int)
+    return [lo[a] + (np.arange(shape[a]) + 0.5) * voxel_m for a in range(3)]
+
+
+def _box_voxels(scene: Scene, axes: list[np.ndarray], inflate_m: float) -> list[tuple[slice, slice, slice]]:
+    """Per box, the voxel index ranges it blocks (the box grown by `inflate_m`, conservative)."""
+    return [tuple(slice(np.searchsorted(axes[a], c[a] - h[a] - inflate_m, side="left"),
+                        np.searchsorted(axes[a], c[a] + h[a] + inflate_m, side="right")) for a in range(3))
+            for c, h in zip(scene.box_center_m, scene.box_half_m)]
+
+
 def free_space_grid(scene: Scene, world: WorldConfig, voxel_m: float, inflation_m: float) -> np.ndarray:
     """Boolean voxel grid (X, Y, Z) of voxel centres a UAV (plus `inflation_m`) can occupy."""
     lo, hi = scene.arena_low_m, scene.arena_high_m
-    shape = np.floor((hi - lo) / voxel_m + 1e-9).astype(int)
+    axes = _voxel_axes(scene, voxel_m)
     inflate = world.uav.radius_m + inflation_m
-    axes = [lo[a] + (np.arange(shape[a]) + 0.5) * voxel_m for a in range(3)]
-    free = np.ones(shape, dtype=bool)
+    free = np.ones([len(x) for x in axes], dtype=bool)
     for a in range(3):  # walls
         bad = (axes[a] < lo[a] + inflate) | (axes[a] > hi[a] - inflate)
         index = [slice(None)] * 3
         index[a] = bad
         free[tuple(index)] = False
-    for c, h in zip(scene.box_center_m, scene.box_half_m):  # boxes grown by the inflation (conservative)
-        sl = []
-        for a in range(3):
-            i0 = np.searchsorted(axes[a], c[a] - h[a] - inflate, side="left")
-            i1 = np.searchsorted(axes[a], c[a] + h[a] + inflate, side="right")
-            sl.append(slice(i0, i1))
-        free[tuple(sl)] = False
+    for box in _box_voxels(scene, axes, inflate):
+        free[box] = False
     return free
+
+
+def _voxel_of(scene: Scene, shape: tuple[int, ...], voxel_m: float, p: np.ndarray) -> tuple[int, ...]:
+    return tuple(np.clip(((p - scene.arena_low_m) / voxel_m).astype(int), 0, np.array(shape) - 1))
 
 
 def is_solvable(scene: Scene, world: WorldConfig | None = None, voxel_m: float = 0.1, inflation_m: float = 0.05) -> bool:
@@ -238,16 +248,57 @@ def is_solvable(scene: Scene, world: WorldConfig | None = None, voxel_m: float =
     world = world or load_world()
     free = free_space_grid(scene, world, voxel_m, inflation_m)
     labels, _ = ndimage.label(free)
-
-    def label_of(p: np.ndarray) -> int:
-        idx = np.clip(((p - scene.arena_low_m) / voxel_m).astype(int), 0, np.array(free.shape) - 1)
-        return int(labels[tuple(idx)])
-
     for s, t in zip(scene.starts_m, scene.targets_m):
-        ls, lt = label_of(s), label_of(t)
+        ls, lt = labels[_voxel_of(scene, free.shape, voxel_m, s)], labels[_voxel_of(scene, free.shape, voxel_m, t)]
         if ls == 0 or ls != lt:
             return False
     return True
+
+
+def blocked_uavs(scene: Scene, world: WorldConfig | None = None, voxel_m: float = 0.1,
+                 inflation_m: float = 0.05) -> list[str]:
+    """One line per UAV whose start is not connected to its target (as `is_solvable` decides), naming the
+    box(es) that block it: the box a start or target is too close to, else the boxes around the smaller of
+    the two free regions (the one that is cut off). Empty when the scene is solvable."""
+    world = world or load_world()
+    radius = world.uav.radius_m
+    free = free_space_grid(scene, world, voxel_m, inflation_m)
+    labels, _ = ndimage.label(free)
+    boxes = _box_voxels(scene, _voxel_axes(scene, voxel_m), radius + inflation_m)
+
+    def named(js) -> str:
+        names = [f"box{j} (centre {_xyz(scene.box_center_m[j])})" for j in sorted(js)[:4]]
+        return ", ".join(names) + (f" and {len(js) - 4} more" if len(js) > 4 else "")
+
+    problems = []
+    for i, ends in enumerate(zip(scene.starts_m, scene.targets_m)):
+        voxels = [_voxel_of(scene, free.shape, voxel_m, p) for p in ends]
+        ls, lt = (int(labels[v]) for v in voxels)
+        if ls and ls == lt:
+            continue
+        if not ls or not lt:
+            k = 0 if not ls else 1
+            p, v = ends[k], voxels[k]
+            near = [j for j, box in enumerate(boxes) if all(box[a].start <= v[a] < box[a].stop for a in range(3))]
+            if near:
+                gaps = box_clearance(p[None], scene.box_center_m[near], scene.box_half_m[near], radius)[0]
+                j, gap = near[int(gaps.argmin())], float(gaps.min())
+                how = f"overlaps {named([j])}" if gap < 0 else f"is only {gap:.2f} m clear of {named([j])}"
+            else:
+                how = f"is within {radius + inflation_m:.2f} m of the arena wall"
+            problems.append(f"uav{i}: its {('start', 'target')[k]} {_xyz(p)} {how}")
+        else:
+            cut = ls if (labels == ls).sum() <= (labels == lt).sum() else lt
+            rim = ndimage.binary_dilation(labels == cut)
+            around = [j for j, box in enumerate(boxes) if rim[box].any()]
+            by = named(around) if around else "the arena walls"
+            problems.append(f"uav{i}: its start {_xyz(ends[0])} is not connected to its target {_xyz(ends[1])} "
+                            f"through free space; the {('start', 'target')[cut == lt]}'s side is cut off by {by}")
+    return problems
+
+
+def _xyz(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x:.2f}" for x in p) + ")"
 
 
 # ----------------------------------------------------------------------------------------------- MJCF
@@ -391,6 +442,7 @@ def check_scene_file(path: str | Path, world: WorldConfig | None = None) -> Scen
     except ValueError as e:
         raise SceneError(f"{path}: MuJoCo cannot compile it: {e}") from None
     world = world or load_world()
-    if not is_solvable(scene, world):
-        raise SceneError(f"{path}: some start is not connected to its target through free space")
+    problems = blocked_uavs(scene, world)
+    if problems:
+        raise SceneError(f"{path}: some start is not connected to its target: " + "; ".join(problems))
     return scene

@@ -358,6 +358,8 @@ def plot_twin_episode(scene: Scene, tracks_m: dict[str, np.ndarray], path: str |
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
+    from flightgnn.render import save_figure
+
     (name_a, a), (name_b, b) = tracks_m.items()
     fig, (top, diff) = plt.subplots(1, 2, figsize=(13, 5.8), gridspec_kw={"width_ratios": [1, 1.15]})
     for c, h in zip(scene.box_center_m, scene.box_half_m):
@@ -384,11 +386,7 @@ def plot_twin_episode(scene: Scene, tracks_m: dict[str, np.ndarray], path: str |
     diff.legend(fontsize=8, loc="lower right")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------------------------- the check

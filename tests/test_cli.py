@@ -1,12 +1,20 @@
 """The CLI is a thin layer: each command called through flightgnn.cli.main, on real files."""
 
+import argparse
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
-from flightgnn.cli import COMMANDS, main
+from firmware_bridge.config import load_bridge_config
+from flightgnn.cli import COMMANDS, build_parser, main
 from flightgnn.metrics import METRIC_KEYS
-from flightgnn.scene import load_scene
+from flightgnn.scene import generate_scene, load_scene
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_help_lists_every_command(capsys):
@@ -76,3 +84,148 @@ def test_demo_draws_the_flight(tmp_path):
     assert main(["demo", "--seed", "5", "--scenario", "easy", "--picture", str(png), "--json", str(path)]) == 0
     assert png.stat().st_size > 10_000
     assert json.loads(path.read_text())["episodes"] == 1
+
+
+# ------------------------------------------------------------------------------------------- output paths
+def _scene_file(tmp_path):
+    return generate_scene("easy", seed=16).save(tmp_path / "scene.xml")
+
+
+def _blocked_output_runs(tmp_path):
+    """(argv, blocked path) per command and output option; each would run for minutes if it started."""
+    scene = str(_scene_file(tmp_path))
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "folder").mkdir()
+    under_file, folder, missing = tmp_path / "file" / "out", tmp_path / "folder", tmp_path / "missing" / "out"
+    config = tmp_path / "bridge.toml"
+    config.write_text(f'[bridge]\nscene = "{scene}"\npolicy = "p.onnx"\nflight_log = "flight.jsonl"\n'
+                      f'[[vehicle]]\nconnection = "udpout:127.0.0.1:9"\nsysid = 1\n')
+    return [
+        (["fly", "--episodes", "5000", "--json", str(under_file)], under_file),
+        (["evaluate", "--controller", "greedy", "--episodes", "5000", "--csv", str(folder)], folder),
+        (["evaluate", "--controller", "greedy", "--episodes", "5000", "--json", str(missing)], missing),
+        (["evaluate", "--controller", "greedy", "--episodes", "5000", "--plot", str(tmp_path / "file")],
+         tmp_path / "file"),
+        (["demo", "--scenario", "easy", "--picture", str(missing)], missing),
+        (["scene", "--out", str(under_file)], under_file),
+        (["scene", "--out", str(tmp_path / "x.xml"), "--preview", str(folder)], folder),
+        (["twin-check", "--episodes", "5000", "--plot", str(missing)], missing),
+        (["export-onnx", "--checkpoint", str(REPO / "models/policies/ec_informappo_cl.pt"), "--out",
+          str(under_file)], under_file),
+        (["endpoint", "--scene", scene, "--json", str(folder)], folder),
+        (["endpoint", "--scene", scene, "--write-bridge-config", str(missing)], missing),
+        (["bridge", "--config", str(config), "--report", str(under_file)], under_file),
+        (["train", "--out", str(tmp_path / "file")], tmp_path / "file"),
+    ]
+
+
+def test_a_blocked_output_path_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys):
+    for argv, blocked in _blocked_output_runs(tmp_path):
+        t0 = time.monotonic()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and str(blocked) in err and "Traceback" not in err, (argv, err)
+        assert time.monotonic() - t0 < 5.0, argv  # refused up front, not after the run
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bridge.toml", "file", "folder", "scene.xml"]
+    assert list((tmp_path / "folder").iterdir()) == []
+
+
+def test_a_json_into_a_missing_folder_is_refused_not_created(tmp_path, capsys):
+    path = tmp_path / "nonexistent_dir" / "m.json"
+    assert main(["fly", "--scenario", "easy", "--episodes", "1", "--num-envs", "1", "--json", str(path)]) == 2
+    assert f"--json {path}: folder {path.parent} does not exist" in capsys.readouterr().err
+    assert not path.parent.exists()
+
+
+def test_outputs_documented_to_create_their_folders_do(tmp_path):
+    out = tmp_path / "new" / "deeper" / "scene.xml"
+    assert main(["scene", "--scenario", "easy", "--out", str(out)]) == 0
+    assert load_scene(out).scenario == "easy" and [p.name for p in out.parent.iterdir()] == ["scene.xml"]
+
+
+# ------------------------------------------------------------------------------------------- bridge --json
+def test_bridge_json_without_a_flight_log_refuses_before_connecting(tmp_path, capsys):
+    """Nothing listens on the vehicle's port: had the bridge started it would wait for a heartbeat."""
+    config = tmp_path / "bridge.toml"
+    config.write_text(f'[bridge]\nscene = "{_scene_file(tmp_path)}"\npolicy = "missing.onnx"\n'
+                      f'[[vehicle]]\nconnection = "udpout:127.0.0.1:9"\nsysid = 1\n')
+    t0 = time.monotonic()
+    assert main(["bridge", "--config", str(config), "--json", str(tmp_path / "m.json")]) == 2
+    assert time.monotonic() - t0 < 5.0
+    err = capsys.readouterr().err
+    assert "--json needs bridge.flight_log" in err and "nothing was flown" in err
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_endpoint_writes_a_bridge_config_with_a_flight_log(tmp_path):
+    config = tmp_path / "bridge.toml"
+    assert main(["endpoint", "--scene", str(_scene_file(tmp_path)), "--vehicles", "1", "--base-port", "0",
+                 "--duration-s", "0", "--write-bridge-config", str(config)]) == 0
+    assert load_bridge_config(config).flight_log == tmp_path / "flight.jsonl"
+
+
+# ----------------------------------------------------------------------------------- inputs, help, messages
+def test_missing_or_wrong_checkpoints_are_reported_without_importing_torch(tmp_path):
+    """In a fresh interpreter: every command that takes --checkpoint refuses a missing or non-checkpoint file
+    before torch is imported (torch alone takes seconds, minutes of them on a loaded machine)."""
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    code = f"""
+import json, sys, time
+from flightgnn.cli import main
+out = []
+for ck in ({str(tmp_path / "missing.pt")!r}, {str(tmp_path / "text.pt")!r}):
+    for argv in (["fly"], ["evaluate"], ["twin-check"], ["demo"], ["export-onnx", "--out", "p.onnx"]):
+        t0 = time.monotonic()
+        rc = main(argv + ["--checkpoint", ck])
+        out.append([argv[0], rc, time.monotonic() - t0])
+print(json.dumps({{"runs": out, "torch": "torch" in sys.modules}}))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    result = json.loads(proc.stdout.splitlines()[-1])
+    assert not result["torch"], "torch was imported before the checkpoint was checked"
+    assert [rc for _, rc, _ in result["runs"]] == [2] * 10
+    assert max(s for _, _, s in result["runs"]) < 3.0, result["runs"]
+    assert proc.stderr.count("missing.pt: not found") == 5 and proc.stderr.count("truncated or corrupt") == 5
+
+
+def _options(command: str):
+    parser = build_parser([command])
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    formatter = sub._get_formatter()
+    return [(a, formatter._expand_help(a)) for a in sub._actions if not isinstance(a, argparse._HelpAction)]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_option_has_help_and_shows_its_default(command):
+    for action, text in _options(command):
+        assert action.help, f"{command} {action.option_strings[0]} has no help"
+        if action.default not in (None, False, []) and not action.required:
+            assert "default" in text, f"{command} {action.option_strings[0]}: {text!r} shows no default"
+
+
+def test_help_names_every_training_algorithm_and_the_evaluation_seed(capsys):
+    from flightgnn.evaluate import EVAL_SEED_BASE
+
+    assert main([]) == 0
+    summary = capsys.readouterr().out.lower()
+    algos = next(a for a, _ in _options("train") if a.dest == "algo").choices
+    assert all(algo in summary for algo in algos), (algos, summary)
+    seed_help = next(text for a, text in _options("evaluate") if a.dest == "seed")
+    assert f"(default: {EVAL_SEED_BASE}" in seed_help
+
+
+def test_scene_check_names_the_uav_and_the_box_that_block_it(tmp_path, capsys, make_scene):
+    scene = make_scene([[-3.5, 0.0, 2.0], [-3.5, 2.0, 2.0]], [[3.5, 0.0, 2.0], [3.5, 2.0, 2.0]],
+                       [[0.0, 0.0, 2.0], [-3.5, 2.0, 2.0]], [[0.1, 0.1, 0.1], [0.3, 0.3, 0.3]])
+    path = scene.save(tmp_path / "blocked.xml")
+    assert main(["scene", "--check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "uav1: its start (-3.50, 2.00, 2.00) overlaps box1" in err and "uav0:" not in err
+
+
+def test_evaluate_prints_its_result_row_once(capsys):
+    assert main(["evaluate", "--controller", "greedy", "--scenario", "easy", "--episodes", "2", "--num-envs", "2",
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert [line.split()[0] for line in out.splitlines() if line.startswith("greedy")] == ["greedy/easy"]
+    assert out.count("/10 = ") == 2  # two episodes of five UAVs: counts beside both rates

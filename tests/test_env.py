@@ -15,7 +15,7 @@ from flightgnn.config import ConfigError
 from flightgnn.controllers import greedy
 from flightgnn.env import BatchedEnv, MultiUAVEnv
 from flightgnn.geometry import min_clearance
-from flightgnn.metrics import EpisodeStats, summarize, wilson_interval
+from flightgnn.metrics import EpisodeStats, format_table, summarize, title_metrics, wilson_interval
 from flightgnn.reward import TERMS
 from flightgnn.scene import generate_scene
 
@@ -353,3 +353,20 @@ def test_wilson_interval_narrows_with_more_trials():
     widths = [np.subtract(*wilson_interval(n // 4, n)[::-1]) for n in (8, 80, 800, 8000)]
     assert all(a > b for a, b in zip(widths, widths[1:]))
     assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_table_prints_the_intervals_the_json_holds_and_counts_for_few_episodes():
+    """One episode of 5 UAVs, all arrive, one collides once: 4/5 succeed, Wilson [37.6, 96.4] as the JSON
+    holds it (not a symmetric ±), with the counts; the means of one episode have no interval."""
+    one = summarize(EpisodeStats(returns=np.full((1, 5), 189.2), collisions=np.array([[0, 0, 0, 0, 1]]),
+                                 arrived=np.ones((1, 5), bool), scene_seeds=np.array([7])))
+    many = summarize(EpisodeStats(returns=np.ones((40, 5)), collisions=np.zeros((40, 5), int),
+                                  arrived=np.ones((40, 5), bool), scene_seeds=np.arange(40)))
+    header, rule, row_one, row_many = format_table({"one": one, "many": many}).splitlines()
+    lo, hi = one["success_rate_ci95"]
+    assert f"4/5 = 80.0% [{100 * lo:.1f}, {100 * hi:.1f}]" in row_one and "±" not in row_one
+    assert "1/5 = 20.0% [3.6, 62.4]" in row_one and "189.2 [n/a]" in row_one and "1.000 [n/a]" in row_one
+    assert "100.0% [98.1, 100.0]" in row_many and "/200" not in row_many  # 40 episodes: no counts
+    assert "1.0 [1.0, 1.0]" in row_many and "0.000 [0.000, 0.000]" in row_many
+    assert len({len(header), len(rule), len(row_one), len(row_many)}) == 1  # columns line up
+    assert title_metrics(one) == "success 4/5, collision rate 1/5, avg coll. count 1.0"

@@ -149,7 +149,7 @@ def test_cli_exports_real_files(tmp_path, capsys):
 
 def test_cli_bad_input_exits_2_with_a_message(tmp_path, capsys):
     assert main(["export-onnx", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "p.onnx")]) == 2
-    assert "checkpoint not found" in capsys.readouterr().err
+    assert "missing.pt: not found" in capsys.readouterr().err
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
     assert main(["export-onnx", "--checkpoint", str(tmp_path / "text.pt"), "--out", str(tmp_path / "p.onnx")]) == 2
     assert "truncated or corrupt" in capsys.readouterr().err

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from flightgnn.config import ConfigError, load_scenario
-from flightgnn.scene import SceneError, check_scene_file, generate_scene, is_solvable, load_scene
+from flightgnn.scene import SceneError, blocked_uavs, check_scene_file, generate_scene, is_solvable, load_scene
 
 R = 0.1  # UAV radius, m
 SLAB_M = 0.8
@@ -318,6 +318,22 @@ def test_malformed_scene_metadata_is_a_scene_error(scene_file, tmp_path):
         load_scene(path)
 
 
+def test_blocked_uavs_name_the_uav_and_what_blocks_it(make_scene):
+    starts, targets = [[-3.5, 0.0, 2.0], [-3.5, 2.0, 2.0]], [[3.5, 0.0, 2.0], [3.5, 2.0, 2.0]]
+    assert blocked_uavs(make_scene(starts, targets)) == []
+    over_start = make_scene(starts, targets, [[0.0, -3.0, 2.0], [-3.5, 2.0, 2.0]], [[0.1, 0.1, 0.1], [0.3, 0.3, 0.3]])
+    assert blocked_uavs(over_start) == ["uav1: its start (-3.50, 2.00, 2.00) overlaps box1 (centre (-3.50, 2.00, 2.00))"]
+    near_target = make_scene(starts, targets, [[3.5, 0.0, 2.3]], [[0.3, 0.3, 0.15]])  # 0.05 m above uav0's target
+    assert blocked_uavs(near_target) == ["uav0: its target (3.50, 0.00, 2.00) is only 0.05 m clear of box0 "
+                                         "(centre (3.50, 0.00, 2.30))"]
+    wall = make_scene([[-3.5, 0.0, 2.0], [-3.5, 2.0, 2.0]], targets, [[0.0, 0.0, 2.0]], [[0.3, 4.0, 2.0]])
+    problems = blocked_uavs(wall)  # one box across the arena cuts both UAVs off
+    assert [p.split(":")[0] for p in problems] == ["uav0", "uav1"]
+    assert all("not connected" in p and p.endswith("cut off by box0 (centre (0.00, 0.00, 2.00))") for p in problems)
+    assert blocked_uavs(make_scene([[-3.5, 0.0, 0.05]], [[3.5, 0.0, 2.0]])) == [
+        "uav0: its start (-3.50, 0.00, 0.05) is within 0.15 m of the arena wall"]
+
+
 def test_check_scene_file_rejects_uncompilable_and_unsolvable(scene_file, tmp_path, make_scene):
     bad = tmp_path / "uncompilable.xml"
     bad.write_text(scene_file.read_text().replace('class="obstacle"', 'class="no_such_class"', 1))
@@ -326,5 +342,5 @@ def test_check_scene_file_rejects_uncompilable_and_unsolvable(scene_file, tmp_pa
         check_scene_file(bad)  # ... but MuJoCo rejects it
     blocked = make_scene([[-3.5, 0.0, 2.0]], [[3.5, 0.0, 2.0]], [[0.0, 0.0, 2.0]], [[0.3, 4.0, 2.0]])
     path = blocked.save(tmp_path / "blocked.xml")
-    with pytest.raises(SceneError, match="not connected"):
+    with pytest.raises(SceneError, match=r"not connected.*uav0: .*cut off by box0"):
         check_scene_file(path)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -323,6 +325,13 @@ def test_twin_check_command_writes_json_and_figure(tmp_path, capsys):
         assert report["closed_loop"][name]["episodes"] == 2
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "open loop" in capsys.readouterr().out
+
+
+def test_importing_the_pybullet_backend_prints_no_banner():
+    """pybullet's C code prints "pybullet build time: ..." when imported; a command's output must not show it."""
+    proc = subprocess.run([sys.executable, "-c", "import flightgnn.physics_pybullet"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == "", proc.stderr
 
 
 def test_bench_backends_reports_both():

@@ -13,6 +13,10 @@ import signal
 import threading
 from pathlib import Path
 
+from flightgnn.cli import check_paths
+
+FLIGHT_LOG = "flight.jsonl"  # relative to the bridge.toml written, so `flightgnn bridge --json` can score the flight
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, required=True, help="scene MJCF written by `flightgnn scene`")
@@ -20,20 +24,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--base-port", type=int, default=14550, help="vehicle i listens on UDP base-port + i")
     p.add_argument("--sysid-base", type=int, default=1, help="vehicle i has MAVLink sysid sysid-base + i")
-    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot", help="firmware to imitate")
     p.add_argument("--time-scale", type=float, default=1.0, help="vehicle seconds per wall second")
     p.add_argument("--boot-delay-s", type=float, default=0.0,
                    help="seconds until the EKF has a position (ArduCopter SITL: about 42)")
     p.add_argument("--tracking-lag-s", type=float, default=0.0, help="first-order lag of the acceleration")
     p.add_argument("--sag-m-s2", type=float, default=0.0, help="downward error under acceleration-only targets")
     p.add_argument("--signing-key-file", type=Path, help="MAVLink 2 signing key (32 bytes or 64 hex digits)")
-    p.add_argument("--duration-s", type=float, help="stop after this many wall seconds")
-    p.add_argument("--write-bridge-config", type=Path, metavar="TOML", help="write a matching bridge.toml")
+    p.add_argument("--duration-s", type=float, help="stop after this many wall seconds (default: at SIGINT/SIGTERM)")
+    p.add_argument("--write-bridge-config", type=Path, metavar="TOML",
+                   help=f"write a matching bridge.toml that logs flights to {FLIGHT_LOG} beside it (its folder must exist)")
     p.add_argument("--policy", type=Path, default=Path("policy.onnx"), help="policy path for --write-bridge-config")
-    p.add_argument("--json", type=Path, help="write the flight's metrics as JSON at exit")
+    p.add_argument("--json", type=Path, help="write the flight's metrics as JSON at exit (its folder must exist)")
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["scene", "signing_key_file"], write=["write_bridge_config", "json"])
     from firmware_bridge.config import write_bridge_config
     from firmware_bridge.endpoint import EndpointConfig, SimulatedEndpoint
     from firmware_bridge.fleet_sim import MotionConfig
@@ -51,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write_bridge_config:
         write_bridge_config(args.write_bridge_config, args.scene.resolve(), args.policy.resolve(),
                             endpoint.vehicle_specs(), autopilot=args.autopilot, time_scale=args.time_scale,
+                            flight_log=FLIGHT_LOG,
                             signing_key_file=args.signing_key_file.resolve() if args.signing_key_file else None)
         print(f"wrote {args.write_bridge_config}")
     done = threading.Event()

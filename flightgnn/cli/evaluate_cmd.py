@@ -5,8 +5,9 @@
         --json results.json --csv results.csv --plot figures/
 
 Every (policy, scenario) pair is one entry, named "<policy>/<scenario>"; a single entry's JSON is the
-metrics object itself, several entries' JSON is one object per entry keyed by name. Episodes fly the
-scenes of seeds EVAL_SEED_BASE + k (disjoint from training seeds), the same seeds for every policy.
+metrics object itself, several entries' JSON is one object per entry keyed by name; the table prints each
+row as its entry finishes. Episodes fly the scenes of seeds EVAL_SEED_BASE + k (disjoint from training
+seeds), the same seeds for every policy.
 --plot writes, per checkpoint, training curves from its run's CSV (reward, collision count and success
 rate against environment steps, as the paper's Fig. 2) and a 3-D trajectory picture of one episode.
 """
@@ -15,27 +16,34 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 from pathlib import Path
 
+from flightgnn.cli import check_paths
 from flightgnn.metrics import METRIC_KEYS
+from flightgnn.paths import write_atomic
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from flightgnn.evaluate import EVAL_SEED_BASE
+
     p.add_argument("--checkpoint", nargs="*", type=Path, default=[], help="checkpoint file(s) (.pt)")
     p.add_argument("--controller", nargs="*", default=[], choices=("greedy", "hover"),
                    help="scripted controller(s) to score alongside")
     p.add_argument("--scenario", nargs="+", default=["hard"], help="easy | medium | hard (several allowed)")
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=None, help="first scene seed (default: EVAL_SEED_BASE)")
+    p.add_argument("--episodes", type=int, default=1000, help="seeded episodes per (policy, scenario)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED_BASE,
+                   help="first scene seed (default: %(default)s, the evaluation seeds, disjoint from training's)")
     p.add_argument("--num-envs", type=int, default=100, help="episodes flown side by side")
-    p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"))
+    p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"), help="physics simulator")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
-    p.add_argument("--json", type=Path, help="write the metrics as JSON")
-    p.add_argument("--csv", type=Path, help="write the metrics as CSV, one row per entry")
-    p.add_argument("--plot", type=Path, metavar="DIR", help="write training curves and a 3-D trajectory PNG")
+    p.add_argument("--json", type=Path, help="write the metrics as JSON (its folder must exist)")
+    p.add_argument("--csv", type=Path, help="write the metrics as CSV, one row per entry (its folder must exist)")
+    p.add_argument("--plot", type=Path, metavar="DIR",
+                   help="write training curves and a 3-D trajectory PNG into DIR (created if missing)")
     p.add_argument("--train-csv", type=Path, help="training log for --plot (default: next to the checkpoint)")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _policies(args):
@@ -50,26 +58,26 @@ def _policies(args):
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["checkpoint", "train_csv"], write=["json", "csv"], write_dirs=["plot"])
     import torch
 
-    from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
-    from flightgnn.metrics import format_table, write_json
+    from flightgnn.evaluate import evaluate
+    from flightgnn.metrics import NAME_WIDTH, table_header, table_row, write_json
 
     torch.set_num_threads(args.threads)
-    seed = EVAL_SEED_BASE if args.seed is None else args.seed
     results: dict[str, dict] = {}
     policies = _policies(args)
+    width = max(NAME_WIDTH, *(len(f"{name}/{scenario}") for name, _, _ in policies for scenario in args.scenario))
+    print(table_header(width), flush=True)
     for name, policy, ck in policies:
         for scenario in args.scenario:
-            m = evaluate(policy, scenario, args.episodes, seed=seed, num_envs=args.num_envs,
+            m = evaluate(policy, scenario, args.episodes, seed=args.seed, num_envs=args.num_envs,
                          backend=args.backend, progress=not args.no_progress)
-            m.update(policy=name, scenario=str(scenario), first_seed=seed, backend=args.backend,
+            m.update(policy=name, scenario=str(scenario), first_seed=args.seed, backend=args.backend,
                      checkpoint=str(ck) if ck else None,
                      trained_steps=policy.meta["step"] if ck else None)
             results[f"{name}/{scenario}"] = m
-            print(format_table({f"{name}/{scenario}": m}).splitlines()[-1], flush=True)
-    print()
-    print(format_table(results))
+            print(table_row(f"{name}/{scenario}", m, width), flush=True)
     if args.json:
         write_json(args.json, next(iter(results.values())) if len(results) == 1 else results)
         print(f"wrote {args.json}")
@@ -78,25 +86,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.csv}")
     if args.plot:
         for name, policy, ck in policies:
-            for path in _plots(args, name, policy, ck, seed):
+            for path in _plots(args, name, policy, ck, args.seed):
                 print(f"wrote {path}")
     return 0
 
 
 def _write_csv(path: Path, results: dict[str, dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     fields = ["name", "policy", "scenario", *METRIC_KEYS, "episode_success_rate", "arrival_rate",
               "success_rate_ci95", "collision_rate_ci95", "avg_reward_ci95", "avg_collision_count_ci95"]
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        for name, m in results.items():
-            w.writerow({"name": name, **{k: (f"{v[0]:.6g}..{v[1]:.6g}" if isinstance(v, (tuple, list)) else v)
-                                         for k, v in m.items()}})
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    for name, m in results.items():
+        w.writerow({"name": name, **{k: (f"{v[0]:.6g}..{v[1]:.6g}" if isinstance(v, (tuple, list)) else v)
+                                     for k, v in m.items()}})
+    write_atomic(path, text.getvalue())
 
 
 def _plots(args, name: str, policy, ck: Path | None, seed: int) -> list[Path]:
     from flightgnn.evaluate import run_episodes
+    from flightgnn.metrics import summarize, title_metrics
     from flightgnn.render import plot_flight_png
     from flightgnn.scene import generate_scene
 
@@ -113,9 +122,7 @@ def _plots(args, name: str, policy, ck: Path | None, seed: int) -> list[Path]:
     stats, tracks = run_episodes(policy, scenario, 1, seed=seed, num_envs=1, record_positions=True,
                                  backend=args.backend)
     scene = generate_scene(scenario, seed=int(stats.scene_seeds[0]))
-    arrived = int(stats.arrived.sum())
-    title = (f"{name} on {scenario} seed {int(stats.scene_seeds[0])}: {arrived}/{stats.arrived.size} arrived, "
-             f"{int(stats.collisions.sum())} collisions")
+    title = f"{name} on {scenario} seed {int(stats.scene_seeds[0])}: {title_metrics(summarize(stats))}"
     out.append(plot_flight_png(scene, args.plot / f"{name}_{scenario}_trajectory.png", {name: tracks[0]}, title))
     return out
 
@@ -135,6 +142,8 @@ def plot_training_curves(csv_path: Path, png_path: Path, title: str = "") -> Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from flightgnn.render import save_figure
+
     with Path(csv_path).open() as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -152,8 +161,4 @@ def plot_training_curves(csv_path: Path, png_path: Path, title: str = "") -> Pat
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     fig.suptitle(f"{title} training ({' -> '.join(dict.fromkeys(r['scenario'] for r in rows))})")
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png_path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return png_path
+    return save_figure(fig, png_path)

@@ -10,16 +10,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flightgnn.cli import check_paths
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="a flightgnn checkpoint (.pt)")
-    p.add_argument("--out", type=Path, required=True, help="where to write the .onnx model")
+    p.add_argument("--out", type=Path, required=True,
+                   help="where to write the .onnx model (missing folders are created)")
     p.add_argument("--world", type=Path, help="world TOML the policy was trained in (default: the preset)")
     p.add_argument("--seed", type=int, default=0, help="seed of the verification observations")
     p.add_argument("--tolerance", type=float, default=1e-5, help="max |onnxruntime - torch| allowed")
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["checkpoint", "world"], write_parents=["out"])
     from flightgnn.config import load_world
     from flightgnn.export import export_onnx
 

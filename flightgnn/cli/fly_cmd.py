@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flightgnn.cli import check_paths
 from flightgnn.config import SCENARIOS
 from flightgnn.controllers import CONTROLLERS
 
@@ -17,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, help="fly a trained policy instead of the controller")
     p.add_argument("--episodes", type=int, default=20, help="seeded episodes to fly (default: %(default)s)")
     p.add_argument("--seed", type=int, default=None, help="first scene seed (default: the evaluation seeds)")
-    p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"))
+    p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"), help="physics backend")
     p.add_argument("--num-envs", type=int, default=50, help="scenes stepped together")
     p.add_argument("--json", type=Path, help="write the metrics as JSON")
 
@@ -34,6 +35,7 @@ def make_policy(controller: str, checkpoint: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["checkpoint"], write=["json"])
     from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
     from flightgnn.metrics import format_table, write_json
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flightgnn.cli import check_paths
 from flightgnn.config import SCENARIOS
 
 
@@ -12,14 +13,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="hard", help=f"one of {list(SCENARIOS)} or a scenario .toml")
     p.add_argument("--seed", type=int, default=0, help="seed of the (first) scene")
     p.add_argument("--count", type=int, default=1, help="number of scenes (seeds seed, seed+1, ...)")
-    p.add_argument("--out", type=Path, help="output .xml file (with --count > 1: a directory)")
-    p.add_argument("--preview", type=Path, help="write a PNG picture of the (first) scene")
+    p.add_argument("--out", type=Path,
+                   help="output .xml file (with --count > 1: a folder); missing folders are created")
+    p.add_argument("--preview", type=Path, help="write a PNG picture of the (first) scene (its folder must exist)")
     p.add_argument("--check", type=Path, metavar="SCENE_XML", help="validate a scene file and exit")
     p.add_argument("--num-obstacles", type=int, help="override the scenario's obstacle count")
     p.add_argument("--num-uavs", type=int, help="override the scenario's UAV count")
 
 
 def run(args: argparse.Namespace) -> int:
+    batch = args.count > 1  # --out is then a folder
+    check_paths(args, read=["check"], write=["preview"], write_parents=[] if batch else ["out"],
+                write_dirs=["out"] if batch else [])
     from flightgnn.render import render_scene_png
     from flightgnn.scene import check_scene_file, generate_scene
 

@@ -19,12 +19,13 @@ import dataclasses
 import json
 from pathlib import Path
 
+from flightgnn.cli import check_paths
 from flightgnn.config import SCENARIOS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", default="ec-informappo",
-                   choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"))
+                   choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"), help="algorithm to train")
     p.add_argument("--scenario", default="hard", help="scenario without curriculum: easy | medium | hard | a .toml")
     p.add_argument("--curriculum", nargs="?", const="cl", default=None, metavar="NAME",
                    help="easy -> medium -> hard; NAME picks presets/curriculum_NAME.toml (default: cl, 3M/2M budgets)")
@@ -35,12 +36,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt (same config)")
     p.add_argument("--config", default=None,
                    help="hyper-parameter TOML (default: presets/train.toml; rmaddpg/rmatd3: presets/offpolicy.toml)")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None, help="training seed (default: the preset's, 0)")
+    p.add_argument("--num-envs", type=int, default=None, help="scenes stepped together (default: the preset's, 80)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default from the preset: 2)")
     p.add_argument("--checkpoint-every", default=None, help="environment steps between checkpoints (e.g. 100k)")
+    p.add_argument("--distill-rounds", type=int, default=None,
+                   help="DAgger rounds of the preset's [distill] table (default: the preset's); with --resume, more "
+                        "rounds continue a run whose distillation has ended")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
-    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard logs (progress.csv is always written)")
 
 
 def _stages(args):
@@ -79,6 +83,7 @@ def _saved_algo(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["config"], write_dirs=["out"])
     from flightgnn.nets import OFFPOLICY_ALGOS
     from flightgnn.train import TrainConfig, load_train_config, parse_steps, train
 
@@ -99,6 +104,10 @@ def run(args: argparse.Namespace) -> int:
               f"total {cfg.total_steps:,} steps)")
     else:
         cfg = load_train_config(args.algo, _stages(args), args.config, **overrides)
+    if args.distill_rounds is not None:
+        if cfg.distill is None:
+            raise ValueError("--distill-rounds needs a config with a [distill] table (e.g. presets/train_distill.toml)")
+        cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=args.distill_rounds))
     stages = " -> ".join(f"{s.scenario}" + (f" {s.steps:,}" if s.steps else "") for s in cfg.stages)
     print(f"train {cfg.algo}: {stages}; {cfg.total_steps:,} steps, {cfg.num_envs} envs x {cfg.rollout_steps} "
           f"steps per update; out {args.out}", flush=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flightgnn.cli import check_paths
 from flightgnn.config import SCENARIOS
 from flightgnn.controllers import CONTROLLERS
 
@@ -12,14 +13,15 @@ from flightgnn.controllers import CONTROLLERS
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="hard", help=f"one of {list(SCENARIOS)} or a scenario .toml")
     p.add_argument("--episodes", type=int, default=200, help="closed-loop (and open-loop) episodes")
-    p.add_argument("--open-loop-episodes", type=int, default=None, help="default: --episodes")
+    p.add_argument("--open-loop-episodes", type=int, default=None, help="open-loop episodes (default: --episodes)")
     p.add_argument("--checkpoint", type=Path, help="fly a trained policy instead of the controller")
-    p.add_argument("--controller", default="greedy", choices=CONTROLLERS)
+    p.add_argument("--controller", default="greedy", choices=CONTROLLERS, help="scripted controller to fly")
     p.add_argument("--seed", type=int, default=None, help="first scene seed (default: the evaluation seeds)")
     p.add_argument("--num-envs", type=int, default=50, help="scenes stepped together")
     p.add_argument("--contact-trials", type=int, default=100, help="head-on contacts per kind; 0 skips")
-    p.add_argument("--json", type=Path, help="write the report as JSON")
-    p.add_argument("--plot", type=Path, help="write a PNG overlaying one episode from both simulators")
+    p.add_argument("--json", type=Path, help="write the report as JSON (its folder must exist)")
+    p.add_argument("--plot", type=Path,
+                   help="write a PNG overlaying one episode from both simulators (its folder must exist)")
 
 
 def make_policy(controller: str, checkpoint: Path | None):
@@ -34,6 +36,7 @@ def make_policy(controller: str, checkpoint: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    check_paths(args, read=["checkpoint"], write=["json", "plot"])
     from flightgnn.evaluate import EVAL_SEED_BASE
     from flightgnn.metrics import write_json
     from flightgnn.twin import format_report, twin_check

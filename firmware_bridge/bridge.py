@@ -35,7 +35,6 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import select
 import signal
 import threading
 import time
@@ -47,7 +46,7 @@ from firmware_bridge.config import BridgeConfig, VehicleConfig
 from firmware_bridge.flightlog import LOG_VERSION, FlightLogWriter
 from firmware_bridge.frames import VehicleFrame
 from firmware_bridge.link import LinkError, MavLink, mavlink_dialect, read_signing_key
-from firmware_bridge.timebase import ScaledClock
+from firmware_bridge.timebase import ScaledClock, clock_for
 from flightgnn.config import WorldConfig, load_world
 from flightgnn.dynamics import control_step, velocity_after
 from flightgnn.geometry import NUM_WALLS
@@ -140,13 +139,18 @@ class BridgeReport:
 
 
 class Bridge:
-    """The daemon. `run()` blocks until max_steps, `stop()`, or SIGTERM/SIGINT (with signal handlers)."""
+    """The daemon. `run()` blocks until max_steps, `stop()`, or SIGTERM/SIGINT (with signal handlers).
 
-    def __init__(self, config: BridgeConfig, *, policy=None, world: WorldConfig | None = None):
+    clock: the vehicle time to run on (default: a ScaledClock at config.time_scale); an endpoint in the same
+    process may share a `timebase.PacedClock` with it.
+    """
+
+    def __init__(self, config: BridgeConfig, *, policy=None, world: WorldConfig | None = None,
+                 clock: ScaledClock | None = None):
         self.config = config
         self.world = world or load_world(config.world)
         self._m = mavlink_dialect()
-        self.clock = ScaledClock(config.time_scale)
+        self.clock = clock_for(config.time_scale, clock)
         self.scene: Scene = load_scene(config.scene)
         if policy is None:
             from firmware_bridge.policy_runtime import OnnxPolicy
@@ -238,28 +242,27 @@ class Bridge:
 
     # ------------------------------------------------------------------ main loop
     def _loop(self) -> str:
-        files = [v.link for v in self.vehicles]
         setup_deadline = self.clock.now() + self.config.setup_timeout_s
-        while not self._stop_event.is_set():
-            now = self.clock.now()
-            self.poll_links(now)
-            self._housekeeping(now)
-            if self._active_since_s is None:
-                self._setup(now)
-                if all(v.phase is Phase.READY for v in self.vehicles):
-                    self._activate(now)
-                elif now > setup_deadline:
-                    raise BridgeError("setup timed out after {:.0f} s: {}".format(
-                        self.config.setup_timeout_s, ", ".join(f"{v.cfg.name} in {v.phase.value}"
-                                                              f"{' (' + v.last_statustext + ')' if v.last_statustext else ''}"
-                                                              for v in self.vehicles if v.phase is not Phase.READY)))
-            elif self._step_due(now):
-                self._control_step(now)
-                if self.config.max_steps and self.steps >= self.config.max_steps:
-                    return f"max_steps ({self.config.max_steps}) reached"
-            wait = self._next_wakeup(now) - self.clock.now()
-            if wait > 0:
-                select.select(files, [], [], self.clock.wall(wait))
+        with self.clock.loop([v.link for v in self.vehicles]) as loop:
+            while not self._stop_event.is_set():
+                now = self.clock.now()
+                self.poll_links(now)
+                self._housekeeping(now)
+                if self._active_since_s is None:
+                    self._setup(now)
+                    if all(v.phase is Phase.READY for v in self.vehicles):
+                        self._activate(now)
+                    elif now > setup_deadline:
+                        raise BridgeError("setup timed out after {:.0f} s: {}".format(
+                            self.config.setup_timeout_s, ", ".join(
+                                f"{v.cfg.name} in {v.phase.value}"
+                                f"{' (' + v.last_statustext + ')' if v.last_statustext else ''}"
+                                for v in self.vehicles if v.phase is not Phase.READY)))
+                elif self._step_due(now):
+                    self._control_step(now)
+                    if self.config.max_steps and self.steps >= self.config.max_steps:
+                        return f"max_steps ({self.config.max_steps}) reached"
+                loop.wait(self._next_wakeup(now))
         return self._stop_reason or "stopped"
 
     def _next_wakeup(self, now: float) -> float:

@@ -11,8 +11,10 @@ What `flightgnn demo --bridge` runs, as a checklist:
     score      the endpoint's own scoring of the flight (exact contacts, the environment's reward), as
                the metrics dict of DESIGN §9, plus the bridge's latency and hold counters
 
-Bounded in wall time (`timeout_s`: the bridge is stopped and holds every vehicle), every socket and
-thread closed on return or error. Imports numpy, onnxruntime, pymavlink, matplotlib — never torch.
+Endpoint and bridge share one `timebase.PacedClock`: on a busy machine the flight slows down instead of
+being flown late, so its score does not depend on the machine's load. Bounded in wall time (`timeout_s`:
+the bridge is stopped and holds every vehicle), every socket and thread closed on return or error.
+Imports numpy, onnxruntime, pymavlink, matplotlib — never torch.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from firmware_bridge.endpoint import EndpointConfig, SimulatedEndpoint
 from firmware_bridge.flightlog import flight_tracks
 from firmware_bridge.policy_runtime import OnnxPolicy
 from firmware_bridge.scripted_policy import write_greedy_policy
+from firmware_bridge.timebase import PacedClock
 from flightgnn.config import load_world
 from flightgnn.metrics import title_metrics
 from flightgnn.scene import Scene, generate_scene
@@ -90,8 +93,9 @@ def _fly(scene: Scene, scene_path: Path, policy_path: Path, folder: Path, num_ve
          timeout_s: float) -> tuple[BridgeReport, dict]:
     """Endpoint + bridge for one episode; (bridge report, endpoint metrics). Everything closed on return."""
     world = load_world()
+    clock = PacedClock(time_scale)
     endpoint = SimulatedEndpoint(scene, num_vehicles, EndpointConfig(base_port=0, time_scale=time_scale,
-                                                                 boot_delay_s=BOOT_DELAY_S), world)
+                                                                 boot_delay_s=BOOT_DELAY_S), world, clock)
     try:
         config = bridge_config_from_dict(
             {"bridge": {"scene": str(scene_path), "policy": str(policy_path), "time_scale": time_scale,
@@ -99,7 +103,7 @@ def _fly(scene: Scene, scene_path: Path, policy_path: Path, folder: Path, num_ve
                         "flight_log": str(folder / "flight.jsonl")},
              "vehicle": endpoint.vehicle_specs()},
             base_dir=folder, source="demo bridge config")
-        bridge = Bridge(config, world=world)
+        bridge = Bridge(config, world=world, clock=clock)
         endpoint.start()
         watchdog = threading.Timer(timeout_s, bridge.stop, args=(f"demo time limit ({timeout_s:g} s)",))
         watchdog.daemon = True
@@ -108,16 +112,16 @@ def _fly(scene: Scene, scene_path: Path, policy_path: Path, folder: Path, num_ve
             report = bridge.run(install_signal_handlers=threading.current_thread() is threading.main_thread())
         finally:
             watchdog.cancel()
-        _wait_scored(endpoint, world.time.episode_steps, wall_s=4 * config.control_period_s / time_scale)
+        _wait_scored(endpoint, world.time.episode_steps, within_s=4 * config.control_period_s)
         return report, endpoint.metrics()
     finally:
         endpoint.stop()
 
 
-def _wait_scored(endpoint: SimulatedEndpoint, episode_steps: int, wall_s: float) -> None:
-    """Let the endpoint score the last control step(s) the bridge commanded (bounded)."""
-    deadline = time.monotonic() + wall_s
-    while time.monotonic() < deadline and endpoint.snapshot()["scored_steps"].min() < episode_steps:
+def _wait_scored(endpoint: SimulatedEndpoint, episode_steps: int, within_s: float) -> None:
+    """Let the endpoint score the last control step(s) the bridge commanded (within_s vehicle seconds)."""
+    deadline = endpoint.clock.now() + within_s
+    while endpoint.clock.now() < deadline and endpoint.snapshot()["scored_steps"].min() < episode_steps:
         time.sleep(0.01)
 
 

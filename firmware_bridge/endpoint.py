@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import logging
 import math
-import select
 import threading
 from dataclasses import dataclass, field
 
@@ -40,7 +39,7 @@ from firmware_bridge import fleet_sim
 from firmware_bridge.fleet_sim import FleetSim, MotionConfig
 from firmware_bridge.frames import enu_to_ned, ned_to_enu
 from firmware_bridge.link import MavLink, mavlink_dialect
-from firmware_bridge.timebase import ScaledClock
+from firmware_bridge.timebase import ScaledClock, clock_for
 from flightgnn.config import WorldConfig, load_world
 from flightgnn.metrics import summarize
 from flightgnn.scene import Scene
@@ -144,16 +143,20 @@ class _Vehicle:
 
 
 class SimulatedEndpoint:
-    """N simulated autopilots on one scene, run by one thread (`start`/`stop`, or a `with` block)."""
+    """N simulated autopilots on one scene, run by one thread (`start`/`stop`, or a `with` block).
+
+    clock: the vehicle time to run on (default: a ScaledClock at config.time_scale); a bridge in the same
+    process may share a `timebase.PacedClock` with it.
+    """
 
     def __init__(self, scene: Scene, num_vehicles: int | None = None, config: EndpointConfig | None = None,
-                 world: WorldConfig | None = None):
+                 world: WorldConfig | None = None, clock: ScaledClock | None = None):
         self.config = config or EndpointConfig()
         self.world = world or load_world()
         self.scene = scene
         self.sim = FleetSim(scene, self.world, num_vehicles, self.config.motion)
         self._dialect = mavlink_dialect()
-        self.clock = ScaledClock(self.config.time_scale)
+        self.clock = clock_for(self.config.time_scale, clock)
         self.flavor = FLAVORS[self.config.autopilot]
         self.component_id = self.config.component_id
         self._lock = threading.RLock()
@@ -262,30 +265,30 @@ class SimulatedEndpoint:
         links = [v.link for v in self.vehicles]
         by_link = {id(v.link): v for v in self.vehicles}
         readable: list = links
-        while not self._stop.is_set():
-            now = self.clock.now()
-            with self._lock:
-                for link in readable:
-                    v = by_link[id(link)]
-                    for message in link.receive():
-                        self._handle(v, message)
-                steps = 0
-                while self.sim.t_s + h <= now and steps < 100:
-                    self.sim.substep()
-                    steps += 1
-                if self.sim.t_s + h <= now:  # more than 100 steps behind: drop the time, count it
-                    self.overruns += 1
-                    self.sim.t_s = now
-                if steps:
-                    self._check_setpoint_timeouts()
-                    self._send_due()
-            wait = self.clock.wall(self.sim.t_s + h - self.clock.now())
-            try:
-                readable = select.select(links, [], [], wait)[0]
-            except (OSError, ValueError):
-                if self._stop.is_set():
-                    break
-                raise
+        with self.clock.loop(links) as loop:
+            while not self._stop.is_set():
+                now = self.clock.now()
+                with self._lock:
+                    for link in readable:
+                        v = by_link[id(link)]
+                        for message in link.receive():
+                            self._handle(v, message)
+                    steps = 0
+                    while self.sim.t_s + h <= now and steps < 100:
+                        self.sim.substep()
+                        steps += 1
+                    if self.sim.t_s + h <= now:  # more than 100 steps behind: drop the time, count it
+                        self.overruns += 1
+                        self.sim.t_s = now
+                    if steps:
+                        self._check_setpoint_timeouts()
+                        self._send_due()
+                try:
+                    readable = loop.wait(self.sim.t_s + h)
+                except (OSError, ValueError):
+                    if self._stop.is_set():
+                        break
+                    raise
 
     def _check_setpoint_timeouts(self) -> None:
         """ArduCopter: GUIDED velocity/acceleration targets expire after GUID_TIMEOUT (stop and hold).

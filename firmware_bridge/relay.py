@@ -4,23 +4,26 @@
 bridge, `udpout:127.0.0.1:<relay port>`) talks through it. Each datagram, in either direction, is dropped
 with probability `loss`, delayed by `delay_s` while a delay burst is on (order is kept), or dropped during
 a blackout of that pair. `inject_garbage` sends random bytes to either side. Optionally every forwarded
-datagram is recorded (direction, bytes) so a test can decode what the bridge really sent. Times are wall
-seconds. One thread, `start()`/`stop()` or a `with` block.
+datagram is recorded (direction, bytes) so a test can decode what the bridge really sent. Times are seconds
+of `clock`: wall seconds by default, vehicle seconds on the `timebase.PacedClock` of a flight in this
+process (then the relay is one of the loops that clock waits for). One thread, `start()`/`stop()` or a
+`with` block.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
-import select
 import socket
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.timebase import ScaledClock
+
 TO_SERVER, TO_CLIENT = "to_server", "to_client"
+_POLL_S = 0.05  # seconds (of the clock) between two looks at stop()
 
 
 @dataclass
@@ -34,10 +37,11 @@ class _Pair:
 
 class LossyRelay:
     def __init__(self, server_addrs: list[tuple[str, int]], *, loss: float = 0.0, seed: int = 0,
-                 record: bool = False, host: str = "127.0.0.1"):
+                 record: bool = False, host: str = "127.0.0.1", clock: ScaledClock | None = None):
         if not 0.0 <= loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {loss}")
         self.loss = loss
+        self.clock = clock or ScaledClock()
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self.pairs: list[_Pair] = []
@@ -69,12 +73,12 @@ class LossyRelay:
     def delay_burst(self, delay_s: float, duration_s: float) -> None:
         """Delay every datagram by `delay_s` for the next `duration_s` seconds."""
         with self._lock:
-            self._delay_s, self._delay_until = delay_s, time.monotonic() + duration_s
+            self._delay_s, self._delay_until = delay_s, self.clock.now() + duration_s
 
     def blackout(self, index: int, duration_s: float) -> None:
         """Drop everything of pair `index`, both ways, for `duration_s` seconds."""
         with self._lock:
-            self.pairs[index].blackout_until = time.monotonic() + duration_s
+            self.pairs[index].blackout_until = self.clock.now() + duration_s
 
     def inject_garbage(self, index: int, direction: str, size: int = 64) -> None:
         """Random bytes to the server (direction TO_SERVER) or to the client (TO_CLIENT) of pair `index`.
@@ -116,19 +120,19 @@ class LossyRelay:
         for i, p in enumerate(self.pairs):
             sockets[p.listen] = (i, TO_SERVER)
             sockets[p.upstream] = (i, TO_CLIENT)
-        while not self._stop.is_set():
-            now = time.monotonic()
-            timeout = 0.05
-            if self._queue:
-                timeout = max(0.0, min(timeout, self._queue[0][0] - now))
-            try:
-                readable = select.select(list(sockets), [], [], timeout)[0]
-            except (OSError, ValueError):
-                return
-            for sock in readable:
-                i, direction = sockets[sock]
-                self._receive(sock, i, direction)
-            self._flush(time.monotonic())
+        with self.clock.loop(list(sockets)) as loop:
+            while not self._stop.is_set():
+                until = self.clock.now() + _POLL_S
+                if self._queue:
+                    until = min(until, self._queue[0][0])
+                try:
+                    readable = loop.wait(until)
+                except (OSError, ValueError):
+                    return
+                for sock in readable:
+                    i, direction = sockets[sock]
+                    self._receive(sock, i, direction)
+                self._flush(self.clock.now())
 
     def _receive(self, sock: socket.socket, i: int, direction: str) -> None:
         pair = self.pairs[i]
@@ -137,7 +141,7 @@ class LossyRelay:
                 data, addr = sock.recvfrom(65535)
             except (BlockingIOError, OSError):
                 return
-            now = time.monotonic()
+            now = self.clock.now()
             if direction == TO_SERVER:
                 pair.client_addr = addr
                 out, dest = pair.upstream, pair.server_addr

@@ -1,5 +1,5 @@
-"""Shared fixtures: the world of DESIGN §3, hand-built scenes, a BatchedEnv that flies them, and the
-scripts under tools/ as modules (`load_tool`).
+"""Shared fixtures: the world of DESIGN §3, hand-built scenes, a BatchedEnv that flies them, the scripts
+under tools/ as modules (`load_tool`), and a bound on a block's CPU time (`bounded_cpu`).
 
 BatchedEnv has no public "fly this scene" entry point; `hand_env` swaps the env's `scenes` attribute (a
 `SceneSource`) for `FixedScenes`, a duck-typed stand-in that hands out the given scenes in order, so the
@@ -8,7 +8,9 @@ normal reset path (`physics.set_scenes`, obstacle tables, targets) loads them.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +37,21 @@ def load_tool():
         return mod
 
     return load
+
+
+@pytest.fixture(scope="session")
+def bounded_cpu():
+    """bounded_cpu(seconds, what): a `with` block that must spend under `seconds` of this thread's CPU time,
+    a bound on its work that holds however busy the machine is (wall time would count the other jobs too)."""
+
+    @contextlib.contextmanager
+    def bound(seconds: float, what: object = "the block"):
+        t0 = time.thread_time()
+        yield
+        used = time.thread_time() - t0
+        assert used < seconds, f"{what}: {used:.1f} s of CPU time, bound {seconds} s"
+
+    return bound
 
 
 class FixedScenes:

@@ -1,7 +1,10 @@
 """Helpers of the MAVLink tests (test_endpoint, test_bridge): real UDP sockets on 127.0.0.1, bounded waits.
 
-`EASY_SEED` is an easy scene on which the greedy law brings all five UAVs to their targets in the
-environment (seed 16: all arrive, one collision), so the bridge tests have a policy that can succeed.
+Flights in one process run on a `PacedClock` shared by endpoint, relay and bridge, so a busy machine slows
+a flight down instead of failing it, and every wait here is bounded in that clock's vehicle seconds (with
+a wall limit only against a clock that stopped). `EASY_SEED` is an easy scene on which the greedy law
+brings all five UAVs to their targets in the environment (seed 16: all arrive, one collision), so the
+bridge tests have a policy that can succeed.
 """
 
 from __future__ import annotations
@@ -15,10 +18,13 @@ from firmware_bridge.config import bridge_config_from_dict
 from firmware_bridge.endpoint import EndpointConfig, SimulatedEndpoint
 from firmware_bridge.link import MavLink, mavlink_dialect
 from firmware_bridge.scripted_policy import write_greedy_policy
+from firmware_bridge.timebase import ScaledClock
 from flightgnn.scene import generate_scene
 
 EASY_SEED = 16
-TIME_SCALE = 4.0  # vehicle seconds per wall second in the flight tests
+TIME_SCALE = 4.0  # vehicle seconds per wall second in the flight tests (idle; slower when the machine is busy)
+POLL_S = 0.02  # vehicle seconds between two looks at a condition
+WALL_LIMIT_S = 300.0  # no wait outlasts this, even on a clock that stopped (a loop that never came back)
 
 
 def easy_scene(tmp_path: Path, seed: int = EASY_SEED):
@@ -31,10 +37,10 @@ def greedy_onnx(tmp_path: Path) -> Path:
     return write_greedy_policy(tmp_path / "greedy.onnx")
 
 
-def start_endpoint(scene, n=None, **config) -> SimulatedEndpoint:
+def start_endpoint(scene, n=None, clock=None, **config) -> SimulatedEndpoint:
     config.setdefault("base_port", 0)
-    config.setdefault("time_scale", TIME_SCALE)
-    return SimulatedEndpoint(scene, n, EndpointConfig(**config)).start()
+    config.setdefault("time_scale", clock.time_scale if clock is not None else TIME_SCALE)
+    return SimulatedEndpoint(scene, n, EndpointConfig(**config), clock=clock).start()
 
 
 def bridge_config(scene_path: Path, policy_path: Path, specs: list[dict], tmp_path: Path, signing: dict | None = None,
@@ -52,8 +58,8 @@ def bridge_config(scene_path: Path, policy_path: Path, specs: list[dict], tmp_pa
 class BridgeThread:
     """Bridge.run() in a thread; `join()` returns its report or re-raises its error."""
 
-    def __init__(self, config, policy=None):
-        self.bridge = Bridge(config, policy=policy)
+    def __init__(self, config, policy=None, clock=None):
+        self.bridge = Bridge(config, policy=policy, clock=clock)
         self.report = None
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -73,32 +79,53 @@ class BridgeThread:
         return self._thread.is_alive()
 
     def join(self, timeout_s: float):
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
+        """run()'s report (or its error re-raised) within `timeout_s` vehicle seconds."""
+        try:
+            wait_for(lambda: not self.alive, timeout_s, self.bridge.clock, what="the bridge to finish")
+        except AssertionError:
             self.bridge.stop("test timeout")
             self._thread.join(5.0)
-            raise AssertionError(f"bridge did not finish within {timeout_s} s")
+            raise
         if self.error is not None:
             raise self.error
         return self.report
 
 
-def wait_for(predicate, timeout_s: float, poll_s: float = 0.02, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+def wait_for(predicate, timeout_s: float, clock, what: str = "condition", loop=None):
+    """predicate()'s first true value, within `timeout_s` vehicle seconds of `clock`.
+
+    loop: the caller's own loop on that clock (a Client that takes part in it); without one the caller
+    only watches, sleeping in wall time between looks."""
+    deadline, wall_deadline = clock.now() + timeout_s, time.monotonic() + WALL_LIMIT_S
+    while True:
         value = predicate()
         if value:
             return value
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        now = clock.now()
+        if now >= deadline:
+            raise AssertionError(f"timed out after {timeout_s} s (vehicle time) waiting for {what}")
+        if time.monotonic() > wall_deadline:
+            raise AssertionError(f"{WALL_LIMIT_S} s of wall time waiting for {what}: the clock stopped at {now:.2f} s")
+        if loop is not None:
+            loop.wait(min(deadline, now + POLL_S))
+        else:
+            time.sleep(clock.wall(POLL_S))
 
 
 class Client:
-    """A raw MAVLink client (a GCS or an attacker) on one endpoint port, for protocol tests."""
+    """A raw MAVLink client (a GCS or an attacker) on one endpoint port, for protocol tests.
 
-    def __init__(self, port: int, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None):
+    clock: the endpoint's PacedClock for a client that is one side of the protocol: from here to close()
+    the calling thread takes part in that clock (vehicle time waits for it, as for the endpoint), so it must
+    wait only through `wait` / `wait_for` and be closed before the endpoint stops. None: wall time, and
+    the client never holds the clock back (an attacker beside a flight)."""
+
+    def __init__(self, port: int, sysid: int = 255, compid: int = 190, signing_key: bytes | None = None,
+                 clock=None):
         self.link = MavLink(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=compid,
                             signing_key=signing_key, link_id=7)
+        self.clock = clock if clock is not None else ScaledClock()
+        self.loop = self.clock.loop([self.link])
         self.m = mavlink_dialect()
         self.inbox: list = []
         # a UDP server learns its peers from what they send: say hello (as a GCS) first
@@ -108,15 +135,24 @@ class Client:
         self.inbox += self.link.receive()
         return self.inbox
 
-    def wait(self, kind: str, timeout_s: float = 2.0, cond=lambda m: True):
-        def find():
+    def wait_for(self, predicate, timeout_s: float, what: str = "condition"):
+        """`wait_for` on this client's clock, as one of its loops (timeout in vehicle seconds); what arrives
+        meanwhile goes to the inbox (an unread link would wake the loop at once, again and again)."""
+        def look():
             self.pump()
+            return predicate()
+
+        return wait_for(look, timeout_s, self.clock, what, loop=self.loop)
+
+    def wait(self, kind: str, timeout_s: float = 2.0, cond=lambda m: True):
+        """The first message of `kind` (that meets `cond`) within `timeout_s` vehicle seconds."""
+        def find():
             for i, msg in enumerate(self.inbox):
                 if msg.get_type() == kind and cond(msg):
                     return self.inbox.pop(i)
             return None
 
-        return wait_for(find, timeout_s, what=kind)
+        return self.wait_for(find, timeout_s, what=kind)
 
     def command(self, target_sysid: int, command: int, *params: float, target_compid: int = 1, timeout_s=2.0):
         params = list(params) + [0.0] * (7 - len(params))
@@ -136,4 +172,5 @@ class Client:
         self.link._conn.port.sendto(buf, address)  # a raw datagram, outside the link's peer
 
     def close(self):
+        self.loop.close()
         self.link.close()

@@ -1,8 +1,10 @@
 """The bridge daemon against the simulated endpoint, over real UDP sockets on 127.0.0.1 (DESIGN §8).
 
-Flights run 4x faster than real time (both sides share the time scale) and are bounded by max_steps and
-join timeouts. A greedy policy (written as an ONNX graph, no torch) flies an easy scene on which greedy
-reaches every target in the environment.
+Flights run 4x faster than real time on one PacedClock shared by endpoint, relay and bridge (on a busy
+machine they slow down instead of failing), bounded by max_steps and join timeouts in vehicle seconds; the
+one flight with the bridge in another process runs both sides on wall-scaled clocks and asserts only what
+does not depend on their timing. A greedy policy (written as an ONNX graph, no torch) flies an easy scene
+on which greedy reaches every target in the environment.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import socket
 import sys
 import time
 from pathlib import Path
@@ -25,6 +28,7 @@ from firmware_bridge.flightlog import flight_metrics, read_flight_log
 from firmware_bridge.frames import enu_to_ned
 from firmware_bridge.link import mavlink_dialect
 from firmware_bridge.relay import TO_CLIENT, TO_SERVER, LossyRelay
+from firmware_bridge.timebase import PacedClock
 from flightgnn.dynamics import velocity_after
 from flightgnn.metrics import METRIC_KEYS
 
@@ -56,6 +60,21 @@ def flight(tmp_path):
     """scene, its path, and the greedy ONNX policy."""
     scene, scene_path = easy_scene(tmp_path)
     return scene, scene_path, greedy_onnx(tmp_path)
+
+
+@pytest.fixture
+def clock():
+    """The flight's clock: endpoint, relay and bridge in this process share it."""
+    return PacedClock(TIME_SCALE)
+
+
+def relayed(ep, clock=None, **relay):
+    """A LossyRelay in front of every vehicle of `ep`, and the vehicle specs that talk through it."""
+    relay = LossyRelay([("127.0.0.1", p) for p in ep.ports], clock=clock, **relay).start()
+    specs = ep.vehicle_specs()
+    for spec, port in zip(specs, relay.ports):
+        spec["connection"] = f"udpout:127.0.0.1:{port}"
+    return relay, specs
 
 
 def records(path, kind):
@@ -154,28 +173,25 @@ def test_example_config_loads():
 # ----------------------------------------------------------------------------------------------- wire format
 
 
-def _exit_holds_relayed(relay, count: int = 3) -> bool:
-    up = decode(d for i, direction, d in list(relay.recorded) if i == 0 and direction == TO_SERVER)
+def _exit_holds_relayed(relay, vehicle: int = 0, count: int = 3) -> bool:
+    up = decode(d for i, direction, d in list(relay.recorded) if i == vehicle and direction == TO_SERVER)
     sp = [x for x in up if x.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     return len(sp) >= count and all(x.type_mask == TYPE_MASK_VELOCITY for x in sp[-count:])
 
 
 @pytest.mark.parametrize("mode", ["accel", "velaccel"])
-def test_setpoints_on_the_wire(tmp_path, flight, mode):
+def test_setpoints_on_the_wire(tmp_path, flight, clock, mode):
     """Commands go to the autopilot's component from its heartbeat (7 here); setpoints carry frame 1, the
     mode's type_mask, the target ids and a_max·u in NED; mode and arming wait for the first position."""
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, 2, component_id=7, boot_delay_s=1.0)
-    relay = LossyRelay([("127.0.0.1", p) for p in ep.ports], record=True).start()
-    specs = ep.vehicle_specs()
-    for spec, port in zip(specs, relay.ports):
-        spec["connection"] = f"udpout:127.0.0.1:{port}"
+    ep = start_endpoint(scene, 2, clock=clock, component_id=7, boot_delay_s=1.0)
+    relay, specs = relayed(ep, clock, record=True)
     cfg = bridge_config(scene_path, policy_path, specs, tmp_path, max_steps=20, setpoint_mode=mode)
     u = np.array([0.5, -0.25, 0.1])
     try:
-        report = BridgeThread(cfg, policy=ConstantPolicy(u)).start().join(30.0)
+        report = BridgeThread(cfg, policy=ConstantPolicy(u), clock=clock).start().join(30.0)
         # the exit holds are the bridge's last datagrams: let the relay forward them before it stops
-        wait_for(lambda: _exit_holds_relayed(relay), 3.0, what="exit holds through the relay")
+        wait_for(lambda: _exit_holds_relayed(relay), 3.0, clock, what="exit holds through the relay")
     finally:
         relay.stop()
         ep.stop()
@@ -217,12 +233,12 @@ def test_setpoints_on_the_wire(tmp_path, flight, mode):
 # ----------------------------------------------------------------------------------------------- flights
 
 
-def test_five_vehicles_fly_to_their_targets(tmp_path, flight):
+def test_five_vehicles_fly_to_their_targets(tmp_path, flight, clock):
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, boot_delay_s=0.5)
+    ep = start_endpoint(scene, clock=clock, boot_delay_s=0.5)
     cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path, max_steps=250)
     try:
-        report = BridgeThread(cfg).start().join(40.0)
+        report = BridgeThread(cfg, clock=clock).start().join(40.0)
         metrics = ep.metrics()
     finally:
         ep.stop()
@@ -237,26 +253,22 @@ def test_five_vehicles_fly_to_their_targets(tmp_path, flight):
     assert summary["steps"] == 250
 
 
-def test_faults_hold_the_affected_vehicle_and_recover(tmp_path, flight):
+def test_faults_hold_the_affected_vehicle_and_recover(tmp_path, flight, clock):
     """10 % loss both ways, 200 ms delay bursts, garbage into every port, and one vehicle that stops
     transmitting for 3 s: the bridge keeps flying, holds that vehicle (telemetry stale, then heartbeat lost),
-    and resumes it when it is back."""
+    and resumes it when it is back. The heartbeat timeout (2.5 s at 1 Hz) takes two lost heartbeats in a
+    row, as a real link's would: one is 10 % loss, not an outage."""
     scene, scene_path, policy_path = flight
     lost = int(np.argmin(np.linalg.norm(scene.targets_m - scene.starts_m, axis=1)))  # the shortest flight
-    ep = start_endpoint(scene, boot_delay_s=0.5)
-    relay = LossyRelay([("127.0.0.1", p) for p in ep.ports], loss=0.10, seed=1).start()
-    specs = ep.vehicle_specs()
-    for spec, port in zip(specs, relay.ports):
-        spec["connection"] = f"udpout:127.0.0.1:{port}"
-    cfg = bridge_config(scene_path, policy_path, specs, tmp_path, max_steps=250, heartbeat_timeout_s=2.0,
+    ep = start_endpoint(scene, clock=clock, boot_delay_s=0.5)
+    relay, specs = relayed(ep, clock, loss=0.10, seed=1)
+    cfg = bridge_config(scene_path, policy_path, specs, tmp_path, max_steps=250, heartbeat_timeout_s=2.5,
                         command_retries=12)
     rng = np.random.default_rng(0)
-    import socket
-
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    run = BridgeThread(cfg).start()
+    run = BridgeThread(cfg, clock=clock).start()
     try:
-        wait_for(lambda: run.bridge._active_since_s is not None, 20.0, what="control start")
+        wait_for(lambda: run.bridge._active_since_s is not None, 20.0, clock, what="control start")
         t0 = ep.snapshot()["t_s"]
 
         def at(t_s):  # wait until vehicle time t0 + t_s, throwing garbage at every port meanwhile
@@ -269,12 +281,12 @@ def test_faults_hold_the_affected_vehicle_and_recover(tmp_path, flight):
                 assert run.alive
 
         at(0.5)
-        relay.delay_burst(0.2 / TIME_SCALE, 1.0 / TIME_SCALE)  # 200 ms (vehicle time) for 1 s
+        relay.delay_burst(0.2, 1.0)  # 200 ms for 1 s
         at(1.5)
         ep.silence(lost, 3.0)
         at(4.4)
         silenced = ep.snapshot()
-        relay.delay_burst(0.2 / TIME_SCALE, 1.0 / TIME_SCALE)
+        relay.delay_burst(0.2, 1.0)
         report = run.join(40.0)
         metrics = ep.metrics()
     finally:
@@ -289,20 +301,21 @@ def test_faults_hold_the_affected_vehicle_and_recover(tmp_path, flight):
     mine = [(r["event"], r.get("reason")) for r in holds if r["vehicle"] == name]
     assert ("hold", "stale_telemetry") in mine and ("hold", "heartbeat_lost") in mine
     assert mine[-2:] == [("resume", None), ("hold", "shutdown")]  # it came back and flew on
-    others = [r for r in holds if r["vehicle"] != name and r["event"] == "hold" and r["reason"] != "shutdown"]
-    assert len(others) <= 4, others  # loss and delay alone do not ground the fleet
+    # loss and delay alone do not ground the fleet: the others hold for a few steps at most (~1 % idle)
+    others_held = [h for s in records(tmp_path / "flight.jsonl", "step") for i, h in enumerate(s["hold"]) if i != lost]
+    assert sum(h is not None for h in others_held) < 0.1 * len(others_held), [h for h in others_held if h]
     assert metrics["arrival_rate"] >= 0.8 and ep.flight_stats().arrived[0, lost]
     assert sum(s["bad_data"] for s in report.link_stats.values()) > 0
     assert relay.counts["dropped"] > 50 and relay.counts["delayed"] > 0
 
 
-def test_a_dead_or_nan_policy_holds_and_recovers(tmp_path, flight):
+def test_a_dead_or_nan_policy_holds_and_recovers(tmp_path, flight, clock):
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, 2, boot_delay_s=0.5)
+    ep = start_endpoint(scene, 2, clock=clock, boot_delay_s=0.5)
     cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path, max_steps=40)
     fail = {**{k: "raise" for k in range(10, 16)}, 25: "nan"}
     try:
-        report = BridgeThread(cfg, policy=ConstantPolicy([0.1, 0.0, 0.0], fail)).start().join(30.0)
+        report = BridgeThread(cfg, policy=ConstantPolicy([0.1, 0.0, 0.0], fail), clock=clock).start().join(30.0)
     finally:
         ep.stop()
     assert report.policy_errors == 6 and report.steps == 40
@@ -313,20 +326,20 @@ def test_a_dead_or_nan_policy_holds_and_recovers(tmp_path, flight):
     assert steps[9]["accel_enu_m_s2"] == [None, None] and steps[16]["accel_enu_m_s2"][0] is not None
 
 
-def test_signed_links_ignore_spoofed_traffic(tmp_path, flight):
+def test_signed_links_ignore_spoofed_traffic(tmp_path, flight, clock):
     scene, scene_path, policy_path = flight
     key = os.urandom(32)
     (tmp_path / "key.bin").write_bytes(key)
-    ep = start_endpoint(scene, boot_delay_s=0.5, signing_key=key)
+    ep = start_endpoint(scene, clock=clock, boot_delay_s=0.5, signing_key=key)
     cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path, max_steps=250,
                         signing={"key_file": "key.bin", "link_id": 3})
-    run = BridgeThread(cfg).start()
+    run = BridgeThread(cfg, clock=clock).start()
     m = mavlink_dialect()
     attackers = [Client(ep.ports[0], sysid=255, compid=190),  # unsigned
                  Client(ep.ports[0], sysid=255, compid=190, signing_key=os.urandom(32))]  # wrong key
     spoof_ned = np.array([3.5, 3.5, -3.9])
     try:
-        wait_for(lambda: run.bridge._active_since_s is not None, 20.0, what="control start")
+        wait_for(lambda: run.bridge._active_since_s is not None, 20.0, clock, what="control start")
         bridge_addr = run.bridge.vehicles[0].link.local_address
         for k in range(40):
             for a in attackers:
@@ -357,10 +370,10 @@ def test_signed_links_ignore_spoofed_traffic(tmp_path, flight):
     assert snap["setpoints_accepted"][0] > 0
 
 
-def test_without_signing_the_same_spoofs_would_work(tmp_path, flight):
+def test_without_signing_the_same_spoofs_would_work(tmp_path, flight, clock):
     """The control case of the test above: the spoofs are effective when nothing is signed."""
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, 1, boot_delay_s=0.0)
+    ep = start_endpoint(scene, 1, clock=clock, boot_delay_s=0.0)
     cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path)
     bridge = Bridge(cfg, policy=ConstantPolicy([0, 0, 0]))
     attacker = Client(ep.ports[0])
@@ -370,57 +383,60 @@ def test_without_signing_the_same_spoofs_would_work(tmp_path, flight):
         bridge.vehicles[0].link.mav.heartbeat_send(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         spoof = m.MAVLink_local_position_ned_message(4_000_000_000, 3.5, 3.5, -3.9, 0, 0, 0)
         attacker.spoof(spoof, bridge.vehicles[0].link.local_address)
-        wait_for(lambda: bridge.poll_links() or bridge.vehicles[0].pos_enu_m is not None, 2.0)
+        wait_for(lambda: bridge.poll_links() or bridge.vehicles[0].pos_enu_m is not None, 2.0, clock)
         np.testing.assert_allclose(bridge.vehicles[0].pos_ned_m, [3.5, 3.5, -3.9], atol=1e-5)
         attacker.link.mav.set_mode_send(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)
-        wait_for(lambda: ep.snapshot()["mode"][0] == "LAND", 2.0, what="spoofed LAND")
+        wait_for(lambda: ep.snapshot()["mode"][0] == "LAND", 2.0, clock, what="spoofed LAND")
     finally:
         bridge._close_links()
         attacker.close()
         ep.stop()
 
 
+SIGTERM_SCALE = 2.0  # that bridge runs in another process: both sides on wall-scaled clocks, with margin
+
+
 def test_sigterm_holds_every_vehicle_and_exits_cleanly(tmp_path, flight):
+    """`flightgnn bridge` in its own process: on SIGTERM it sends every vehicle the velocity hold (seen on the
+    wire, through a relay), logs the exit and exits 0; the vehicles stop."""
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, 3, boot_delay_s=0.5)
+    ep = start_endpoint(scene, 3, time_scale=SIGTERM_SCALE, boot_delay_s=0.5)
+    relay, specs = relayed(ep, record=True)
     log_path = tmp_path / "flight.jsonl"
-    config = write_bridge_config(tmp_path / "bridge.toml", scene_path, policy_path, ep.vehicle_specs(),
-                                 time_scale=TIME_SCALE, flight_log=str(log_path))
+    config = write_bridge_config(tmp_path / "bridge.toml", scene_path, policy_path, specs,
+                                 time_scale=SIGTERM_SCALE, flight_log=str(log_path))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-m", "flightgnn.cli", "bridge", "--config", str(config)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for(lambda: log_path.exists() and any(r.get("event") == "control_start" for r in read_flight_log(log_path)),
-                 40.0, what="control start in the subprocess")
-        wait_for(lambda: len(records(log_path, "step")) > 20, 10.0)
+                 120.0, ep.clock, what="control start in the subprocess (its imports included)")
+        wait_for(lambda: len(records(log_path, "step")) > 20, 10.0, ep.clock, what="20 control steps")
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=15)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    try:
+        out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err[-2000:]
         assert "SIGTERM" in out
         exit_event = [r for r in records(log_path, "event") if r["event"] == "exit"][-1]
         assert exit_event["reason"] == "SIGTERM" and len(exit_event["held"]) == 3
         assert records(log_path, "summary")[-1]["exit_reason"] == "SIGTERM"
-        wait_for(lambda: all(c == "velaccel" for c in ep.snapshot()["control"]), 2.0, what="hold setpoints")
-        wait_for(lambda: np.linalg.norm(ep.snapshot()["vel_enu_m_s"], axis=1).max() < 0.2, 3.0, what="stopped")
+        wait_for(lambda: all(_exit_holds_relayed(relay, i) for i in range(3)), 5.0, ep.clock, what="exit holds")
+        wait_for(lambda: np.linalg.norm(ep.snapshot()["vel_enu_m_s"], axis=1).max() < 0.2, 10.0, ep.clock,
+                 what="stopped")
     finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        relay.stop()
         ep.stop()
 
 
-def test_px4_offboard_flight_streams_before_switching(tmp_path, flight):
+def test_px4_offboard_flight_streams_before_switching(tmp_path, flight, clock):
     scene, scene_path, policy_path = flight
-    ep = start_endpoint(scene, 2, boot_delay_s=0.5, autopilot="px4")
-    relay = LossyRelay([("127.0.0.1", p) for p in ep.ports], record=True).start()
-    specs = ep.vehicle_specs()
-    for spec, port in zip(specs, relay.ports):
-        spec["connection"] = f"udpout:127.0.0.1:{port}"
+    ep = start_endpoint(scene, 2, clock=clock, boot_delay_s=0.5, autopilot="px4")
+    relay, specs = relayed(ep, clock, record=True)
     cfg = bridge_config(scene_path, policy_path, specs, tmp_path, max_steps=120, autopilot="px4")
     try:
-        report = BridgeThread(cfg).start().join(40.0)
+        report = BridgeThread(cfg, clock=clock).start().join(40.0)
         snap = ep.snapshot()
     finally:
         relay.stop()

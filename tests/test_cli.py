@@ -4,7 +4,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -119,13 +118,12 @@ def _blocked_output_runs(tmp_path):
     ]
 
 
-def test_a_blocked_output_path_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys):
+def test_a_blocked_output_path_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys, bounded_cpu):
     for argv, blocked in _blocked_output_runs(tmp_path):
-        t0 = time.monotonic()
-        assert main(argv) == 2, argv
+        with bounded_cpu(5.0, argv):  # refused up front, not after the run
+            assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and str(blocked) in err and "Traceback" not in err, (argv, err)
-        assert time.monotonic() - t0 < 5.0, argv  # refused up front, not after the run
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bridge.toml", "file", "folder", "scene.xml"]
     assert list((tmp_path / "folder").iterdir()) == []
 
@@ -144,14 +142,13 @@ def test_outputs_documented_to_create_their_folders_do(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------- bridge --json
-def test_bridge_json_without_a_flight_log_refuses_before_connecting(tmp_path, capsys):
+def test_bridge_json_without_a_flight_log_refuses_before_connecting(tmp_path, capsys, bounded_cpu):
     """Nothing listens on the vehicle's port: had the bridge started it would wait for a heartbeat."""
     config = tmp_path / "bridge.toml"
     config.write_text(f'[bridge]\nscene = "{_scene_file(tmp_path)}"\npolicy = "missing.onnx"\n'
                       f'[[vehicle]]\nconnection = "udpout:127.0.0.1:9"\nsysid = 1\n')
-    t0 = time.monotonic()
-    assert main(["bridge", "--config", str(config), "--json", str(tmp_path / "m.json")]) == 2
-    assert time.monotonic() - t0 < 5.0
+    with bounded_cpu(5.0):
+        assert main(["bridge", "--config", str(config), "--json", str(tmp_path / "m.json")]) == 2
     err = capsys.readouterr().err
     assert "--json needs bridge.flight_log" in err and "nothing was flown" in err
     assert not (tmp_path / "m.json").exists()
@@ -167,7 +164,8 @@ def test_endpoint_writes_a_bridge_config_with_a_flight_log(tmp_path):
 # ----------------------------------------------------------------------------------- inputs, help, messages
 def test_missing_or_wrong_checkpoints_are_reported_without_importing_torch(tmp_path):
     """In a fresh interpreter: every command that takes --checkpoint refuses a missing or non-checkpoint file
-    before torch is imported (torch alone takes seconds, minutes of them on a loaded machine)."""
+    before torch is imported (torch alone takes seconds, minutes of them on a loaded machine). Each refusal
+    is bounded in the CPU time of the call, which a busy machine does not stretch."""
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
     code = f"""
 import json, sys, time
@@ -175,9 +173,9 @@ from flightgnn.cli import main
 out = []
 for ck in ({str(tmp_path / "missing.pt")!r}, {str(tmp_path / "text.pt")!r}):
     for argv in (["fly"], ["evaluate"], ["twin-check"], ["demo"], ["export-onnx", "--out", "p.onnx"]):
-        t0 = time.monotonic()
+        t0 = time.thread_time()
         rc = main(argv + ["--checkpoint", ck])
-        out.append([argv[0], rc, time.monotonic() - t0])
+        out.append([argv[0], rc, time.thread_time() - t0])
 print(json.dumps({{"runs": out, "torch": "torch" in sys.modules}}))
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)

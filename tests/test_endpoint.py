@@ -1,16 +1,23 @@
 """The simulated autopilot: its motion and scoring (fleet_sim) against the environment, and its MAVLink
-protocol (ArduCopter GUIDED rules, PX4 OFFBOARD entry and loss) over real UDP sockets on 127.0.0.1."""
+protocol (ArduCopter GUIDED rules, PX4 OFFBOARD entry and loss) over real UDP sockets on 127.0.0.1.
+
+In the protocol tests the test itself is the ground station: it shares a PacedClock with the endpoint, so
+vehicle time moves on (by more than the clock's 10 ms slack) only while the test waits, and every bound
+is in vehicle seconds, however busy the machine.
+"""
 
 import math
 
 import numpy as np
 import pytest
 
-from fb_helpers import Client, start_endpoint, wait_for
+from fb_helpers import Client, start_endpoint
 from firmware_bridge import fleet_sim
 from firmware_bridge.endpoint import COPTER_MODES, PX4_MODES
 from firmware_bridge.fleet_sim import FleetSim, MotionConfig
+from firmware_bridge.timebase import PacedClock
 from flightgnn.controllers import greedy
+from flightgnn.scene import generate_scene
 
 GUIDED = COPTER_MODES["GUIDED"]
 MASK_ACCEL, MASK_VELOCITY = 0x0C3F, 0x0DC7
@@ -84,26 +91,30 @@ def test_tracking_lag_slows_the_response(world, make_scene):
 # ----------------------------------------------------------------------------------------------- protocol
 
 
-@pytest.fixture
-def endpoint(tmp_path):
-    from flightgnn.scene import generate_scene
+def endpoint_and_client(**config):
+    """An endpoint of two vehicles at 5x real time and a ground station on vehicle 0's port, on one clock."""
+    clock = PacedClock(5.0)
+    ep = start_endpoint(generate_scene("easy", seed=3), config.pop("n", 2), clock=clock, **config)
+    return ep, Client(ep.ports[0], clock=clock)
 
-    ep = start_endpoint(generate_scene("easy", seed=3), 2, time_scale=5.0, boot_delay_s=3.0)
-    client = Client(ep.ports[0])
+
+@pytest.fixture
+def endpoint():
+    ep, client = endpoint_and_client(boot_delay_s=3.0)
     yield ep, client
-    client.close()
+    client.close()  # first: the endpoint's time must not wait for a test that has ended
     ep.stop()
 
 
 def guided_airborne(ep, client):
     m = client.m
     assert client.command(1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50_000) == m.MAV_RESULT_ACCEPTED
-    client.wait("LOCAL_POSITION_NED", 3.0)
+    client.wait("LOCAL_POSITION_NED", 5.0)  # the position estimate exists from 3 s
     assert client.command(1, m.MAV_CMD_DO_SET_MODE, 1, GUIDED) == m.MAV_RESULT_ACCEPTED
     assert client.command(1, m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m.MAV_RESULT_ACCEPTED
     alt = ep.vehicle_specs()[0]["takeoff_alt_m"]
     assert client.command(1, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == m.MAV_RESULT_ACCEPTED
-    wait_for(lambda: ep.snapshot()["control"][0] == "hold", 5.0, what="takeoff complete")
+    client.wait_for(lambda: ep.snapshot()["control"][0] == "hold", 15.0, what="takeoff complete")
     return alt
 
 
@@ -126,7 +137,7 @@ def test_heartbeat_and_refusals_before_the_position_estimate(endpoint):
     assert client.command(1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 100_000) == m.MAV_RESULT_ACCEPTED
     assert not [x for x in client.pump() if x.get_type() == "LOCAL_POSITION_NED"]
     assert client.command(1, 31337) == m.MAV_RESULT_UNSUPPORTED  # unknown command
-    wait_for(lambda: ep.snapshot()["t_s"] > 3.1, 2.0)
+    client.wait_for(lambda: ep.snapshot()["t_s"] > 3.1, 5.0)
     assert client.command(1, m.MAV_CMD_DO_SET_MODE, 1, GUIDED) == m.MAV_RESULT_ACCEPTED
     hb = client.wait("HEARTBEAT", 2.0, lambda h: h.custom_mode == GUIDED)
     assert hb.base_mode & m.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -138,7 +149,7 @@ def test_local_position_stream_and_takeoff(endpoint):
     client.pump()
     client.inbox.clear()
     t0 = ep.snapshot()["t_s"]
-    wait_for(lambda: ep.snapshot()["t_s"] > t0 + 2.0, 3.0)
+    client.wait_for(lambda: ep.snapshot()["t_s"] > t0 + 2.0, 3.0)
     samples = [x for x in client.pump() if x.get_type() == "LOCAL_POSITION_NED"]
     assert len(samples) >= 10
     span_s = (samples[-1].time_boot_ms - samples[0].time_boot_ms) / 1000.0
@@ -156,23 +167,23 @@ def test_guided_setpoint_rules(endpoint):
     # acceleration only, LOCAL_NED: 1 m/s² north -> the vehicle accelerates along ENU +y
     for _ in range(10):
         setpoint(client, MASK_ACCEL, accel=(1.0, 0.0, 0.0))
-    wait_for(lambda: snap()["vel_enu_m_s"][0][1] > 0.1, 2.0, what="northward motion")
+    client.wait_for(lambda: snap()["vel_enu_m_s"][0][1] > 0.1, 2.0, what="northward motion")
     assert snap()["control"][0] == "accel" and abs(snap()["vel_enu_m_s"][0][0]) < 1e-6
     accepted = snap()["setpoints_accepted"][0]
     # the force bit with acceleration: not supported -> stop and hold
     setpoint(client, MASK_ACCEL | 0x200, accel=(1.0, 0.0, 0.0))
-    wait_for(lambda: snap()["control"][0] == "hold", 1.0, what="hold after force bit")
+    client.wait_for(lambda: snap()["control"][0] == "hold", 1.0, what="hold after force bit")
     assert "force" in client.wait("STATUSTEXT", cond=lambda t: "stop" in t.text).text
     # an unsupported mask (position + acceleration without velocity) and an unsupported frame: hold
     for mask, frame in ((0x0C38, 1), (MASK_ACCEL, 6)):
         setpoint(client, MASK_ACCEL, accel=(0.0, 1.0, 0.0))
-        wait_for(lambda: snap()["control"][0] == "accel", 1.0)
+        client.wait_for(lambda: snap()["control"][0] == "accel", 1.0)
         setpoint(client, mask, frame=frame, accel=(0.0, 1.0, 0.0))
-        wait_for(lambda: snap()["control"][0] == "hold", 1.0, what=f"hold after mask {mask:#x} frame {frame}")
+        client.wait_for(lambda: snap()["control"][0] == "hold", 1.0, what=f"hold after mask {mask:#x} frame {frame}")
     # body frame (the copter faces north) and velocity-only are accepted
     setpoint(client, MASK_VELOCITY, frame=8, vel=(0.0, 0.5, 0.0))
-    wait_for(lambda: snap()["control"][0] == "velaccel", 1.0)
-    wait_for(lambda: abs(snap()["vel_enu_m_s"][0][0] - 0.5) < 0.05, 2.0, what="eastward 0.5 m/s")
+    client.wait_for(lambda: snap()["control"][0] == "velaccel", 1.0)
+    client.wait_for(lambda: abs(snap()["vel_enu_m_s"][0][0] - 0.5) < 0.05, 2.0, what="eastward 0.5 m/s")
     # addressed to another system or component: ignored
     before = snap()["setpoints_accepted"][0]
     setpoint(client, MASK_ACCEL, accel=(1.0, 0.0, 0.0), target=(2, 1))
@@ -182,16 +193,16 @@ def test_guided_setpoint_rules(endpoint):
     assert before > accepted
     # non-finite values: stop
     setpoint(client, MASK_ACCEL, accel=(math.nan, 0.0, 0.0))
-    wait_for(lambda: snap()["control"][0] == "hold", 1.0, what="hold after NaN")
+    client.wait_for(lambda: snap()["control"][0] == "hold", 1.0, what="hold after NaN")
 
 
 def test_guided_timeout_stops_acceleration_targets(endpoint):
     ep, client = endpoint
     guided_airborne(ep, client)
     setpoint(client, MASK_ACCEL, accel=(0.5, 0.0, 0.0))
-    wait_for(lambda: ep.snapshot()["control"][0] == "accel", 1.0)
+    client.wait_for(lambda: ep.snapshot()["control"][0] == "accel", 1.0)
     t0 = ep.snapshot()["t_s"]
-    wait_for(lambda: ep.snapshot()["control"][0] == "hold", 2.0, what="GUID_TIMEOUT stop")
+    client.wait_for(lambda: ep.snapshot()["control"][0] == "hold", 5.0, what="GUID_TIMEOUT stop")
     assert ep.snapshot()["t_s"] - t0 == pytest.approx(3.0, abs=0.3)
     assert "timeout" in client.wait("STATUSTEXT", cond=lambda t: "timeout" in t.text).text
 
@@ -199,7 +210,7 @@ def test_guided_timeout_stops_acceleration_targets(endpoint):
 def test_set_mode_message_is_acked_and_other_systems_ignored(endpoint):
     ep, client = endpoint
     m = client.m
-    wait_for(lambda: ep.snapshot()["t_s"] > 3.1, 2.0)
+    client.wait_for(lambda: ep.snapshot()["t_s"] > 3.1, 5.0)
     client.link.mav.set_mode_send(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES["LOITER"])
     ack = client.wait("COMMAND_ACK", cond=lambda a: a.command == 11)
     assert ack.result == m.MAV_RESULT_ACCEPTED and ep.snapshot()["mode"][0] == "LOITER"
@@ -209,11 +220,8 @@ def test_set_mode_message_is_acked_and_other_systems_ignored(endpoint):
     assert ep.snapshot()["mode"] == ["LOITER", "STABILIZE"]
 
 
-def test_px4_offboard_needs_a_stream_and_fails_safe_without_one(tmp_path):
-    from flightgnn.scene import generate_scene
-
-    ep = start_endpoint(generate_scene("easy", seed=3), 1, time_scale=5.0, autopilot="px4")
-    client = Client(ep.ports[0])
+def test_px4_offboard_needs_a_stream_and_fails_safe_without_one():
+    ep, client = endpoint_and_client(n=1, autopilot="px4")
     m = client.m
     try:
         hb = client.wait("HEARTBEAT", 2.0)
@@ -227,10 +235,10 @@ def test_px4_offboard_needs_a_stream_and_fails_safe_without_one(tmp_path):
             client.link.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0x0DF8, 0, 0, -1.0, 0, 0, 0, 0, 0, 0, 0, 0)
             return ep.snapshot()["pos_enu_m"][0][2] > 0.8
 
-        wait_for(climbed, 3.0, what="offboard climb")
+        client.wait_for(climbed, 6.0, what="offboard climb")
         assert ep.snapshot()["mode"][0] == "OFFBOARD"
         # the stream stops: after COM_OF_LOSS_T (1 s) PX4 fails safe to HOLD
-        wait_for(lambda: ep.snapshot()["mode"][0] == "HOLD", 2.0, what="offboard loss failsafe")
+        client.wait_for(lambda: ep.snapshot()["mode"][0] == "HOLD", 3.0, what="offboard loss failsafe")
         assert not ep.snapshot()["landed"][0]
     finally:
         client.close()

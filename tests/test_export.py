@@ -166,14 +166,15 @@ def test_cli_bad_input_exits_2_with_a_message(tmp_path, capsys):
 
 def test_bridge_demo_flies_an_easy_scene_and_scores_it(tmp_path):
     """No ONNX at the given path: the demo says so, flies the scripted greedy ONNX through the endpoint and
-    the bridge (4x real time), and returns the endpoint's metrics of the full episode."""
+    the bridge (4x real time on their shared PacedClock: slower, not worse, on a busy machine), and returns
+    the endpoint's metrics of the full episode."""
     from fb_helpers import EASY_SEED, TIME_SCALE
     from firmware_bridge.demo import run_bridge_demo
     from flightgnn.metrics import METRIC_KEYS
 
     said = []
     result = run_bridge_demo("easy", EASY_SEED, tmp_path / "absent.onnx", time_scale=TIME_SCALE,
-                             picture=tmp_path / "flight.png", timeout_s=30.0, log=said.append)
+                             picture=tmp_path / "flight.png", timeout_s=300.0, log=said.append)  # a fail-safe
     assert any("no ONNX policy at" in line and "scripted greedy" in line for line in said)
     assert result["policy"] == "scripted greedy (ONNX)" and "absent.onnx" in result["policy_note"]
     assert set(METRIC_KEYS) <= set(result) and result["episodes"] == 1 and result["uavs_per_episode"] == 5

@@ -8,7 +8,6 @@ queries and with the exact closed form, slabs and separations from the coordinat
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import fcl
 import numpy as np
@@ -218,30 +217,24 @@ def test_unknown_override_names_the_field():
         generate_scene("easy", seed=0, num_obstacle=3)
 
 
-def test_two_thousand_obstacles_fail_clearly_in_bounded_time():
-    t0 = time.perf_counter()
-    with pytest.raises(SceneError, match="num_obstacles=2000"):
+def test_two_thousand_obstacles_fail_clearly_in_bounded_time(bounded_cpu):
+    with bounded_cpu(20.0), pytest.raises(SceneError, match="num_obstacles=2000"):
         generate_scene("easy", seed=0, num_obstacles=2000)
-    assert time.perf_counter() - t0 < 20.0
 
 
-def test_fifty_uavs_in_a_tiny_arena_fail_clearly(world):
+def test_fifty_uavs_in_a_tiny_arena_fail_clearly(world, bounded_cpu):
     arena = dataclasses.replace(world.arena, low_m=(-2.0, -2.0, 0.0), high_m=(2.0, 2.0, 4.0))
     tiny = dataclasses.replace(world, arena=arena)
-    t0 = time.perf_counter()
-    with pytest.raises(SceneError, match="num_uavs=50"):
+    with bounded_cpu(20.0), pytest.raises(SceneError, match="num_uavs=50"):
         generate_scene("easy", seed=0, world=tiny, num_uavs=50)
-    assert time.perf_counter() - t0 < 20.0
 
 
-def test_too_many_uavs_for_the_slab_fail_clearly():
+def test_too_many_uavs_for_the_slab_fail_clearly(bounded_cpu):
     with pytest.raises(SceneError, match="num_uavs=100"):
         generate_scene("easy", seed=0, num_uavs=100)
     # passes the packing pre-check but not sampling: named after the retries run out
-    t0 = time.perf_counter()
-    with pytest.raises(SceneError, match="num_uavs=60"):
+    with bounded_cpu(20.0), pytest.raises(SceneError, match="num_uavs=60"):
         generate_scene("easy", seed=0, num_uavs=60, max_retries=5)
-    assert time.perf_counter() - t0 < 20.0
 
 
 @pytest.mark.parametrize(

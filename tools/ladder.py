@@ -18,7 +18,7 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     both     entropy + encoder
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
 over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
-results/ladder/<rung>__<variant>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
+results/ladder/<rung>__<variant>__<steps>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     scenario, overrides = RUNGS[rung]
     cfg = load_train_config("ec-informappo", (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                             scenario_overrides=overrides, checkpoint_every_steps=10**12, **VARIANTS[variant])
-    out = runs_dir / f"{rung}__{variant}"
+    out = runs_dir / f"{rung}__{variant}__{steps // 1000}k"
     t0 = time.perf_counter()
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     try:
@@ -109,7 +109,7 @@ def main() -> None:
         steps = parse_steps(args.steps)
         for rung in args.rungs:
             for variant in args.variants:
-                path = OUT / f"{rung}__{variant}.json"
+                path = OUT / f"{rung}__{variant}__{steps // 1000}k.json"
                 if path.exists() and not args.force:
                     print(f"{path.name}: exists (--force reruns)")
                     continue

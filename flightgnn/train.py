@@ -536,23 +536,23 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self.cfg.distill is not None and self.distill_round < self.cfg.distill.rounds:
-                self._distill(start_round=self.distill_round)
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
             self._open_env(0)
             if self.cfg.warm_start is not None:
                 self._warm_start()
-            if self.cfg.distill is not None:
-                self._distill()
-        (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
+        # the log drops what an interrupted run wrote after its checkpoint before anything is trained again
         logger = _Logs(self.out, self.use_tb, from_step=self.step)
-        bar = _bar(self.cfg.total_steps, self.step, self.progress)
-        since_ckpt, episodes, diag_rows, row = 0, [], [], {}
-        t_mark, steps_mark = time.perf_counter(), self.step
-        updates = 0
+        bar = None
         try:
+            if self.cfg.distill is not None and self.distill_round < self.cfg.distill.rounds:
+                self._distill(start_round=self.distill_round)
+            (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
+            bar = _bar(self.cfg.total_steps, self.step, self.progress)
+            since_ckpt, episodes, diag_rows, row = 0, [], [], {}
+            t_mark, steps_mark = time.perf_counter(), self.step
+            updates = 0
             # past total_steps the loop runs on to the end of the episodes under way, so that every run ends
             # on a checkpoint (checkpoints fall on episode ends)
             while ((self.step < self.cfg.total_steps or not bool(self.prev_done.all()))

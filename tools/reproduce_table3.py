@@ -225,7 +225,8 @@ def markdown(results: dict, scenarios: list[str], budget: float, seeds: list[int
         "# Table 3 (reproduction)",
         "",
         (f"Budget {budget:g} x the paper's 10M environment steps per trained run; " if any(
-            "checkpoint" not in m for m in results.values()) else "Given checkpoints only (trained steps per row); ")
+            "checkpoint" not in m and "controller" not in m for m in results.values())
+         else "Given checkpoints only (trained steps per row); ")
         + f"training seeds {seeds}; "
         f"{episodes} evaluation episodes per seed (scene seeds {EVAL_SEED_BASE}+k, the same for every "
         f"algorithm), deterministic policies. Rates in % with 95 % Wilson intervals; means ± 95 % half-width. "

@@ -8,6 +8,12 @@ normal reset path (`physics.set_scenes`, obstacle tables, targets) loads them.
 
 from __future__ import annotations
 
+import os
+
+# as the CLI does (flightgnn/cli): spinning OpenMP threads starve when other processes hold the cores; set
+# before anything imports torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import contextlib
 import importlib.util
 import time

@@ -35,6 +35,7 @@ from flightgnn.mappo import ValueNorm
 from flightgnn.metrics import EpisodeStats, summarize
 from flightgnn.observation import OBSERVATION_KEYS
 from flightgnn.reactive import obstacle_points
+from flightgnn.warm_start import bootstrapped_returns
 
 
 @dataclass(frozen=True)
@@ -138,12 +139,9 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     mine = ~by_teacher
     student_stats = None if not mine.any() else EpisodeStats(ep.returns[mine], ep.collisions[mine],
                                                                ep.arrived[mine], ep.scene_seeds[mine])
-    returns = np.zeros_like(rewards)
-    running = rewards[-1] / (1.0 - gamma)  # truncation bootstraps: the last reward taken to continue
-    returns[-1] = running
-    for t in reversed(range(t_len - 1)):
-        running = rewards[t] + gamma * running
-        returns[t] = running
+    ends = np.zeros((t_len, b), bool)
+    ends[-1] = True  # one whole episode: it ends (by truncation) after the last step
+    returns = bootstrapped_returns(rewards, ends, gamma)
     return (flat, _per_uav(labels), _per_uav(weights).astype(np.float32)), student_stats, returns, store, obs
 
 

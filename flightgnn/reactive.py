@@ -95,10 +95,11 @@ def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.nda
 
 
 def safety_filter(obs: dict[str, np.ndarray], v_des: np.ndarray, cfg: ReactiveConfig = ReactiveConfig(),
-                  world: WorldConfig | None = None) -> np.ndarray:
-    """Project desired velocities (B, N, 3) onto the braking limits of every observed point (step 4)."""
+                  world: WorldConfig | None = None, points: tuple | None = None) -> np.ndarray:
+    """Project desired velocities (B, N, 3) onto the braking limits of every observed point (step 4).
+    `points`: `obstacle_points(obs, r)` when the caller has it already."""
     world = world or load_world()
-    offset, clearance, is_uav, rel_vel = obstacle_points(obs, world.uav.radius_m)
+    offset, clearance, is_uav, rel_vel = points or obstacle_points(obs, world.uav.radius_m)
     n, _ = _unit(offset)  # (B, N, K, 3) towards the point
     margin = np.where(is_uav, cfg.uav_margin_m, cfg.margin_m)
     room = clearance - margin
@@ -159,12 +160,13 @@ class ReactiveController:
                                    cfg.arrive_gain_1_s * dist])
         v_nom = g_hat * speed[..., None]
 
-        offset, clearance, is_uav, _ = obstacle_points(obs, world.uav.radius_m)
+        points = obstacle_points(obs, world.uav.radius_m)
+        offset, clearance, is_uav, _ = points
         v_nom = v_nom + self._slide(offset, clearance, is_uav, g_hat, dist)
         v_nom = self._stall_escape(v_nom, offset, clearance, g_hat, dist)
         v_nom = v_nom + self._right_hand(obs, offset, is_uav, v)
 
-        v_cmd = safety_filter(obs, v_nom, cfg, world)
+        v_cmd = safety_filter(obs, v_nom, cfg, world, points)
         accel = world.uav.drag_1_s * v_cmd + cfg.velocity_gain_1_s * (v_cmd - v)
         return np.clip(accel / world.uav.accel_max_m_s2, -1.0, 1.0)
 

@@ -78,14 +78,21 @@ def fly_controller(env: BatchedEnv, controller: str, rounds: int, gamma: float,
             store[k][t] = obs[k]
         actions[t] = act_fn(obs)
         obs, rewards[t], ends[t], _ = env.step(actions[t])
-    returns = np.zeros_like(rewards)  # [T, B, N]
-    running = np.zeros_like(rewards[0])
-    for t in reversed(range(t_len)):
-        steady = rewards[t] / (1.0 - gamma)  # the bootstrap at a truncation: R_T = r_T / (1 - gamma)
-        running = np.where(ends[t][:, None], steady, rewards[t] + gamma * running)
-        returns[t] = running
+    returns = bootstrapped_returns(rewards, ends, gamma)
     demos = Demonstrations({k: _flat(v) for k, v in store.items()}, _flat(actions), _flat(returns))
     return demos, obs
+
+
+def bootstrapped_returns(rewards: np.ndarray, ends: np.ndarray, gamma: float) -> np.ndarray:
+    """Discounted returns-to-go (T, B, N) of rewards (T, B, N) whose episodes end (by truncation) after the
+    steps where ends (T, B) is True; there the last reward is taken to continue, R_T = r_T / (1 - gamma)."""
+    returns = np.zeros_like(rewards)
+    running = np.zeros_like(rewards[0])
+    for t in reversed(range(len(rewards))):
+        steady = rewards[t] / (1.0 - gamma)
+        running = np.where(ends[t][:, None], steady, rewards[t] + gamma * running)
+        returns[t] = running
+    return returns
 
 
 def _flat(x: np.ndarray) -> torch.Tensor:

@@ -5,6 +5,11 @@
 period) and its input/output signature against the observation builder, and refuses anything else with a
 `PolicyModelError` that says what differs. Calling it maps one observation dict (N UAVs, the output of
 `flightgnn.observation.build_observation`) to acceleration ratios (N, 3).
+
+A recurrent policy (metadata flightgnn.state_dim = H > 0: inputs + state_in, outputs + state_out) keeps
+its GRU state here, one row per vehicle (per scene and vehicle for batched calls), zeros at first; the
+caller starts a vehicle's new flight with `reset([i])` and everyone's with `reset()`. A call with a
+different (batch, vehicles) shape than the state starts from zeros.
 """
 
 from __future__ import annotations
@@ -15,7 +20,8 @@ import numpy as np
 
 from flightgnn.config import WorldConfig, load_world
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE
-from flightgnn.policy_metadata import INPUT_NAMES, KEY_ALGORITHM, OUTPUT_NAME, metadata_problems
+from flightgnn.policy_metadata import (INPUT_NAMES, KEY_ALGORITHM, KEY_STATE_DIM, OUTPUT_NAME, STATE_INPUT,
+                                       STATE_OUTPUT, metadata_problems)
 
 _INPUT_SPEC = {  # name -> (onnxruntime type, rank, static trailing dims given K)
     "ego": ("tensor(float)", 3, lambda k: (F_EGO,)),
@@ -50,19 +56,30 @@ class OnnxPolicy:
         except Exception as e:  # onnxruntime raises its own exception types for unreadable files
             raise PolicyModelError(f"{self.path}: onnxruntime cannot load it: {str(e).splitlines()[0]}") from None
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
-        problems = metadata_problems(self.metadata, self.world) + self._signature_problems()
+        problems = metadata_problems(self.metadata, self.world)
+        try:
+            self.state_dim = int(self.metadata.get(KEY_STATE_DIM, "0"))
+        except ValueError:
+            problems.append(f"metadata {KEY_STATE_DIM} = {self.metadata[KEY_STATE_DIM]!r} is not an integer")
+            self.state_dim = 0
+        problems += self._signature_problems()
         if problems:
             raise PolicyModelError(f"{self.path}: " + "; ".join(problems))
         self.algorithm = self.metadata[KEY_ALGORITHM]
-        self._outputs = [OUTPUT_NAME]
+        self.recurrent = self.state_dim > 0
+        self._outputs = [OUTPUT_NAME] + ([STATE_OUTPUT] if self.recurrent else [])
+        self.state: np.ndarray | None = None  # (batch, vehicles, H) float32, recurrent policies only
 
     def _signature_problems(self) -> list[str]:
         k = self.world.sensing.num_slots
         inputs = {i.name: i for i in self.session.get_inputs()}
         problems = []
-        if set(inputs) != set(INPUT_NAMES):
-            return [f"inputs are {sorted(inputs)}, expected {list(INPUT_NAMES)}"]
-        for name, (dtype, rank, trailing) in _INPUT_SPEC.items():
+        spec = dict(_INPUT_SPEC)
+        if self.state_dim > 0:
+            spec[STATE_INPUT] = ("tensor(float)", 3, lambda k: (self.state_dim,))
+        if set(inputs) != set(spec):
+            return [f"inputs are {sorted(inputs)}, expected {list(spec)} (metadata {KEY_STATE_DIM} = {self.state_dim})"]
+        for name, (dtype, rank, trailing) in spec.items():
             arg = inputs[name]
             want = trailing(k)
             if arg.type != dtype:
@@ -70,9 +87,20 @@ class OnnxPolicy:
             if len(arg.shape) != rank or tuple(arg.shape[2:]) != want:
                 problems.append(f"input {name!r} has shape {arg.shape}, expected [batch, N, {', '.join(map(str, want))}]")
         outputs = [o.name for o in self.session.get_outputs()]
-        if OUTPUT_NAME not in outputs:
-            problems.append(f"outputs are {outputs}, expected {OUTPUT_NAME!r}")
+        for name in [OUTPUT_NAME] + ([STATE_OUTPUT] if self.state_dim > 0 else []):
+            if name not in outputs:
+                problems.append(f"outputs are {outputs}, expected {name!r} among them")
         return problems
+
+    def reset(self, vehicles=None) -> None:
+        """Zero the recurrent state of `vehicles` (indices on the vehicle axis; None: every vehicle), as at
+        the start of a flight. A stateless policy has nothing to reset."""
+        if self.state is None:
+            return
+        if vehicles is None:
+            self.state = None
+        else:
+            self.state[:, np.asarray(vehicles, np.intp)] = 0.0
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         single = obs["ego"].ndim == 2
@@ -84,6 +112,14 @@ class OnnxPolicy:
         }
         if single:
             feed = {name: x[None] for name, x in feed.items()}
-        (out,) = self.session.run(self._outputs, feed)
+        if self.recurrent:
+            lead = feed["ego"].shape[:2]
+            if self.state is None or self.state.shape[:2] != lead:
+                self.state = np.zeros(lead + (self.state_dim,), np.float32)
+            feed[STATE_INPUT] = self.state
+            out, state = self.session.run(self._outputs, feed)
+            self.state = np.array(state, np.float32)
+        else:
+            (out,) = self.session.run(self._outputs, feed)
         out = np.asarray(out, np.float64)
         return out[0] if single else out

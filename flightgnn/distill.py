@@ -12,10 +12,14 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    student's deterministic mean; the teacher is called on every state either way, its memory advancing
    along the flight actually flown, and its action is the label;
 2. the round's (observation, label, weight) UAV-steps go into a FIFO buffer of at most `buffer_size`
-   UAV-steps (this bounds memory: ~1.2 kB a UAV-step);
+   UAV-steps (this bounds memory: ~1.2 kB a UAV-step); a recurrent student (a GRU actor, nets.ModelConfig
+   `memory`) keeps whole UAV-episodes, its memory running along the flight it flew;
 3. the student's mean is fitted to the labels (clipped to +-target_clip, so tanh is not driven into
    saturation) by weighted MSE, `epochs` passes over the buffer; weight 1 + near_weight where the nearest
-   observed obstacle or UAV is closer than near_m (surface clearance).
+   observed obstacle or UAV is closer than near_m (surface clearance). A recurrent student is unrolled over
+   whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps).
+Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
+committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
 fitted to the discounted returns of the student's own flights (as warm_start does), and the log-std is set
 to `log_std_after`, so that PPO fine-tuning starts from the distilled policy with little exploration noise.
@@ -51,6 +55,7 @@ class DistillConfig:
     near_weight: float = 4.0
     near_m: float = 0.5
     target_clip: float = 0.95
+    max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
     log_std_after: float | None = -1.6  # None: keep the actor's log-std
     critic_epochs: int = 5
 
@@ -70,9 +75,12 @@ class DistillConfig:
 
 @dataclass
 class Buffer:
-    """FIFO of UAV-steps: observation slots, teacher labels (M, 3) and loss weights (M,), in numpy."""
+    """FIFO of items, in numpy: observation slots, teacher labels (M, [T,] 3) and loss weights (M, [T]).
 
-    capacity: int
+    An item is a UAV-step for a feed-forward student, a UAV's whole episode (T steps) for a recurrent one.
+    """
+
+    capacity: int  # items
     obs: dict[str, np.ndarray] = field(default_factory=dict)
     labels: np.ndarray | None = None
     weights: np.ndarray | None = None
@@ -80,12 +88,12 @@ class Buffer:
     head: int = 0  # next slot to overwrite
 
     def add(self, obs: dict[str, np.ndarray], labels: np.ndarray, weights: np.ndarray) -> None:
-        """obs values (M, ...) per UAV-step; beyond capacity the oldest are overwritten."""
+        """obs values (M, ...) per item; beyond capacity the oldest are overwritten."""
         m = len(labels)
         if self.labels is None:
             self.obs = {k: np.empty((self.capacity,) + v.shape[1:], v.dtype) for k, v in obs.items()}
-            self.labels = np.empty((self.capacity, 3), np.float32)
-            self.weights = np.empty(self.capacity, np.float32)
+            self.labels = np.empty((self.capacity,) + labels.shape[1:], np.float32)
+            self.weights = np.empty((self.capacity,) + weights.shape[1:], np.float32)
         keep = slice(max(0, m - self.capacity), m)
         idx = (self.head + np.arange(keep.stop - keep.start)) % self.capacity
         for k, v in obs.items():
@@ -102,8 +110,21 @@ def near_weights(obs: dict[str, np.ndarray], cfg: DistillConfig, radius_m: float
 
 
 def _per_uav(x: np.ndarray) -> np.ndarray:
-    """(T, B, N, ...) -> (T * B * N, ...)."""
+    """(T, B, N, ...) -> (T * B * N, ...): UAV-steps."""
     return x.reshape((-1,) + x.shape[3:])
+
+
+def _per_flight(x: np.ndarray) -> np.ndarray:
+    """(T, B, N, ...) -> (B * N, T, ...): one UAV's episode per item."""
+    x = np.moveaxis(x, 0, 2)  # (B, N, T, ...)
+    return np.ascontiguousarray(x.reshape((-1,) + x.shape[2:]))
+
+
+_UAV_AXIS = {"ego": -2, "nodes": -3, "edges": -3, "mask": -2}  # where a UAV axis goes in each tensor
+
+
+def _tensors(obs: dict[str, np.ndarray]) -> list[torch.Tensor]:
+    return [torch.from_numpy(obs[k]) for k in OBSERVATION_KEYS]
 
 
 @torch.no_grad()
@@ -111,17 +132,20 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
               cfg: DistillConfig, rng: np.random.Generator, gamma: float):
     """One episode on every slot of `env` (just reset), teacher-labelled (see the module docstring, step 1).
 
-    Returns (per-UAV-step obs, labels, weights), the student-flown scenes' EpisodeStats (None if all were
-    the teacher's), the discounted returns (T, B, N), and the observation after the auto-reset.
+    Returns (obs, labels, weights) per buffer item (UAV-steps, or UAV-episodes for a recurrent actor), the
+    student-flown scenes' EpisodeStats (None if all were the teacher's), the discounted returns (T, B, N),
+    the round's observations (T, B, N, ...) and the observation after the auto-reset.
     """
     if np.any(env.t != 0):
         raise ValueError("fly_round needs freshly reset scenes (rounds are whole episodes)")
     t_len, b = env.world.time.episode_steps, env.num_envs
+    recurrent = getattr(actor, "recurrent", False)
     by_teacher = rng.random(b) < beta  # (B,)
     if hasattr(teacher, "bind"):
         teacher.bind(env)
     if hasattr(teacher, "reset"):
         teacher.reset(b)
+    h = actor.initial_state(b, env.num_uavs) if recurrent else None  # the student's memory
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
     labels = np.empty((t_len, b, env.num_uavs, 3), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
@@ -129,12 +153,15 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
         for k in OBSERVATION_KEYS:
             store[k][t] = obs[k]
         labels[t] = teacher(obs)
-        o = [torch.from_numpy(obs[k]) for k in OBSERVATION_KEYS]
-        student = actor.mean(*o).numpy()
-        act = np.where(by_teacher[:, None, None], labels[t], student)
+        if recurrent:
+            student, h = actor.step(*_tensors(obs), h)
+        else:
+            student = actor.mean(*_tensors(obs))
+        act = np.where(by_teacher[:, None, None], labels[t], student.numpy())
         obs, rewards[t], done, info = env.step(act)
-    weights = near_weights(store, cfg, env.world.uav.radius_m)
-    flat = {k: _per_uav(v) for k, v in store.items()}
+    weights = near_weights(store, cfg, env.world.uav.radius_m).astype(np.float32)
+    items = _per_flight if recurrent else _per_uav
+    data = ({k: items(v) for k, v in store.items()}, items(labels), items(weights))
     ep = info.episodes
     mine = ~by_teacher
     student_stats = None if not mine.any() else EpisodeStats(ep.returns[mine], ep.collisions[mine],
@@ -142,27 +169,38 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     ends = np.zeros((t_len, b), bool)
     ends[-1] = True  # one whole episode: it ends (by truncation) after the last step
     returns = bootstrapped_returns(rewards, ends, gamma)
-    return (flat, _per_uav(labels), _per_uav(weights).astype(np.float32)), student_stats, returns, store, obs
+    return data, student_stats, returns, store, obs
 
 
 def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
               gen: torch.Generator) -> float:
-    """`epochs` passes of weighted MSE between actor.mean and the clipped labels; returns the last pass's loss."""
+    """`epochs` passes of weighted MSE between the student's means and the clipped labels; returns the
+    last pass's mean loss. A minibatch is `minibatch` UAV-steps: single steps for a feed-forward actor,
+    whole episodes unrolled from a zero state (BPTT through the episode) for a recurrent one."""
+    recurrent = getattr(actor, "recurrent", False)
+    per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
+    batch = max(1, cfg.minibatch // per_item)
     loss_sum, count = 0.0, 0
     for _ in range(cfg.epochs):
         perm = torch.randperm(buffer.size, generator=gen).numpy()
         loss_sum, count = 0.0, 0
-        for start in range(0, buffer.size, cfg.minibatch):
-            idx = np.sort(perm[start:start + cfg.minibatch])
-            o = [torch.from_numpy(buffer.obs[k][idx]) for k in OBSERVATION_KEYS]
-            # the buffer holds single UAVs: give them a UAV axis of 1 for the networks' (..., N, ...) shapes
-            o = [x.unsqueeze(1) for x in o]
+        for start in range(0, buffer.size, batch):
+            idx = np.sort(perm[start:start + batch])
+            # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
+            o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]) for k in OBSERVATION_KEYS]
             target = torch.from_numpy(buffer.labels[idx]).clamp(-cfg.target_clip, cfg.target_clip)
             w = torch.from_numpy(buffer.weights[idx])
-            err = (actor.mean(*o)[:, 0] - target).pow(2).sum(-1)
+            if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
+                o = [x.transpose(0, 1) for x in o]
+                pred = actor.unroll(*o)[..., 0, :].transpose(0, 1)  # (S, T, 3)
+            else:
+                pred = actor.mean(*o)[:, 0]
+            err = (pred - target).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if cfg.max_grad_norm is not None:
+                nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             opt.step()
             loss_sum += loss.item()
             count += 1
@@ -202,7 +240,8 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
     teacher = controllers.get_controller(cfg.teacher)
     rng = np.random.default_rng([seed, start_round])
     gen = torch.Generator().manual_seed(seed * 1000 + start_round)
-    buffer = Buffer(cfg.buffer_size)
+    steps_per_item = env.world.time.episode_steps if getattr(actor, "recurrent", False) else 1
+    buffer = Buffer(max(1, cfg.buffer_size // steps_per_item))
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     history = []
     store = returns = None
@@ -216,7 +255,8 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
         loss = fit_actor(actor, buffer, cfg, opt, gen)
-        row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size, "loss": loss}
+        row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,
+               "loss": loss}
         if stats is not None:
             m = summarize(stats)
             row.update(student_success=m["success_rate"], student_collision=m["collision_rate"],
@@ -225,7 +265,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         flown = (f"student (before refit) success {row['student_success']:.3f}, collisions "
                  f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
                  else "teacher only")
-        log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {buffer.size:,} UAV-steps, weighted MSE {loss:.4f}")
+        log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}")
         if r == cfg.rounds - 1:
             finish(actor, critic, value_norm, cfg, store, returns, gen, log)
         if on_round is not None:

@@ -8,19 +8,23 @@
              mask  (batch, uavs, K)        bool      True where a slot holds a node (as the builder gives it)
     output   accel_ratio (batch, uavs, 3)  float32   the Gaussian mean clipped to [-1, 1], as the policy acts
 
-with `batch` and `uavs` dynamic and K = K_u + K_o + 1 static. The model's metadata_props carry the keys of
+with `batch` and `uavs` dynamic and K = K_u + K_o + 1 static. A recurrent actor (the EC actor with
+memory, RMAPPO) has one more input and output, its GRU state, which the caller carries from step to step
+per vehicle (zeros at the start of a flight):
+
+    input    state_in  (batch, uavs, H)    float32   the state the previous step returned
+    output   state_out (batch, uavs, H)    float32
+
+and the metadata key flightgnn.state_dim = H. The model's metadata_props carry the keys of
 `flightgnn.policy_metadata` (observation layout version, K_u, K_o, sensing radius, a_max, drag, control
 period, algorithm) plus the checkpoint's step and network config, so a runtime can refuse a model built
 for another world. Export uses the torch.export-based exporter (onnxscript), opset 18.
 
-Before the file appears, onnxruntime runs the written model on random observations and on real ones
-(scenes of every scenario flown by the actor itself through `BatchedEnv`) and must match torch to
-`tolerance` (1e-5) everywhere; otherwise `ExportError` and no file. The model is written to a temp file
+Before the file appears, onnxruntime runs the written model on random observations (and random states)
+and on real flights (scenes of every scenario flown by the actor itself through `BatchedEnv`, 40
+consecutive steps, onnxruntime carrying its own state), and must match torch to `tolerance` (1e-5)
+everywhere, actions and states; otherwise `ExportError` and no file. The model is written to a temp file
 beside `out` and renamed, so `out` is either the old file or a complete, verified new one.
-
-RMAPPO is refused: its actor is a GRU whose hidden state carries over between control steps, while the
-bridge's runtime contract is stateless (four inputs, one output); exporting the zero-state step would fly
-a different policy from the one trained and evaluated.
 """
 
 from __future__ import annotations
@@ -40,7 +44,8 @@ from flightgnn.checkpoint import load_actor
 from flightgnn.config import SCENARIOS, WorldConfig, load_world
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE, NODE_TYPES
 from flightgnn.paths import atomic_path
-from flightgnn.policy_metadata import INPUT_NAMES, OUTPUT_NAME, metadata_problems, policy_metadata
+from flightgnn.policy_metadata import (INPUT_NAMES, OUTPUT_NAME, STATE_INPUT, STATE_OUTPUT, metadata_problems,
+                                       policy_metadata)
 
 OPSET = 18
 TOLERANCE = 1e-5
@@ -66,13 +71,20 @@ class ExportReport:
 
 
 class DeterministicActor(nn.Module):
-    """accel_ratio = clip(mean(ego, nodes, edges, mask), -1, 1): what `flightgnn.policy` flies."""
+    """accel_ratio = clip(mean(ego, nodes, edges, mask), -1, 1): what `flightgnn.policy` flies.
+
+    For a recurrent actor (state_dim > 0) forward takes state_in and returns (accel_ratio, state_out).
+    """
 
     def __init__(self, actor: nn.Module):
         super().__init__()
         self.actor = actor
+        self.state_dim = int(actor.hidden) if getattr(actor, "recurrent", False) else 0
 
-    def forward(self, ego, nodes, edges, mask):
+    def forward(self, ego, nodes, edges, mask, state_in=None):
+        if self.state_dim:
+            mean, state_out = self.actor.step(ego, nodes, edges, mask, state_in)
+            return mean.clamp(-1.0, 1.0), state_out
         return self.actor.mean(ego, nodes, edges, mask).clamp(-1.0, 1.0)
 
 
@@ -80,8 +92,8 @@ def export_onnx(checkpoint: str | Path, out: str | Path, world: WorldConfig | No
                 tolerance: float = TOLERANCE) -> ExportReport:
     """Export the deterministic actor of `checkpoint` to `out` (verified, atomic); see the module docstring.
 
-    Raises CheckpointError (bad checkpoint) or ExportError (recurrent actor, world mismatch, verification
-    failure); both are ValueErrors, and `out` is left untouched.
+    Raises CheckpointError (bad checkpoint) or ExportError (world mismatch, verification failure); both
+    are ValueErrors, and `out` is left untouched.
     """
     world = world or load_world()
     actor, meta = load_actor(checkpoint)
@@ -96,7 +108,7 @@ def _export(module: nn.Module, meta: dict, checkpoint: Path, out: Path, world: W
     model = _to_onnx(module, world.sensing.num_slots)
     metadata = policy_metadata(world, meta["algo"], step=meta["step"], checkpoint=checkpoint.name,
                                model=json.dumps(meta["model"], sort_keys=True), exporter=f"torch {torch.__version__}",
-                               opset=OPSET)
+                               opset=OPSET, state_dim=module.state_dim)
     problems = metadata_problems(metadata, world)
     if problems:  # the writer and the checker disagree: a bug here, not in the checkpoint
         raise ExportError("; ".join(problems))
@@ -109,8 +121,9 @@ def _export(module: nn.Module, meta: dict, checkpoint: Path, out: Path, world: W
         import onnx
 
         onnx.save(model, tmp)
-        diff_random, n_random = verify_onnx(tmp, module, random_observations(world, seed), tolerance, "random")
-        diff_real, n_real = verify_onnx(tmp, module, real_observations(module, world, seed), tolerance, "real")
+        random = [[obs] for obs in random_observations(world, seed)]
+        diff_random, n_random = verify_onnx(tmp, module, random, tolerance, "random", random_state=True)
+        diff_real, n_real = verify_onnx(tmp, module, real_flights(module, world, seed), tolerance, "real")
     return ExportReport(out, meta["algo"], meta["step"], diff_random, diff_real, n_random, n_real, metadata)
 
 
@@ -144,13 +157,7 @@ def _quiet_exporter():
 
 
 def _check_exportable(meta: dict, world: WorldConfig) -> None:
-    """Refuse recurrent actors and checkpoints whose network was built for another world."""
-    if meta["recurrent"]:
-        raise ExportError(
-            f"{meta['algo']} is not exportable: its actor is recurrent (a GRU whose hidden state carries "
-            f"over between control steps), but the ONNX policy contract of the bridge is stateless "
-            f"(inputs {list(INPUT_NAMES)}, output {OUTPUT_NAME!r}); exporting the zero-state step would fly a "
-            f"different policy from the one trained. Export an ec-informappo or informappo checkpoint.")
+    """Refuse checkpoints whose network was built for another world."""
     model = meta["model"]
     expected = {"num_slots": world.sensing.num_slots, "pos_scale_m": world.sensing.radius_m,
                 "vel_scale_m_s": world.uav.accel_max_m_s2 / world.uav.drag_1_s}
@@ -161,18 +168,22 @@ def _check_exportable(meta: dict, world: WorldConfig) -> None:
                           "): export it with the world it was trained in (--world)")
 
 
-def _to_onnx(module: nn.Module, num_slots: int):
+def _to_onnx(module: DeterministicActor, num_slots: int):
     """torch.export -> onnx.ModelProto with dynamic (batch, uavs) axes."""
     from torch.export import Dim
 
     b, n = _EXAMPLE_SHAPE
     example = (torch.zeros(b, n, F_EGO), torch.zeros(b, n, num_slots, F_NODE), torch.zeros(b, n, num_slots, F_EDGE),
                torch.ones(b, n, num_slots, dtype=torch.bool))
+    inputs, outputs = list(INPUT_NAMES), [OUTPUT_NAME]
+    if module.state_dim:
+        example += (torch.zeros(b, n, module.state_dim),)
+        inputs, outputs = inputs + [STATE_INPUT], outputs + [STATE_OUTPUT]
     axes = {0: Dim("batch"), 1: Dim("uavs")}
     try:
         with _quiet_exporter():
-            program = torch.onnx.export(module, example, input_names=list(INPUT_NAMES), output_names=[OUTPUT_NAME],
-                                        dynamic_shapes={name: axes for name in INPUT_NAMES}, dynamo=True,
+            program = torch.onnx.export(module, example, input_names=inputs, output_names=outputs,
+                                        dynamic_shapes=tuple(axes for _ in inputs), dynamo=True,
                                         opset_version=OPSET, verbose=False)
     except Exception as e:  # torch.export / onnxscript raise many types; name the stage and the cause
         raise ExportError(f"torch.onnx.export failed: {type(e).__name__}: {str(e).splitlines()[0]}") from None
@@ -208,26 +219,35 @@ def random_observations(world: WorldConfig, seed: int = 0) -> list[dict[str, np.
 
 
 @torch.no_grad()
-def real_observations(module: nn.Module, world: WorldConfig, seed: int = 0, steps: int = 40,
-                      every: int = 8) -> list[dict[str, np.ndarray]]:
-    """Observations of generated scenes of every scenario, flown by `module` (with exploration noise)
-    through BatchedEnv: every `every`-th of `steps` control steps, 2 scenes each."""
+def real_flights(module: DeterministicActor, world: WorldConfig, seed: int = 0,
+                 steps: int = 40) -> list[list[dict[str, np.ndarray]]]:
+    """One flight per scenario (2 generated scenes, `steps` consecutive control steps) flown by `module`
+    (with exploration noise, its state carried) through BatchedEnv: the observation sequences."""
     from flightgnn.env import BatchedEnv
 
     rng = np.random.default_rng(seed)
-    batches = []
+    flights = []
     for scenario in SCENARIOS:
         env = BatchedEnv(scenario, num_envs=2, world=world, nthread=1)
         try:
             obs = env.reset(seed=seed)
-            for t in range(steps):
-                if t % every == 0:
-                    batches.append({key: value.copy() for key, value in obs.items()})
-                u = module(*_as_tensors(obs)).numpy() + rng.normal(0.0, 0.5, (2, env.num_uavs, 3))
-                obs = env.step(np.clip(u, -1.0, 1.0))[0]
+            state = torch.zeros(2, env.num_uavs, module.state_dim)
+            flight = []
+            for _ in range(steps):
+                flight.append({key: value.copy() for key, value in obs.items()})
+                u, state = _act(module, _as_tensors(obs), state)
+                obs = env.step(np.clip(u.numpy() + rng.normal(0.0, 0.5, (2, env.num_uavs, 3)), -1.0, 1.0))[0]
         finally:
             env.close()
-    return batches
+        flights.append(flight)
+    return flights
+
+
+def _act(module: DeterministicActor, tensors: tuple[torch.Tensor, ...], state: torch.Tensor):
+    """(action, next state) of one step; stateless modules return the state unchanged."""
+    if module.state_dim:
+        return module(*tensors, state)
+    return module(*tensors), state
 
 
 def _as_tensors(obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
@@ -236,26 +256,44 @@ def _as_tensors(obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
 
 
 @torch.no_grad()
-def verify_onnx(path: str | Path, module: nn.Module, observations: list[dict[str, np.ndarray]],
-                tolerance: float = TOLERANCE, what: str = "") -> tuple[float, int]:
-    """(max |onnxruntime - torch| over `observations`, UAV rows compared); ExportError beyond `tolerance`."""
+def verify_onnx(path: str | Path, module: DeterministicActor, flights: list[list[dict[str, np.ndarray]]],
+                tolerance: float = TOLERANCE, what: str = "", random_state: bool = False) -> tuple[float, int]:
+    """(max |onnxruntime - torch| over the steps of `flights`, UAV rows compared); ExportError beyond
+    `tolerance`. Each flight is a sequence of observations; a recurrent model's state starts at zeros (or
+    random with `random_state`) and each side carries its own state along the flight: actions and states
+    are both compared."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.log_severity_level = 3
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    names = [OUTPUT_NAME] + ([STATE_OUTPUT] if module.state_dim else [])
+    rng = np.random.default_rng(0)
     worst, rows = 0.0, 0
-    for obs in observations:
-        feed = {k: np.ascontiguousarray(obs[k], np.bool_ if k == "mask" else np.float32) for k in INPUT_NAMES}
-        (got,) = session.run([OUTPUT_NAME], feed)
-        want = module(*_as_tensors(feed)).numpy()
-        if got.shape != want.shape:
-            raise ExportError(f"verification ({what} observations): onnxruntime returned shape {got.shape} for "
-                              f"input {feed['ego'].shape[:2]}, torch {want.shape}")
-        diff = float(np.abs(got.astype(np.float64) - want).max()) if got.size else 0.0
-        if not np.isfinite(diff) or diff > tolerance:
-            raise ExportError(f"verification ({what} observations) failed: max |onnxruntime - torch| = {diff:.3g} "
-                              f"> {tolerance:g} for (batch, uavs) = {feed['ego'].shape[:2]}; nothing was written")
-        worst, rows = max(worst, diff), rows + int(np.prod(got.shape[:-1]))
+    for flight in flights:
+        lead = flight[0]["ego"].shape[:2]
+        state = rng.uniform(-1.0, 1.0, lead + (module.state_dim,)) if random_state else np.zeros(lead + (module.state_dim,))
+        onnx_state = torch_state = torch.as_tensor(state, dtype=torch.float32)
+        for obs in flight:
+            feed = {k: np.ascontiguousarray(obs[k], np.bool_ if k == "mask" else np.float32) for k in INPUT_NAMES}
+            if module.state_dim:
+                feed[STATE_INPUT] = np.ascontiguousarray(onnx_state.numpy(), np.float32)
+            got = session.run(names, feed)
+            want, torch_state = _act(module, _as_tensors(feed), torch_state)
+            pairs = [(got[0], want.numpy())]
+            if module.state_dim:
+                onnx_state = torch.as_tensor(got[1])
+                pairs.append((got[1], torch_state.numpy()))
+            for g, w in pairs:
+                if g.shape != w.shape:
+                    raise ExportError(f"verification ({what} observations): onnxruntime returned shape {g.shape} for "
+                                      f"input {feed['ego'].shape[:2]}, torch {w.shape}")
+                diff = float(np.abs(g.astype(np.float64) - w).max()) if g.size else 0.0
+                if not np.isfinite(diff) or diff > tolerance:
+                    raise ExportError(f"verification ({what} observations) failed: max |onnxruntime - torch| = "
+                                      f"{diff:.3g} > {tolerance:g} for (batch, uavs) = {feed['ego'].shape[:2]}; "
+                                      f"nothing was written")
+                worst = max(worst, diff)
+            rows += int(np.prod(got[0].shape[:-1]))
     return worst, rows

@@ -64,6 +64,7 @@ class ModelConfig:
     entity_mlp: int = 0  # > 0: x_j = MLP(LayerNorm(node_j || ego_i)), two ReLU layers of this width
     layers: int = 1  # EC layers stacked on the ego (each a fresh query from the updated x_i)
     head_ego: bool = False  # the actor and critic heads read the ego embedding beside the aggregate
+    memory: int = 0  # > 0: the graph actor gets a GRU of this width after the encoder (a recurrent actor)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -74,6 +75,10 @@ class ModelConfig:
                 raise ValueError(f"{name} must be a width >= 0 (0: none), got {value!r}")
         if self.node_embed and self.entity_mlp:
             raise ValueError("node_embed and entity_mlp are two ways to embed the nodes: set one of them")
+        if isinstance(self.memory, bool) or not isinstance(self.memory, int) or self.memory < 0:
+            raise ValueError(f"memory must be a GRU width >= 0 (0: a feed-forward actor), got {self.memory!r}")
+        if self.memory and self.algo not in ("ec-informappo", "informappo"):
+            raise ValueError(f"memory adds a GRU to the graph actors; {self.algo}'s actor has its own recurrence")
         if isinstance(self.layers, bool) or not isinstance(self.layers, int) or self.layers < 1:
             raise ValueError(f"layers must be an integer >= 1, got {self.layers!r}")
         if self.hidden % self.heads:
@@ -253,21 +258,48 @@ class GraphEncoder(nn.Module):
 
 
 class GraphActor(nn.Module):
-    """EC-InforMAPPO / InforMAPPO actor. forward(ego, nodes, edges, mask) -> accel_ratio (..., N, 3)."""
+    """EC-InforMAPPO / InforMAPPO actor. forward(ego, nodes, edges, mask) -> accel_ratio (..., N, 3).
 
-    recurrent = False
+    With `memory = M` it is recurrent: x'_i -> GRU (width M) -> h_i, and the head reads x'_i || h_i, so
+    what the graph says now reaches the action directly and the GRU adds what happened before (a stall,
+    a detour under way). Then step(ego, nodes, edges, mask, h (..., N, M)) -> (mean, h') is one control
+    step, and unroll(...) runs whole sequences (T, ...) from a zero state (training).
+    """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.head = _mlp(self.encoder.out_dim, cfg.hidden, ACTION_DIM, out_gain=0.01)
+        self.hidden = cfg.memory
+        self.recurrent = cfg.memory > 0
+        self.gru = nn.GRU(self.encoder.out_dim, cfg.memory) if self.recurrent else None
+        self.head = _mlp(self.encoder.out_dim + cfg.memory, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
 
     def mean(self, ego, nodes, edges, mask) -> torch.Tensor:
+        if self.recurrent:
+            raise RuntimeError("a recurrent actor acts through step(..., h) or unroll(...), not mean()")
         return torch.tanh(self.head(self.encoder(ego, nodes, edges, mask)))
 
+    def initial_state(self, *lead: int) -> torch.Tensor:
+        return torch.zeros(lead + (self.hidden,))
+
+    def step(self, ego, nodes, edges, mask, h) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
+        lead = x.shape[:-1]
+        y, h = self.gru(x.reshape(1, -1, x.shape[-1]), h.reshape(1, -1, self.hidden))
+        y = y.reshape(lead + (self.hidden,))
+        return torch.tanh(self.head(torch.cat([x, y], dim=-1))), y
+
+    def unroll(self, ego, nodes, edges, mask) -> torch.Tensor:
+        """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state."""
+        x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
+        lead = x.shape[:-1]
+        y, _ = self.gru(x.reshape(lead[0], -1, x.shape[-1]))  # (T, M', memory)
+        y = y.reshape(lead + (self.hidden,))
+        return torch.tanh(self.head(torch.cat([x, y], dim=-1)))
+
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
-        """The deterministic action in [-1, 1]."""
+        """The deterministic action in [-1, 1] (feed-forward actors)."""
         return self.mean(ego, nodes, edges, mask)
 
 

@@ -13,6 +13,11 @@ from flightgnn.observation import F_EDGE, F_EGO, F_NODE, OBSERVATION_LAYOUT_VERS
 POLICY_FORMAT = "flightgnn-policy"
 INPUT_NAMES = ("ego", "nodes", "edges", "mask")
 OUTPUT_NAME = "accel_ratio"
+# a recurrent policy also takes its GRU state (batch, uavs, state_dim) and returns the next one; the
+# caller carries it per vehicle, zeros at the start of a flight. KEY_STATE_DIM absent or 0: stateless.
+STATE_INPUT = "state_in"
+STATE_OUTPUT = "state_out"
+KEY_STATE_DIM = "flightgnn.state_dim"
 
 KEY_FORMAT = "flightgnn.format"
 KEY_ALGORITHM = "flightgnn.algorithm"

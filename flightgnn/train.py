@@ -104,7 +104,10 @@ class TrainConfig:
         if self.warm_start is not None and self.algo == "rmappo":
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
         if self.distill is not None and self.algo == "rmappo":
-            raise ConfigError("distill fits a feed-forward actor; rmappo's is recurrent")
+            raise ConfigError("distill fits the graph actors (feed-forward, or with a GRU: [model] memory); "
+                              "rmappo's flat recurrent actor is not one of them")
+        if self.model.get("memory", 0) and self.warm_start is not None:
+            raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
         if self.distill is not None and self.warm_start is not None:
             raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
 
@@ -274,6 +277,8 @@ class Trainer:
                                           lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.recurrent = bool(self.actor.recurrent)
+        if self.recurrent and not self.critic.recurrent:
+            self._check_distill_only()
         self.step = self.update = self.stage_idx = self.stage_start = 0
         self.wall_s = 0.0
         self.success_history: list[float] = []
@@ -282,6 +287,17 @@ class Trainer:
         self.actor_h = self.critic_h = None
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
+
+    def _check_distill_only(self) -> None:
+        """A graph actor with memory learns by distillation only: PPO here rolls out recurrent actors with
+        recurrent critics (RMAPPO), and fine-tuning a GRU graph actor with a feed-forward critic is not built."""
+        dc = self.cfg.distill
+        budget = 0 if dc is None else dc.rounds * self.cfg.num_envs * self.world.time.episode_steps
+        if self.cfg.total_steps > budget:
+            raise ConfigError(
+                f"this actor has memory (a GRU, [model] memory = {self.model_cfg.memory}) and learns by [distill] "
+                f"only; PPO fine-tuning of it is not built. Set total_steps <= the distillation's "
+                f"{budget:,} steps (rounds x num_envs x {self.world.time.episode_steps}), got {self.cfg.total_steps:,}")
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -298,7 +314,7 @@ class Trainer:
         self.obs = to_torch(obs)
         b, n = self.cfg.num_envs, self.env.num_uavs
         self.prev_done = torch.ones(b, dtype=torch.bool)
-        if self.recurrent:
+        if self.recurrent and self.critic.recurrent:
             self.actor_h = self.actor.initial_state(b, n)
             self.critic_h = self.critic.initial_state(b, n)
 

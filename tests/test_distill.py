@@ -133,3 +133,31 @@ def test_distillation_interrupted_after_a_round_resumes_at_the_next(tmp_path, mo
     assert second.step == 2_000 and (tmp_path / "final.pt").exists()
     rows = list(csv.DictReader((tmp_path / "distill.csv").open()))
     assert [int(r["round"]) for r in rows] == [0, 1]
+
+
+def test_a_recurrent_student_learns_from_whole_flights():
+    """A GRU student: fly_round keeps one item per UAV-episode, in time order, the buffer is bounded in
+    those, and the BPTT loss over whole episodes falls on a fixed batch (the teacher's flights)."""
+    cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (data, labels, weights), stats, *_ = fly_round(env, env.reset(seed=0), actor, ReactiveController(), 1.0,
+                                                      cfg, np.random.default_rng(1), 0.99)
+    assert data["nodes"].shape == (2 * 5, 250, 13, 14) and labels.shape == (10, 250, 3) and weights.shape == (10, 250)
+    assert np.abs(data["ego"][:, 0, 3:]).max() == 0.0 and np.abs(data["ego"][:, :, 3:]).max() > 0.5  # t = 0 at rest
+    buf = Buffer(capacity=8)
+    buf.add(data, labels, weights)
+    assert buf.size == 8 and buf.labels.shape == (8, 250, 3)
+    gen = torch.Generator().manual_seed(0)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    losses = [fit_actor(actor, buf, cfg, opt, gen) for _ in range(8)]
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_a_student_with_memory_refuses_ppo_fine_tuning(tmp_path):
+    cfg = load_train_config("ec-informappo", (Stage("hard"),), PRESET_DIR / "train_distill_gru.toml",
+                            num_envs=2, total_steps=10 * 2 * 250 + 1)
+    cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=10))
+    with pytest.raises(ConfigError, match="PPO fine-tuning of it is not built.*5,000 steps"):
+        Trainer(cfg, tmp_path, progress=False, tensorboard=False)

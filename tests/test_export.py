@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from firmware_bridge.policy_runtime import OnnxPolicy, PolicyModelError
-from flightgnn.checkpoint import CheckpointError, save_checkpoint
+from flightgnn.checkpoint import CheckpointError, load_actor as load_actor_raw, save_checkpoint
 from flightgnn.cli import main
 from flightgnn.config import load_world
 from flightgnn.export import ExportError, export_onnx, random_observations
@@ -33,9 +33,14 @@ def make_checkpoint(path, algo: str, seed: int = 0, **model):
     return save_checkpoint(path, {"algo": algo, "model": cfg.to_dict(), "actor": actor.state_dict(), "step": 1234})
 
 
+RECURRENT_EC = {"entity_mlp": 32, "head_ego": True, "memory": 16}
+
+
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
-                                        ("ec-informappo", {"entity_mlp": 32, "layers": 2, "head_ego": True})],
-                ids=["ec-informappo", "informappo", "ec-informappo-node-embed", "ec-informappo-entity-mlp"])
+                                        ("ec-informappo", {"entity_mlp": 32, "layers": 2, "head_ego": True}),
+                                        ("ec-informappo", RECURRENT_EC), ("rmappo", {})],
+                ids=["ec-informappo", "informappo", "ec-informappo-node-embed", "ec-informappo-entity-mlp",
+                     "ec-informappo-gru", "rmappo"])
 def exported(request, tmp_path_factory):
     """(checkpoint, onnx path, ExportReport) of one algorithm (and encoder options)."""
     algo, model = request.param
@@ -69,7 +74,13 @@ def test_round_trip_matches_torch_and_carries_metadata(exported):
     assert (meta["flightgnn.k_u"], meta["flightgnn.k_o"], meta["flightgnn.a_max_m_s2"]) == ("4", "8", "3.0")
     assert min(op.version for op in model.opset_import if op.domain in ("", "ai.onnx")) >= 17
     dims = [[d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in model.graph.input]
-    assert dims == [["batch", "uavs", 6], ["batch", "uavs", 13, 14], ["batch", "uavs", 13, 7], ["batch", "uavs", 13]]
+    state = int(meta["flightgnn.state_dim"])
+    actor, _ = load_actor_raw(ckpt)
+    assert state == (actor.hidden if actor.recurrent else 0)
+    want = [["batch", "uavs", 6], ["batch", "uavs", 13, 14], ["batch", "uavs", 13, 7], ["batch", "uavs", 13]]
+    assert dims == want + ([["batch", "uavs", state]] if state else [])
+    outputs = [o.name for o in model.graph.output]
+    assert outputs == ["accel_ratio"] + (["state_out"] if state else [])
 
 
 def test_onnx_policy_flies_what_torch_flies(exported):
@@ -113,11 +124,42 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
         OnnxPolicy(tmp_path / "junk.onnx")
 
 
-def test_rmappo_is_refused_with_the_reason(tmp_path):
-    ckpt = make_checkpoint(tmp_path / "rmappo.pt", "rmappo")
-    with pytest.raises(ExportError, match="recurrent.*stateless"):
-        export_onnx(ckpt, tmp_path / "rmappo.onnx")
-    assert not (tmp_path / "rmappo.onnx").exists()
+@pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("rmappo", {})], ids=["ec-gru", "rmappo"])
+def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, algo, model):
+    """Over a 40-step flight the ONNX policy (state carried inside OnnxPolicy) acts like the torch policy;
+    the state matters (a stateless replay differs); reset([i]) restarts vehicle i's memory only."""
+    ckpt = make_checkpoint(tmp_path / "actor.pt", algo, **model)
+    if algo != "rmappo":  # make the GRU's contribution large enough to see
+        actor, _ = load_actor_raw(ckpt)
+        torch.nn.init.normal_(actor.gru.weight_ih_l0, std=1.0)
+        ckpt = save_checkpoint(ckpt, {"algo": algo, "model": ModelConfig(algo=algo, **model).to_dict(),
+                                      "actor": actor.state_dict(), "step": 1234})
+    export_onnx(ckpt, tmp_path / "policy.onnx")
+    onnx_policy, torch_policy, fresh = OnnxPolicy(tmp_path / "policy.onnx"), load_policy(ckpt), OnnxPolicy(tmp_path / "policy.onnx")
+    assert onnx_policy.recurrent and onnx_policy.state_dim == (64 if algo == "rmappo" else 16)
+    from flightgnn.env import BatchedEnv
+
+    with BatchedEnv("hard", num_envs=1) as env:
+        obs = env.reset(seed=3)
+        stateless_gap = 0.0
+        for _ in range(40):
+            one = {k: v[0] for k, v in obs.items()}
+            got, want = onnx_policy(one), torch_policy(obs)[0]
+            np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+            fresh.reset()
+            stateless_gap = max(stateless_gap, float(np.abs(fresh(one) - got).max()))
+            obs = env.step(np.clip(want + 0.3, -1, 1)[None])[0]
+        assert stateless_gap > 1e-2  # the carried state changes the actions
+        one = {k: v[0] for k, v in obs.items()}
+        carried = onnx_policy.state.copy()
+        onnx_policy.reset([2])
+        assert np.all(onnx_policy.state[:, 2] == 0) and np.array_equal(np.delete(onnx_policy.state, 2, 1),
+                                                                        np.delete(carried, 2, 1))
+        after = onnx_policy(one)
+        fresh.reset()
+        restarted = fresh(one)
+        np.testing.assert_allclose(after[2], restarted[2], atol=1e-6, rtol=0)  # vehicle 2 starts a new flight
+        assert np.abs(np.delete(after, 2, 0) - np.delete(restarted, 2, 0)).max() > 1e-3  # the others remember
 
 
 def test_failed_verification_writes_nothing_and_keeps_the_old_file(tmp_path):
@@ -153,9 +195,6 @@ def test_cli_bad_input_exits_2_with_a_message(tmp_path, capsys):
     (tmp_path / "text.pt").write_text("not a checkpoint\n")
     assert main(["export-onnx", "--checkpoint", str(tmp_path / "text.pt"), "--out", str(tmp_path / "p.onnx")]) == 2
     assert "truncated or corrupt" in capsys.readouterr().err
-    rmappo = make_checkpoint(tmp_path / "rmappo.pt", "rmappo")
-    assert main(["export-onnx", "--checkpoint", str(rmappo), "--out", str(tmp_path / "p.onnx")]) == 2
-    assert "recurrent" in capsys.readouterr().err
     assert not (tmp_path / "p.onnx").exists()
     with pytest.raises(CheckpointError):  # the library error the CLI turned into exit code 2
         export_onnx(tmp_path / "missing.pt", tmp_path / "p.onnx")

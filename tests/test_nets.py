@@ -199,3 +199,25 @@ def test_entity_encoder_reads_every_slot_in_the_egos_frame():
     out = actor.encoder(ego, nodes, edges, mask)
     assert out.shape == (1, 2, 64)
     assert not torch.allclose(out[0, 0], out[0, 1])
+
+
+def test_the_gru_actor_steps_as_it_unrolls_and_validates_memory():
+    """GraphActor with memory: step-by-step from a zero state equals unroll over the sequence; mean() is
+    refused (it would fly the zero-state step); memory is a width >= 0 for the graph actors only."""
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
+    t, b, n, k = 6, 2, 5, 13
+    ego, nodes, edges = torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7)
+    mask = torch.rand(t, b, n, k) < 0.6
+    h, means = actor.initial_state(b, n), []
+    for i in range(t):
+        m, h = actor.step(ego[i], nodes[i], edges[i], mask[i], h)
+        means.append(m)
+    torch.testing.assert_close(torch.stack(means), actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
+    assert (means[-1] - actor.step(ego[-1], nodes[-1], edges[-1], mask[-1], actor.initial_state(b, n))[0]).abs().max() > 1e-4
+    with pytest.raises(RuntimeError, match="recurrent"):
+        actor.mean(ego[0], nodes[0], edges[0], mask[0])
+    with pytest.raises(ValueError, match="memory"):
+        ModelConfig(memory=-1)
+    with pytest.raises(ValueError, match="memory"):
+        ModelConfig(algo="rmappo", memory=8)

@@ -1,7 +1,8 @@
 """`flightgnn export-onnx --checkpoint P --out policy.onnx`: the deterministic actor as a verified ONNX model.
 
 Writes the model only after onnxruntime reproduced torch to 1e-5 on random and real observations
-(`flightgnn.export`); prints what was written and the differences. RMAPPO (recurrent) is refused.
+(`flightgnn.export`); prints what was written and the differences. Recurrent actors (RMAPPO, the EC actor
+with memory) export with their GRU state as an extra input and output.
 Exit codes: 0 written, 2 bad checkpoint / refused / verification failed (nothing written).
 """
 

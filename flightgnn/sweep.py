@@ -1,0 +1,248 @@
+"""Run the independent cells of a sweep on Ray, or one after another, with retries and progress lines.
+
+A cell is one unit of work named by a key (for Table 3: train one (algorithm, scenario, seed) run and
+evaluate it, `flightgnn.table3.run_cell`). `run_cells(cells, work, ...)` calls `work(cell, report)` once
+per cell and returns an `Outcome` per key; `work` reports its progress through `report(kind, message,
+**data)` and returns a result (a dict; its "summary" goes into the cell's end line).
+
+Two executors, the same contract:
+- `ray=None`: in this process, one cell after another; a cell that raises is a failed outcome and the
+  next cell runs.
+- `ray="local"` (a Ray started here on 127.0.0.1, `local_cpus` CPUs, a small object store, no dashboard)
+  or `ray=ADDRESS` (an existing cluster: "auto", "HOST:PORT"): each cell is a Ray task that asks for
+  `cpus_per_cell` CPUs, so Ray never runs more cells on a node than it has cores, with the thread
+  environment to match (`thread_env`; torch's own thread count is the work's to set). A Ray that this
+  process has already started or joined is used as it is.
+
+Fault tolerance. A task whose worker process dies (killed, out of memory, its node lost) is retried by
+Ray up to `retries` times; the work is written to resume — a Table 3 cell continues from its own last
+checkpoint (the trainers' exact `--resume`). An exception raised by the work itself is not retried: it
+fails for good, and its outcome holds the error and traceback. Cells are independent: one failing or
+being retried never stops the others.
+
+Progress. Every event (a cell's start, checkpoints and end, or its failure) is an `Event` handed to
+`on_event` in this process as it happens; `progress_line` formats it as one line. Start events are
+numbered: attempt 2 is the first retry. On Ray the events travel through a `ray.util.queue.Queue` (an
+actor that holds no CPU).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import time
+import traceback
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+Report = Callable[..., None]  # report(kind, message, **data)
+Work = Callable[[Any, Report], Any]  # work(cell, report) -> result
+
+LOCAL_OBJECT_STORE_BYTES = 100 * 1024**2  # the cells pass small results only (~100 kB of episode arrays)
+_POLL_S = 0.1  # how often the driver collects events and finished cells
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")  # Ray colours its remote tracebacks
+INTERRUPTED = "interrupted (Ctrl-C) before it finished; run the sweep again to resume it"
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happened to one cell: kind "start" | "checkpoint" | "evaluate" | "end" | "failed"
+    (or any other the work reports); attempt counts the cell's starts (2 = first retry)."""
+
+    cell: str
+    kind: str
+    message: str = ""
+    time: float = 0.0  # unix time, s
+    pid: int = 0
+    host: str = ""
+    attempt: int = 0
+    data: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How a cell ended: status "done" (with the work's result), "failed" (with the reason and detail) or
+    "interrupted" (the sweep was stopped with Ctrl-C; the cell resumes when it runs again)."""
+
+    status: str
+    result: Any = None
+    reason: str = ""
+    detail: str = ""  # traceback of a failure
+    attempts: int = 0
+
+
+def progress_line(event: Event) -> str:
+    """One line: "2026-12-16 14:02:11 RMAPPO/hard/1M/seed0 start (attempt 2, pid 1234 on node3): ..."."""
+    when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(event.time or time.time()))
+    where = []
+    if event.kind == "start" and event.attempt:
+        where.append(f"attempt {event.attempt}")
+    if event.pid:
+        where.append(f"pid {event.pid} on {event.host}" if event.host else f"pid {event.pid}")
+    at = f" ({', '.join(where)})" if where else ""
+    return f"{when} {event.cell} {event.kind}{at}" + (f": {event.message}" if event.message else "")
+
+
+def thread_env(cpus: int) -> dict[str, str]:
+    """Environment for a worker that owns `cpus` cores: OpenMP/MKL pools of that size, OpenMP threads that
+    sleep instead of spinning when they wait (as `flightgnn` sets; spinning starves a shared node)."""
+    return {"OMP_NUM_THREADS": str(cpus), "MKL_NUM_THREADS": str(cpus), "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def run_cells(cells: Mapping[str, Any], work: Work, *, ray: str | None = None, cpus_per_cell: int = 2,
+              retries: int = 3, local_cpus: int | None = None, time_limit_s: float | None = None,
+              on_event: Callable[[Event], None] = lambda e: print(progress_line(e), flush=True)
+              ) -> dict[str, Outcome]:
+    """Run `work(cell, report)` for every cell (keys name them); returns {key: Outcome}.
+
+    ray: None (in this process, in order), "local" or a cluster address (see the module docstring).
+    retries: Ray retries of a cell whose worker died. time_limit_s: cells still running after this many
+    seconds are cancelled and fail with that reason (Ray only; None: no limit).
+    """
+    if cpus_per_cell < 1:
+        raise ValueError(f"cpus_per_cell must be >= 1, got {cpus_per_cell}")
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0, got {retries}")
+    if not cells:
+        return {}
+    if ray is None:
+        return _run_here(cells, work, on_event)
+    return _run_on_ray(cells, work, ray, cpus_per_cell, retries, local_cpus, time_limit_s, on_event)
+
+
+# ---------------------------------------------------------------------------------------------- in process
+def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], None]) -> dict[str, Outcome]:
+    pid, host = os.getpid(), socket.gethostname()
+    outcomes = {}
+    for key, cell in cells.items():
+        attempt = 0
+
+        def report(kind: str, message: str = "", **data) -> None:
+            nonlocal attempt
+            attempt += kind == "start"
+            on_event(Event(key, kind, message, time.time(), pid, host, attempt, data))
+
+        try:
+            result = work(cell, report)
+        except KeyboardInterrupt:
+            for rest in list(cells)[len(outcomes):]:
+                outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
+                on_event(Event(rest, "interrupted", INTERRUPTED, time.time()))
+            break
+        except Exception as exc:  # a failed cell is reported; the others still run
+            outcomes[key] = Outcome("failed", reason=_one_line(exc), detail=traceback.format_exc(),
+                                    attempts=max(attempt, 1))
+            on_event(Event(key, "failed", outcomes[key].reason, time.time(), attempt=attempt))
+            continue
+        outcomes[key] = Outcome("done", result, attempts=max(attempt, 1))
+        on_event(Event(key, "end", _summary(result), time.time(), attempt=attempt))
+    return outcomes
+
+
+# ---------------------------------------------------------------------------------------------- on Ray
+def _ray_task(work: Work, key: str, cell: Any, queue) -> Any:
+    """What runs in a Ray worker: the work, with its reports sent to the driver through the queue."""
+    pid, host = os.getpid(), socket.gethostname()
+
+    def report(kind: str, message: str = "", **data) -> None:
+        queue.put(Event(key, kind, message, time.time(), pid, host, 0, data))
+
+    return work(cell, report)
+
+
+def connect_ray(ray_address: str, local_cpus: int | None = None) -> bool:
+    """Start a local Ray ("local") or join a cluster (an address); True when this call did (and the caller
+    shuts it down), False when this process already had one. The local Ray listens on 127.0.0.1 only."""
+    if ray_address == "local" and "ray" not in __import__("sys").modules:
+        # set before Ray is imported: on Linux Ray otherwise binds a local instance to the outward address
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if ray_address == "local":
+        ray.init(address="local", num_cpus=local_cpus or os.cpu_count(), include_dashboard=False,
+                 object_store_memory=LOCAL_OBJECT_STORE_BYTES, log_to_driver=False)
+    else:
+        ray.init(address=ray_address, log_to_driver=False)
+    return True
+
+
+def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per_cell: int, retries: int,
+                local_cpus: int | None, time_limit_s: float | None,
+                on_event: Callable[[Event], None]) -> dict[str, Outcome]:
+    import ray
+    from ray.util.queue import Empty, Queue
+
+    started = connect_ray(ray_address, local_cpus)
+    try:
+        queue = Queue(actor_options={"num_cpus": 0})
+        task = ray.remote(_ray_task).options(num_cpus=cpus_per_cell, max_retries=retries, retry_exceptions=False,
+                                             runtime_env={"env_vars": thread_env(cpus_per_cell)})
+        pending = {task.remote(work, key, cell, queue): key for key, cell in cells.items()}
+        attempts: dict[str, int] = defaultdict(int)
+        outcomes: dict[str, Outcome] = {}
+        deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
+
+        def drain() -> None:
+            while True:
+                try:
+                    ev = queue.get_nowait()
+                except Empty:
+                    return
+                attempts[ev.cell] += ev.kind == "start"
+                on_event(Event(ev.cell, ev.kind, ev.message, ev.time, ev.pid, ev.host, attempts[ev.cell], ev.data))
+
+        def stop(status: str, reason: str) -> None:
+            for ref, key in pending.items():
+                ray.cancel(ref, force=True)
+                outcomes[key] = Outcome(status, reason=reason, attempts=attempts[key])
+                on_event(Event(key, status, reason, time.time(), attempt=attempts[key]))
+            pending.clear()
+
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=_POLL_S, fetch_local=False)
+                drain()  # a task's reports are queued before it returns: they come before its end
+                for ref in ready:
+                    key = pending.pop(ref)
+                    outcomes[key] = o = _collect(ray, ref, attempts[key], retries)
+                    on_event(Event(key, "end" if o.status == "done" else "failed",
+                                   _summary(o.result) if o.status == "done" else o.reason, time.time(),
+                                   attempt=attempts[key]))
+                if deadline is not None and time.monotonic() > deadline:
+                    stop("failed", f"time limit of {time_limit_s:g} s reached")
+            drain()
+        except KeyboardInterrupt:
+            stop("interrupted", INTERRUPTED)
+        return outcomes
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _collect(ray, ref, attempts: int, retries: int) -> Outcome:
+    """The outcome of a finished task: its result, the work's own error, or the loss of its worker."""
+    try:
+        return Outcome("done", ray.get(ref), attempts=attempts)
+    except ray.exceptions.RayTaskError as exc:  # the work raised: not retried
+        cause = exc.cause if isinstance(exc.cause, BaseException) else exc
+        remote_traceback = _ANSI.sub("", getattr(exc, "traceback_str", str(exc)))
+        return Outcome("failed", reason=_one_line(cause), detail=remote_traceback, attempts=attempts)
+    except ray.exceptions.RayError as exc:  # its worker or node died on every try
+        return Outcome("failed", reason=f"worker lost on each of {retries + 1} tries ({type(exc).__name__}: "
+                                        f"{_first_line(str(exc))})", detail=str(exc), attempts=attempts)
+
+
+def _summary(result: Any) -> str:
+    return str(result.get("summary", "")) if isinstance(result, Mapping) else ""
+
+
+def _first_line(text: str) -> str:
+    return next((line.strip() for line in text.splitlines() if line.strip()), "")
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {_first_line(str(exc))}"

@@ -1,61 +1,108 @@
-"""tools/reproduce_table3.py at a tiny budget: Markdown + JSON written, finished runs and evaluations skipped,
-an unfinished run resumed."""
+"""Table 3 (flightgnn.table3, tools/reproduce_table3.py) without Ray: cells and budgets, one cell after
+another at a tiny budget, cached cells never run again, an unfinished run resumed, given checkpoints and
+controllers, the paper column, seeds' mean and spread, missing cells with their reasons. The Ray sweep
+itself: tests/test_table3_ray.py."""
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
+
+from flightgnn import table3
+from flightgnn.metrics import EpisodeStats, write_json
+from flightgnn.sweep import Event, progress_line, run_cells
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "results" / "table3" / "paper_table3.json"
+TINY = ["--seeds", "0", "--num-envs", "1", "--scene-pool", "1", "--cpus-per-cell", "1", "--budget", "1e-5",
+        "--episodes", "1", "--ray", "none", "--controllers", "--distilled", "none"]
 
 
 @pytest.fixture
-def table3(load_tool):
+def tool(load_tool):
     return load_tool("reproduce_table3")
 
 
-def test_tiny_budget_writes_the_table_and_resumption_skips_finished_runs(tmp_path, table3, monkeypatch, capsys):
-    args = ["--out", str(tmp_path), "--algos", "RMATD3", "EC-InforMAPPO-CL-3M-2M", "--scenarios", "easy",
-            "--seeds", "0", "--num-envs", "1", "--scene-pool", "1", "--threads", "1", "--budget", "1e-5",
-            "--episodes", "1"]
-    assert table3.main(args) == 0
-    data = json.loads((tmp_path / "table3.json").read_text())
-    assert set(data) == {"RMATD3/easy", "EC-InforMAPPO-CL-3M-2M/easy"}
-    for m in data.values():
-        for key in ("success_rate", "collision_rate", "avg_reward", "avg_collision_count", "episodes"):
-            assert key in m
-        assert m["episodes"] == 1 and 0 <= m["success_rate"] <= 1 and m["trained_steps"] == 250
-    md = (tmp_path / "table3.md").read_text()
-    assert "## easy" in md and "| RMATD3 |" in md and "| EC-InforMAPPO-CL-3M-2M |" in md and "no paper column" in md
-    assert (tmp_path / "runs" / "EC-InforMAPPO-CL-3M-2M" / "curriculum" / "seed0" / "final.pt").exists()
-    assert not (tmp_path / "runs" / "EC-InforMAPPO-CL-3M-2M" / "easy").exists()  # a curriculum is one run
-    capsys.readouterr()
-
-    # everything finished: a second pass neither trains nor evaluates
-    monkeypatch.setattr(table3, "_train", lambda *a: pytest.fail("a finished run was trained again"))
-    monkeypatch.setattr(table3, "run_episodes", lambda *a, **k: pytest.fail("a cached evaluation was rerun"))
-    assert table3.main(args) == 0
-    assert capsys.readouterr().out.count("finished, skipped") == 2
-    assert json.loads((tmp_path / "table3.json").read_text()) == data
-
-    # an interrupted run (last.pt, no final.pt) is resumed, not restarted
-    run = tmp_path / "runs" / "RMATD3" / "easy" / "seed0"
-    (run / "final.pt").unlink()
-    resumed = []
-    monkeypatch.setattr(table3, "_train", lambda cfg, out: resumed.append(out) or (out / "final.pt").write_bytes(
-        (out / "last.pt").read_bytes()))
-    assert table3.main(args) == 0
-    assert resumed == [run]
+def test_the_cells_are_the_papers_eighteen_plus_the_references():
+    cells = table3.plan_cells(table3.PAPER_ROWS, ("easy", "medium", "hard"), [0], 0.1, distilled="d.pt")
+    paper = [c.entry for c in cells if c.paper]
+    assert len(paper) == 18 == len(set(paper))
+    assert [c.scenario for c in cells if c.row == "EC-InforMAPPO-CL"] == ["medium", "hard"]
+    assert [c.scenario for c in cells if c.row == "EC-InforMAPPO-CL-3M-2M"] == ["hard"]
+    refs = [c.entry for c in cells if not c.paper]
+    assert refs == [f"{r}/{s}" for r in ("greedy controller", "reactive controller", "planner controller",
+                                         table3.DISTILLED_ROW) for s in ("easy", "medium", "hard")]
+    data = json.loads(PAPER.read_text())
+    assert {f"{r['algorithm']}/{r['scenario']}" for r in data["rows"]} == set(paper)
+    shared = ROOT.parent / "shared" / "paper_table3.json"  # the shipped copy is the shared file, verbatim
+    if shared.exists():
+        assert json.loads(shared.read_text()) == data
+    seeds = table3.plan_cells(["RMAPPO"], ["hard"], [0, 1, 2], 1.0, controllers=())
+    assert [c.name for c in seeds] == [f"RMAPPO/hard/10M/seed{k}" for k in range(3)]
 
 
-def test_budget_scales_steps_and_stage_budgets(table3):
+def test_budget_scales_steps_and_stage_budgets():
     cfg = table3.run_config("EC-InforMAPPO-CL-3M-2M", "hard", seed=1, budget=0.1)
     assert cfg.total_steps == 1_000_000 and cfg.seed == 1
     assert [(s.scenario, s.steps) for s in cfg.stages] == [("easy", 300_000), ("medium", 200_000), ("hard", None)]
-    plateau = table3.run_config("EC-InforMAPPO-CL", "hard", seed=0, budget=0.1)
-    assert plateau.stages[0].steps == 400_000 and plateau.stages[0].min_steps == 60_000  # 50k rounded to 20k rounds
-    op = table3.run_config("RMADDPG", "medium", seed=0, budget=0.01)
+    hard = table3.run_config("EC-InforMAPPO-CL", "hard", seed=0, budget=0.1)
+    assert [s.scenario for s in hard.stages] == ["easy", "medium", "hard"]
+    assert hard.stages[0].steps == 400_000 and hard.stages[0].min_steps == 60_000  # 50k rounded to 20k rounds
+    medium = table3.run_config("EC-InforMAPPO-CL", "medium", seed=0, budget=0.1)
+    assert [(s.scenario, s.steps) for s in medium.stages] == [("easy", 400_000), ("medium", None)]
+    assert medium.stages[0].success_threshold == 0.9 and medium.stages[1].success_threshold is None
+    op = table3.run_config("RMADDPG", "medium", seed=0, budget=0.01, checkpoint_every=8_000)
     assert op.total_steps == 104_000 and op.stages[0].scenario == "medium"  # whole rounds of 32 x 250 steps
+    assert op.checkpoint_every_steps == 8_000
+    with pytest.raises(ValueError, match="no easy cell"):
+        table3.run_config("EC-InforMAPPO-CL", "easy", seed=0, budget=0.1)
+    assert [table3.steps_label(b) for b in (0.1, 1, 0.25, 1e-5, 0.05)] == ["1M", "10M", "2.5M", "100", "500k"]
 
 
-def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, capsys):
+def test_tiny_sweep_one_cell_after_another_then_cached_then_resumed(tmp_path, tool, monkeypatch, capsys):
+    args = ["--out", str(tmp_path), "--algos", "RMATD3", "EC-InforMAPPO-CL-3M-2M", "--scenarios", "hard", *TINY]
+    assert tool.main(args) == 0
+    data = json.loads((tmp_path / "table3.json").read_text())
+    assert set(data["cells"]) == {"RMATD3/hard", "EC-InforMAPPO-CL-3M-2M/hard"} and not data["missing"]
+    for m in data["cells"].values():
+        for key in ("success_rate", "collision_rate", "avg_reward", "avg_collision_count", "episodes"):
+            assert key in m
+        assert m["episodes"] == 1 and m["trained_steps"] == [250] and m["paper_row"] and "paper_difference" in m
+    assert data["cells"]["RMATD3/hard"]["paper"] == {"success_pct": 18.6, "collision_pct": 4.4, "avg_reward": 60.75}
+    md = (tmp_path / "table3.md").read_text()
+    assert "## hard" in md and "| RMATD3 |" in md and "| EC-InforMAPPO-CL-3M-2M |" in md and "2 of the paper's 18" in md
+    run = tmp_path / "runs" / "RMATD3" / "hard" / "100" / "seed0"
+    assert (run / "final.pt").exists() and (run / "train.log").exists()
+    out = capsys.readouterr().out
+    assert out.count(" start (attempt 1") == 2 and out.count(" checkpoint ") == 2 and out.count(" end: success") == 2
+    log = (tmp_path / "progress.log").read_text().splitlines()
+    assert len(log) == 8 and all(line in out for line in log)  # start, checkpoint, evaluate, end per cell
+
+    # everything finished: a second pass runs no cell
+    monkeypatch.setattr(table3, "run_cell", lambda *a: pytest.fail("a finished cell was run again"))
+    assert tool.main(args) == 0
+    assert capsys.readouterr().out.count(" cached: finished before") == 2
+    again = json.loads((tmp_path / "table3.json").read_text())
+    assert again["cells"] == data["cells"]
+    monkeypatch.undo()
+
+    # an interrupted run (last.pt, no final.pt, no evaluation) resumes, it does not restart
+    (run / "final.pt").unlink()
+    next((tmp_path / "eval").glob("RMATD3__hard__*")).unlink()
+    resumed = []
+
+    def fake_train(cfg, out, on_checkpoint):
+        resumed.append(out)
+        (out / "final.pt").write_bytes((out / "last.pt").read_bytes())
+
+    monkeypatch.setattr(table3, "_train", fake_train)
+    assert tool.main(args) == 0
+    assert resumed == [run]
+    assert "resuming from its checkpoint at step 250" in capsys.readouterr().out
+
+
+def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, tool, capsys):
     from flightgnn.checkpoint import save_checkpoint
     from flightgnn.nets import ModelConfig, build_actor
 
@@ -63,38 +110,116 @@ def test_use_scores_a_given_checkpoint_instead_of_training(tmp_path, table3, cap
     ckpt = save_checkpoint(tmp_path / "given.pt", {"algo": "informappo", "model": cfg.to_dict(),
                                                    "actor": build_actor(cfg).state_dict(), "step": 123_000})
     out = tmp_path / "t3"
-    args = ["--out", str(out), "--algos", "InforMAPPO", "--scenarios", "easy", "--episodes", "2"]
-    assert table3.main(args + ["--use", f"InforMAPPO/easy={ckpt}"]) == 0
-    m = json.loads((out / "table3.json").read_text())["InforMAPPO/easy"]
-    assert m["trained_steps"] == 123_000 and m["checkpoint"] == str(ckpt) and m["episodes"] == 2
+    args = ["--out", str(out), "--scenarios", "easy", "--episodes", "2", "--ray", "none", "--controllers",
+            "--distilled", "none", "--given-only", "--use", f"InforMAPPO/easy={ckpt}"]
+    assert tool.main(args) == 0
+    data = json.loads((out / "table3.json").read_text())
+    m = data["cells"]["InforMAPPO/easy"]
+    assert m["trained_steps"] == [123_000] and m["checkpoint"] == str(ckpt) and m["episodes"] == 2
+    assert set(data["cells"]) == {"InforMAPPO/easy"}
+    assert set(data["missing"]) == {f"{r}/easy" for r in ("RMADDPG", "RMATD3", "RMAPPO", "EC-InforMAPPO")}
+    assert "not trained yet" in data["missing"]["RMAPPO/easy"]["reason"]
     assert not (out / "runs").exists()  # nothing was trained
-    assert f"InforMAPPO/easy: `{ckpt}`" in (out / "table3.md").read_text()
-
-    # --given-only: the cell without a checkpoint is listed as not run, and nothing is trained
-    assert table3.main(args[:3] + ["InforMAPPO", "RMAPPO"] + args[4:] + ["--use", f"InforMAPPO/easy={ckpt}",
-                                                                         "--given-only"]) == 0
-    assert set(json.loads((out / "table3.json").read_text())) == {"InforMAPPO/easy"}
     md = (out / "table3.md").read_text()
-    assert "Not run (`--given-only`, no checkpoint given): RMAPPO/easy." in md and "Given checkpoints only" in md
-    assert not (out / "runs").exists()
+    assert f"InforMAPPO/easy: `{ckpt}`" in md and "| RMAPPO | **missing** | 87.5 |" in md
+    assert "- RMAPPO/easy: not trained yet" in md
     for bad, message in [(f"RMAPPO/easy={ckpt}", "the checkpoint is 'informappo'"),
-                         (f"EC-InforMAPPO-CL/easy={ckpt}", "takes NAME=CHECKPOINT"),
-                         (f"InforMAPPO={ckpt}", "takes NAME/SCENARIO"),
+                         (f"EC-InforMAPPO-CL/easy={ckpt}", "on medium and hard only"),
+                         (f"InforMAPPO={ckpt}", "on easy and medium and hard only"),
                          (f"InforMAPPO/easy={tmp_path / 'missing.pt'}", "not found")]:
         with pytest.raises(SystemExit) as exc:
-            table3.main(args + ["--use", bad])
+            tool.main(args[:-1] + [bad])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(ValueError, match="is 'informappo', EC-InforMAPPO-CL-3M-2M is 'ec-informappo'"):
+        table3.parse_use([f"EC-InforMAPPO-CL-3M-2M={ckpt}"], [0])  # a one-cell row takes ROW=CHECKPOINT
 
 
-def test_controllers_are_rows_of_their_own_that_train_nothing(tmp_path, table3, monkeypatch):
+def test_controllers_and_the_distilled_policy_are_rows_not_the_papers(tmp_path, tool, monkeypatch):
+    distilled = ROOT / "models" / "policies" / "ec_informappo_distilled.pt"
     args = ["--out", str(tmp_path), "--algos", "RMAPPO", "--scenarios", "easy", "--given-only", "--episodes", "2",
-            "--controllers", "greedy", "reactive"]
-    assert table3.main(args) == 0
+            "--ray", "none", "--controllers", "greedy", "reactive", "--distilled", str(distilled)]
+    assert tool.main(args) == 0
     data = json.loads((tmp_path / "table3.json").read_text())
-    assert set(data) == {"controller:greedy/easy", "controller:reactive/easy"}
-    assert data["controller:reactive/easy"]["controller"] == "reactive"
-    assert data["controller:reactive/easy"]["collision_rate"] == 0.0
+    assert set(data["cells"]) == {"greedy controller/easy", "reactive controller/easy", f"{table3.DISTILLED_ROW}/easy"}
+    reactive = data["cells"]["reactive controller/easy"]
+    assert reactive["controller"] == "reactive" and reactive["collision_rate"] == 0.0 and not reactive["paper_row"]
+    assert "paper" not in reactive and data["cells"][f"{table3.DISTILLED_ROW}/easy"]["trained_steps"][0] > 0
     md = (tmp_path / "table3.md").read_text()
-    assert "| reactive controller |" in md and "train nothing" in md and "RMAPPO/easy" in md  # RMAPPO: not run
-    monkeypatch.setattr(table3, "run_episodes", lambda *a, **k: pytest.fail("a cached evaluation was rerun"))
-    assert table3.main(args) == 0
+    assert md.count("| *not the paper's*") == 3 and "| reactive controller |" in md and "RMAPPO/easy" in md
+    monkeypatch.setattr(table3, "run_cell", lambda *a: pytest.fail("a cached evaluation was run again"))
+    assert tool.main(args) == 0
+
+
+def _fake_cell(settings, cell, success_uavs: int, record: dict | None = None):
+    """An evaluation of 2 episodes x 5 UAVs in which `success_uavs` of the 10 UAVs arrived without collision."""
+    arrived = np.zeros((2, 5), bool)
+    arrived.flat[:success_uavs] = True
+    stats = EpisodeStats(np.full((2, 5), 10.0 * success_uavs), np.zeros((2, 5), np.int64), arrived, np.arange(2))
+    path = settings.eval_path(cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, returns=stats.returns, collisions=stats.collisions, arrived=stats.arrived,
+             scene_seeds=stats.scene_seeds)
+    write_json(settings.record_path(cell), record or {"status": "done", "trained_steps": 1_000_000,
+                                                              "train_wall_s": 3600.0, "eval_wall_s": 30.0})
+
+
+def test_seeds_give_mean_and_spread_and_a_failed_seed_is_named(tmp_path):
+    settings = table3.Settings(out=tmp_path, budget=0.1, episodes=2)
+    cells = table3.plan_cells(["RMAPPO"], ["hard"], [0, 1, 2], 0.1, controllers=())
+    for cell, k in zip(cells, (2, 4, 6)):
+        _fake_cell(settings, cell, k)
+    paper = table3.load_paper(PAPER)
+    table = table3.assemble(cells, settings, paper, command="reproduce")
+    m = table["cells"]["RMAPPO/hard"]
+    assert m["seeds"] == [0, 1, 2] and m["per_seed"]["success_rate"] == [0.2, 0.4, 0.6]
+    assert m["seed_mean"]["success_rate"] == pytest.approx(0.4) and m["seed_std"]["success_rate"] == pytest.approx(0.2)
+    assert m["success_rate"] == pytest.approx(0.4)  # the pooled rate (equal episodes per seed)
+    assert m["paper_difference"]["success_pct"] == pytest.approx(40.0 - 77.8)
+    md = table3.markdown(table)
+    assert "| RMAPPO | 40.0 ± 20.0 | 77.8 | -37.8 |" in md and "3 seeds;" in md
+    assert "| 1,000,000 | 60 min, 60 min, 60 min |" in md
+
+    # one seed failed: the row keeps the other two and names the missing one with its reason
+    settings.eval_path(cells[2]).unlink()
+    write_json(settings.record_path(cells[2]), {"status": "failed", "reason": "ConfigError: bad"})
+    table = table3.assemble(cells, settings, paper)
+    m = table["cells"]["RMAPPO/hard"]
+    assert m["seeds"] == [0, 1] and m["missing_cells"] == {"RMAPPO/hard/1M/seed2": "failed: ConfigError: bad"}
+    assert "RMAPPO/hard/1M/seed2 failed: ConfigError: bad" in table3.markdown(table)
+
+    # no seed finished: a missing row, with the paper's numbers beside it
+    for cell in cells[:2]:
+        settings.eval_path(cell).unlink()
+    table = table3.assemble(cells, settings, paper)
+    assert not table["cells"] and "failed: ConfigError: bad" in table["missing"]["RMAPPO/hard"]["reason"]
+    assert "| RMAPPO | **missing** | 77.8 |" in table3.markdown(table)
+
+
+def test_load_paper_refuses_a_row_that_is_not_a_table3_cell(tmp_path):
+    bad = tmp_path / "paper.json"
+    bad.write_text(json.dumps({"rows": [{"algorithm": "EC-InforMAPPO-CL", "scenario": "easy", "avg_reward": 1,
+                                         "success_pct": 1, "collision_pct": 1}]}))
+    with pytest.raises(ValueError, match="EC-InforMAPPO-CL/easy is not a Table 3 cell"):
+        table3.load_paper(bad)
+
+
+def test_run_cells_in_process_reports_every_cell_and_a_failure_stops_no_other():
+    events = []
+
+    def work(cell, report):
+        report("start", f"cell {cell}")
+        if cell == "b":
+            raise ValueError("bad preset\nsecond line")
+        report("checkpoint", "half way", step=1)
+        return {"summary": f"did {cell}"}
+
+    outcomes = run_cells({"a": "a", "b": "b", "c": "c"}, work, on_event=events.append)
+    assert {k: o.status for k, o in outcomes.items()} == {"a": "done", "b": "failed", "c": "done"}
+    assert outcomes["b"].reason == "ValueError: bad preset" and "Traceback" in outcomes["b"].detail
+    assert [(e.cell, e.kind) for e in events] == [("a", "start"), ("a", "checkpoint"), ("a", "end"), ("b", "start"),
+                                                 ("b", "failed"), ("c", "start"), ("c", "checkpoint"), ("c", "end")]
+    assert events[2].message == "did a" and events[1].data == {"step": 1}
+    line = progress_line(Event("RMAPPO/hard/1M/seed0", "start", "training", 0.0 + 1e9, pid=7, host="n1", attempt=2))
+    assert line.endswith("RMAPPO/hard/1M/seed0 start (attempt 2, pid 7 on n1): training")
+    with pytest.raises(ValueError, match="cpus_per_cell"):
+        run_cells({"a": 1}, work, cpus_per_cell=0)

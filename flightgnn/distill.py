@@ -56,6 +56,7 @@ class DistillConfig:
     near_m: float = 0.5
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
+    init_from: str | None = None  # start the student from this checkpoint's actor (its env steps count too)
     log_std_after: float | None = -1.6  # None: keep the actor's log-std
     critic_epochs: int = 5
 
@@ -101,6 +102,36 @@ class Buffer:
         self.labels[idx], self.weights[idx] = labels[keep], weights[keep]
         self.head = int((self.head + len(idx)) % self.capacity)
         self.size = min(self.capacity, self.size + len(idx))
+
+
+def init_student(actor: nn.Module, path: str) -> int:
+    """Load the actor of checkpoint `path` into `actor`; returns the checkpoint's environment steps.
+
+    The encoder and head must have the same shapes, except that a student with memory may start from a
+    feed-forward actor: its GRU keeps its fresh initialisation and the head's weights on the GRU output start
+    at zero, so the student first acts exactly as the loaded actor and learns what memory adds from there.
+    """
+    from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint
+
+    payload = load_checkpoint(path)
+    source, meta = actor_from_payload(payload, path)
+    mine, theirs = actor.state_dict(), source.state_dict()
+    problems = [k for k in theirs if k not in mine or (mine[k].shape != theirs[k].shape and k != "head.0.weight")]
+    if problems:
+        raise CheckpointError(f"[distill] init_from {path}: its actor does not fit this network ({problems[:3]}...): "
+                              f"the encoder options must be the same")
+    with torch.no_grad():
+        for k, v in theirs.items():
+            if mine[k].shape == v.shape:
+                mine[k].copy_(v)
+            else:  # head.0.weight (hidden, d [+ memory]): the columns on the GRU output start at zero
+                if mine[k].shape[0] != v.shape[0] or mine[k].shape[1] < v.shape[1]:
+                    raise CheckpointError(f"[distill] init_from {path}: head {tuple(v.shape)} does not fit "
+                                          f"{tuple(mine[k].shape)}")
+                mine[k].zero_()
+                mine[k][:, :v.shape[1]].copy_(v)
+    actor.load_state_dict(mine)
+    return int(meta["step"])
 
 
 def near_weights(obs: dict[str, np.ndarray], cfg: DistillConfig, radius_m: float) -> np.ndarray:

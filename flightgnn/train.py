@@ -37,7 +37,7 @@ import torch
 from flightgnn import mappo
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
-from flightgnn.distill import DistillConfig, distill
+from flightgnn.distill import DistillConfig, distill, init_student
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
@@ -293,11 +293,14 @@ class Trainer:
         recurrent critics (RMAPPO), and fine-tuning a GRU graph actor with a feed-forward critic is not built."""
         dc = self.cfg.distill
         budget = 0 if dc is None else dc.rounds * self.cfg.num_envs * self.world.time.episode_steps
+        if dc is not None and dc.init_from is not None:
+            budget += int(load_checkpoint(dc.init_from)["step"])
         if self.cfg.total_steps > budget:
             raise ConfigError(
                 f"this actor has memory (a GRU, [model] memory = {self.model_cfg.memory}) and learns by [distill] "
                 f"only; PPO fine-tuning of it is not built. Set total_steps <= the distillation's "
-                f"{budget:,} steps (rounds x num_envs x {self.world.time.episode_steps}), got {self.cfg.total_steps:,}")
+                f"{budget:,} steps (rounds x num_envs x {self.world.time.episode_steps}, plus init_from's), "
+                f"got {self.cfg.total_steps:,}")
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -558,6 +561,10 @@ class Trainer:
             self._open_env(0)
             if self.cfg.warm_start is not None:
                 self._warm_start()
+            if self.cfg.distill is not None and self.cfg.distill.init_from is not None:
+                self.step = init_student(self.actor, self.cfg.distill.init_from)
+                self.log(f"distill: student initialised from {self.cfg.distill.init_from}; its {self.step:,} "
+                         f"environment steps count in this run's budget")
         # the log drops what an interrupted run wrote after its checkpoint before anything is trained again
         logger = _Logs(self.out, self.use_tb, from_step=self.step)
         bar = None

@@ -158,6 +158,32 @@ def test_a_recurrent_student_learns_from_whole_flights():
 def test_a_student_with_memory_refuses_ppo_fine_tuning(tmp_path):
     cfg = load_train_config("ec-informappo", (Stage("hard"),), PRESET_DIR / "train_distill_gru.toml",
                             num_envs=2, total_steps=10 * 2 * 250 + 1)
-    cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=10))
+    cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=10, init_from=None))
     with pytest.raises(ConfigError, match="PPO fine-tuning of it is not built.*5,000 steps"):
         Trainer(cfg, tmp_path, progress=False, tensorboard=False)
+
+
+def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialised_from(tmp_path):
+    """init_from: the GRU student acts exactly as the loaded feed-forward actor, whatever its state (the head's
+    weights on the GRU output start at zero), and returns that checkpoint's steps; another encoder is refused."""
+    from flightgnn.checkpoint import CheckpointError, save_checkpoint
+    from flightgnn.distill import init_student
+
+    torch.manual_seed(0)
+    ff_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True)
+    ff = build_actor(ff_cfg)
+    torch.nn.init.normal_(ff.head[2].weight, std=1.0)
+    path = save_checkpoint(tmp_path / "ff.pt", {"algo": "ec-informappo", "model": ff_cfg.to_dict(),
+                                                "actor": ff.state_dict(), "step": 777})
+    student = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
+    assert init_student(student, str(path)) == 777
+    b, n, k = 3, 5, 13
+    obs = (torch.randn(b, n, 6), torch.randn(b, n, k, 14), torch.randn(b, n, k, 7), torch.rand(b, n, k) < 0.6)
+    with torch.no_grad():
+        want = ff.mean(*obs)
+        assert want.abs().max() > 0.3
+        for h in (student.initial_state(b, n), torch.randn(b, n, 16)):
+            torch.testing.assert_close(student.step(*obs, h)[0], want, atol=1e-6, rtol=0)
+    other = build_actor(ModelConfig(hidden=32, entity_mlp=16, head_ego=True, memory=16))
+    with pytest.raises(CheckpointError, match="does not fit this network"):
+        init_student(other, str(path))

@@ -62,6 +62,7 @@ class PPOConfig:
     vf_coef: float
     ent_coef: float
     max_grad_norm: float
+    target_kl: float | None = None  # stop an update's epochs once an epoch's mean approx KL exceeds it
 
 
 @dataclass(frozen=True)
@@ -422,6 +423,7 @@ class Trainer:
         n_mb = 0
         for _ in range(p.epochs):
             perm = torch.randperm(count, generator=self.gen)
+            epoch_kl, epoch_mb = 0.0, 0
             for start in range(0, count, size):
                 idx = perm[start:start + size]
                 logp, ent, v = self._evaluate_actions(ro, obs, data["actions"], idx)
@@ -436,6 +438,9 @@ class Trainer:
                 for name in ("policy", "value", "entropy", "approx_kl", "clip_fraction"):
                     sums[name] = sums.get(name, 0.0) + getattr(parts, name).item()
                 n_mb += 1
+                epoch_kl, epoch_mb = epoch_kl + parts.approx_kl.item(), epoch_mb + 1
+            if p.target_kl is not None and epoch_kl / epoch_mb > p.target_kl:
+                break  # the policy moved far enough for this rollout (CleanRL's / SB3's target_kl)
         out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
         out["action_std"] = self.actor.log_std.exp().mean().item()

@@ -152,3 +152,16 @@ def test_total_steps_that_is_not_a_whole_round_still_ends_on_final(tmp_path):
     assert trainer.step == 2_000
     assert load_checkpoint(tmp_path / "final.pt")["step"] == 2_000
     assert any("ran on past --total-steps 1,100 to step 2,000" in line for line in logs), logs
+
+
+@pytest.mark.parametrize("target_kl, adam_steps", [(None, 5 * 4), (1e-12, 4)])
+def test_target_kl_stops_the_epochs_of_an_update(tmp_path, target_kl, adam_steps):
+    """ppo.target_kl: once an epoch's mean approx KL exceeds it, the update's remaining epochs are skipped
+    (5 epochs x 4 minibatches = 20 Adam steps without it; a KL bound of ~0 stops after the first epoch)."""
+    cfg = _cfg(total_steps=200, num_envs=4, scene_pool=8)
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, epochs=5, minibatches=4, target_kl=target_kl))
+    t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    t._open_env(0)
+    t.learn(t.collect())
+    assert {int(s["step"]) for s in t.optimizer.state.values()} == {adam_steps}
+    t.close()

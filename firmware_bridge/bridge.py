@@ -15,17 +15,25 @@ A flight, per vehicle, as a checklist (`Phase`):
 then the control loop. Each step converts every vehicle's latest LOCAL_POSITION_NED to the simulation ENU
 frame (`frames`), builds the graph observation of the whole fleet against the scene with the one
 observation builder (`flightgnn.observation.build_observation`), runs the ONNX policy once for all
-vehicles, and sends each vehicle SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED: acceleration only
-(type_mask 0x0C3F) or velocity + acceleration (0x0C07, the velocity the model of DESIGN §3 reaches after
-one control step). The loop runs at the control rate, phase-locked to the telemetry: a step fires as soon
+vehicles, and sends each vehicle SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED in its setpoint mode
+(`setpoints`: the model's reference trajectory as position + velocity + acceleration, 0x0C00, the ArduPilot
+default; or its net acceleration, 0x0C3F; or velocity + acceleration, 0x0C07). The policy's recurrent state
+(if it has one: `policy.reset(vehicles)`) is zeroed for all vehicles when control starts and for a vehicle
+whenever it begins a new flight (it is back in the control mode, armed, after having been out of it).
+The loop runs at the control rate, phase-locked to the telemetry: a step fires as soon
 as every streaming vehicle has a new sample (at most one control period after the last step, never much
 earlier), so a setpoint leaves within milliseconds of the telemetry it answers.
 
-Safety, per vehicle and per step: accelerations are clamped to a_max per axis, a non-finite policy output,
-a policy that raises, telemetry older than `stale_telemetry_s`, a heartbeat older than
-`heartbeat_timeout_s` or a position outside the geofence give a hold setpoint (zero velocity, or the last
-position) and a logged reason; the vehicle resumes as soon as the cause is gone. Near the fence the
-outward acceleration is replaced by braking. SIGTERM/SIGINT send a hold to every vehicle and exit cleanly.
+Safety, per vehicle and per step (`safety`): accelerations are clamped to a_max per axis; a non-finite
+policy output, a policy that raises, telemetry older than `stale_telemetry_s`, a heartbeat older than
+`heartbeat_timeout_s` or a speed past the clamp (terminal speed + margin, `overspeed`) give a hold setpoint
+(zero velocity, or the last position) and a logged reason; outside the geofence the vehicle is steered
+back to the nearest point inside (a position target) and the policy resumes once it is inside with margin.
+Where the stopping distance measured on ArduCopter would carry a vehicle through the fence, its outward
+acceleration becomes braking. A hold that makes no progress (the vehicle does not slow down, a recovery
+does not come closer) for `hold_escalate_s` escalates to BRAKE, then to `escalate_mode` (LAND or LOITER).
+Every hold, resume, brake, clamp, escalation and policy reset is a flight-log event with its reason.
+SIGTERM/SIGINT send a hold to every vehicle and exit cleanly.
 With signing configured every link signs and drops unsigned or wrongly signed traffic (counted).
 Vehicles are served by one thread, one reader per link.
 """
@@ -42,24 +50,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_bridge import safety
 from firmware_bridge.config import BridgeConfig, VehicleConfig
 from firmware_bridge.flightlog import LOG_VERSION, FlightLogWriter
 from firmware_bridge.frames import VehicleFrame
 from firmware_bridge.link import LinkError, MavLink, mavlink_dialect, read_signing_key
+from firmware_bridge.setpoints import (TYPE_MASK_ACCEL, TYPE_MASK_POSITION, TYPE_MASK_REFERENCE,  # noqa: F401
+                                       TYPE_MASK_VEL_ACCEL, TYPE_MASK_VELOCITY, Setpoint, SetpointBuilder,
+                                       position_hold, velocity_hold)
 from firmware_bridge.timebase import ScaledClock, clock_for
 from flightgnn.config import WorldConfig, load_world
-from flightgnn.dynamics import control_step, velocity_after
 from flightgnn.geometry import NUM_WALLS
 from flightgnn.observation import build_observation
 from flightgnn.scene import Scene, load_scene
+from flightgnn.vehicle_model import ReferenceConfig
 
 log = logging.getLogger("firmware_bridge.bridge")
 
-TYPE_MASK_ACCEL = 0x0C3F  # ignore position, velocity, yaw, yaw rate: acceleration only
-TYPE_MASK_VEL_ACCEL = 0x0C07  # ignore position, yaw, yaw rate
-TYPE_MASK_VELOCITY = 0x0DC7  # ignore position, acceleration, yaw, yaw rate (the velocity hold)
-TYPE_MASK_POSITION = 0x0DF8  # ignore velocity, acceleration, yaw, yaw rate (the position hold)
 ARDUPILOT_GUIDED = 4
+ARDUPILOT_MODES = {"BRAKE": 17, "LOITER": 5, "LAND": 9}  # escalation targets (Copter custom_mode)
+PX4_MODES = {"BRAKE": (4, 3), "LOITER": (4, 3), "LAND": (4, 6)}  # (main, sub): AUTO.LOITER, AUTO.LAND
 PX4_OFFBOARD_MAIN = 6
 _MSG_LOCAL_POSITION_NED = 32
 _OUT_OF_ORDER_MS = 10_000  # a sample this much older than the last one means the autopilot rebooted
@@ -118,8 +128,14 @@ class VehicleState:
     prestream_since_s: float | None = None
     takeoff_sent: bool = False
     last_statustext: str = ""
+    in_control: bool = False  # in the control mode (and armed, when arming is ours) at the last step
+    braking: bool = False  # the fence brake was on at the last step
+    watch: safety.HoldWatch | None = None
+    escalated_to: str | None = None
+    escalation_sent_s: float = -math.inf
     counters: dict[str, int] = field(default_factory=lambda: {
-        "foreign": 0, "out_of_order": 0, "invalid_sample": 0, "skipped_samples": 0, "setpoints": 0, "holds": 0})
+        "foreign": 0, "out_of_order": 0, "invalid_sample": 0, "skipped_samples": 0, "setpoints": 0, "holds": 0,
+        "fence_brakes": 0, "escalations": 0, "flights": 0})
 
 
 @dataclass
@@ -164,13 +180,25 @@ class Bridge:
         r = self.world.uav.radius_m
         self.fence_lo = self.scene.arena_low_m + r + config.geofence_margin_m
         self.fence_hi = self.scene.arena_high_m - r - config.geofence_margin_m
+        c = config
+        self.safety = safety.SafetyConfig(
+            stop_delay_s=c.fence_stop_delay_s, stop_decel_m_s2=c.fence_stop_decel_m_s2,
+            recover_margin_m=c.fence_recover_margin_m, resume_margin_m=c.fence_resume_margin_m,
+            speed_margin_m_s=c.speed_margin_m_s, escalate_after_s=c.hold_escalate_s, slow_m_s=c.hold_slow_m_s,
+            final_mode=c.escalate_mode)
+        self.speed_limit_m_s = self.world.uav.accel_max_m_s2 / self.world.uav.drag_1_s + c.speed_margin_m_s
+        self.setpoints = SetpointBuilder(c.setpoint_mode, self.world, len(c.vehicles),
+                                         ReferenceConfig(c.reference_max_position_error_m,
+                                                         c.reference_max_velocity_error_m_s),
+                                         self.speed_limit_m_s)
         key = read_signing_key(config.signing.key_file) if config.signing else None
         self.vehicles: list[VehicleState] = []
         try:
             for vc in config.vehicles:
                 link = MavLink(vc.connection, source_system=vc.source_system, source_component=config.source_component,
                                signing_key=key, link_id=config.signing.link_id if config.signing else 0, name=vc.name)
-                self.vehicles.append(VehicleState(vc, link, VehicleFrame(vc.origin_enu_m)))
+                self.vehicles.append(VehicleState(vc, link, VehicleFrame(vc.origin_enu_m),
+                                                  watch=safety.HoldWatch(self.safety)))
         except LinkError:
             self._close_links()
             raise
@@ -536,6 +564,30 @@ class Bridge:
         self._active_since_s = now
         self._last_step_s = now - self.config.control_period_s
         self._emit("control_start", vehicles=len(self.vehicles))
+        for v in self.vehicles:
+            v.in_control = True
+            v.counters["flights"] += 1
+        self._reset_policy(None, "control_start")
+
+    def _reset_policy(self, vehicles: list[int] | None, reason: str) -> None:
+        """Zero the policy's recurrent state of `vehicles` (None: all), if it has one, and log it."""
+        if not hasattr(self.policy, "reset"):
+            return
+        self.policy.reset(vehicles)
+        names = [v.cfg.name for v in self.vehicles] if vehicles is None else [self.vehicles[i].cfg.name
+                                                                            for i in vehicles]
+        self._emit("policy_reset", vehicles=names, reason=reason)
+
+    def _new_flights(self, now: float) -> None:
+        """A vehicle back in the control mode (armed) after having left it begins a new flight."""
+        for i, v in enumerate(self.vehicles):
+            now_in = self._in_control_mode(v) and (v.armed or not self.config.arm)  # as last heard
+            if now_in and not v.in_control:
+                v.counters["flights"] += 1
+                v.escalated_to = None
+                v.watch.clear()
+                self._reset_policy([i], "new_flight")
+            v.in_control = now_in
 
     # ------------------------------------------------------------------ control
     def _streaming(self, now: float) -> list[VehicleState]:
@@ -563,6 +615,13 @@ class Bridge:
             return "not_in_control_mode"
         if self.config.arm and not v.armed:
             return "disarmed"
+        if v.hold_reason == "geofence" and not safety.inside_by(v.pos_enu_m, self.fence_lo, self.fence_hi,
+                                                                 self.safety.resume_margin_m):
+            return "geofence"  # recovering: back inside with margin first
+        if np.any(v.pos_enu_m < self.fence_lo) or np.any(v.pos_enu_m > self.fence_hi):
+            return "geofence"
+        if safety.overspeed(v.vel_enu_m_s, self.speed_limit_m_s):
+            return "overspeed"
         return None
 
     def _control_step(self, now: float) -> None:
@@ -571,23 +630,32 @@ class Bridge:
             self.missed_deadlines += 1
         self._last_step_s = now
         t_start = time.perf_counter()
+        self._new_flights(now)
         pos = np.array([v.pos_enu_m for v in self.vehicles])
         vel = np.array([v.vel_enu_m_s for v in self.vehicles])
         reasons = [self._hold_reason(v, now) for v in self.vehicles]
         accel, policy_error = self._policy_accel(pos, vel)
+        for i, v in enumerate(self.vehicles):
+            reasons[i] = reasons[i] or policy_error or (None if np.all(np.isfinite(accel[i])) else "policy_nan")
+            if reasons[i] is None:
+                accel[i] = self._fence_brake(v, pos[i], vel[i], accel[i])
+        active = np.array([r is None for r in reasons])
+        for i, v in enumerate(self.vehicles):
+            was_held = v.hold_reason is not None
+            self._set_hold(v, reasons[i], now)
+            if active[i] and was_held:
+                self.setpoints.invalidate(i)  # resume from where the vehicle is
+        control, anchored = self.setpoints.build(accel, pos, vel, active)
         sent_accel: list = []
         latencies: list = []
         for i, v in enumerate(self.vehicles):
-            reason = reasons[i] or policy_error or (None if np.all(np.isfinite(accel[i])) else "policy_nan")
-            a = None
+            reason = reasons[i]
             if reason is None:
-                a, reason = self._safe_accel(pos[i], vel[i], accel[i])
-            self._set_hold(v, reason, now)
-            if reason is None:
-                self._send_accel(v, a)
+                self._send(v, control[i])
             elif reason != "not_in_control_mode":
-                self._send_hold(v)
-            sent_accel.append(None if a is None else a.round(4).tolist())
+                self._send(v, self._hold_setpoint(v, reason))
+            self._watch_hold(v, reason, now)
+            sent_accel.append(None if reason is not None else accel[i].round(4).tolist())
             latency = (time.perf_counter() - v.sample_rx_wall) * 1e3 if v.fresh else None
             if latency is not None:
                 self._latencies_ms.append(latency)
@@ -601,9 +669,71 @@ class Bridge:
             self._flight_log.write(
                 "step", k=self.steps - 1, t_s=round(now, 4), pos_enu_m=pos.round(4), vel_enu_m_s=vel.round(4),
                 accel_enu_m_s2=sent_accel, hold=[v.hold_reason for v in self.vehicles],
+                reanchored=[bool(x) for x in anchored],
                 age_s=[round(now - v.sample_rx_s, 4) for v in self.vehicles],
                 time_boot_ms=[v.time_boot_ms for v in self.vehicles], latency_ms=latencies,
                 compute_ms=round(elapsed * 1e3, 3))
+
+    def _fence_brake(self, v: VehicleState, pos: np.ndarray, vel: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """Brake where the measured stopping distance would carry the vehicle through the fence."""
+        braked, axes = safety.fence_brake(pos, vel, accel, self.fence_lo, self.fence_hi,
+                                          self.world.uav.accel_max_m_s2, self.safety)
+        if axes.any() and not v.braking:
+            v.counters["fence_brakes"] += 1
+            self._emit("fence_brake", vehicle=v.cfg.name, axes="".join(a for a, on in zip("xyz", axes) if on),
+                       pos_enu_m=pos.round(3).tolist(), vel_enu_m_s=vel.round(3).tolist())
+        v.braking = bool(axes.any())
+        return braked
+
+    def _hold_setpoint(self, v: VehicleState, reason: str) -> Setpoint:
+        if reason == "geofence" and v.pos_enu_m is not None:
+            return position_hold(safety.recovery_point(v.pos_enu_m, self.fence_lo, self.fence_hi,
+                                                       self.safety.recover_margin_m))
+        if self.config.hold == "position" and v.pos_enu_m is not None:
+            return position_hold(v.pos_enu_m)
+        return velocity_hold()
+
+    def _watch_hold(self, v: VehicleState, reason: str | None, now: float) -> None:
+        """Escalate a hold that does not hold (BRAKE, then escalate_mode); needs fresh telemetry."""
+        watching = reason is not None and reason not in ("stale_telemetry", "heartbeat_lost", "shutdown") and \
+            (reason != "not_in_control_mode" or v.escalated_to is not None)
+        if not watching:
+            if reason is None:
+                v.watch.clear()
+            return
+        if not v.watch.holding:
+            v.watch.start(now)
+        outside = safety.outside_m(v.pos_enu_m, self.fence_lo, self.fence_hi)
+        speed = float(np.linalg.norm(v.vel_enu_m_s))
+        mode = v.watch.update(now, speed, outside, recovering=reason == "geofence")
+        if mode is not None:
+            v.escalated_to = mode
+            v.counters["escalations"] += 1
+            self._emit("escalate", vehicle=v.cfg.name, mode=mode, reason=reason, speed_m_s=round(speed, 3),
+                       outside_fence_m=round(outside, 3), after_s=round(now - v.hold_since_s, 3),
+                       level=logging.ERROR)
+            v.escalation_sent_s = -math.inf
+        if v.escalated_to is not None and now - v.escalation_sent_s > 1.0 and not self._in_mode(v, v.escalated_to):
+            self._send_mode(v, v.escalated_to)
+            v.escalation_sent_s = now
+
+    def _in_mode(self, v: VehicleState, name: str) -> bool:
+        if v.custom_mode is None:
+            return False
+        if self.config.autopilot == "px4":
+            main, sub = PX4_MODES[name]
+            return v.custom_mode == (main << 16) | (sub << 24)
+        return v.custom_mode == ARDUPILOT_MODES[name]
+
+    def _send_mode(self, v: VehicleState, name: str) -> None:
+        m = self._m
+        if self.config.autopilot == "px4":
+            main, sub = PX4_MODES[name]
+            v.link.mav.command_long_send(v.cfg.sysid, v.compid or 0, m.MAV_CMD_DO_SET_MODE, 0,
+                                         m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0)
+        else:
+            v.link.mav.command_long_send(v.cfg.sysid, v.compid or 0, m.MAV_CMD_DO_SET_MODE, 0,
+                                         m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDUPILOT_MODES[name], 0, 0, 0, 0, 0)
 
     def _policy_accel(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, str | None]:
         """(N, 3) commanded accelerations [m/s², ENU] = a_max·clip(u), or a reason when the policy failed."""
@@ -620,20 +750,6 @@ class Bridge:
             return np.zeros((len(self.vehicles), 3)), "policy_error"
         return self.world.uav.accel_max_m_s2 * np.clip(u, -1.0, 1.0), None
 
-    def _safe_accel(self, pos: np.ndarray, vel: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray | None, str | None]:
-        """Geofence: outside it hold; where the next control step would leave it, brake instead."""
-        if np.any(pos < self.fence_lo) or np.any(pos > self.fence_hi):
-            return None, "geofence"
-        w = self.world
-        p_next, _ = control_step(pos, vel, accel, w.time.physics_step_s, w.uav.drag_1_s, w.time.substeps)
-        out_low, out_high = p_next < self.fence_lo, p_next > self.fence_hi
-        if out_low.any() or out_high.any():
-            period = self.config.control_period_s
-            brake = np.clip(-vel / period, -w.uav.accel_max_m_s2, w.uav.accel_max_m_s2)
-            accel = np.where(out_low, np.maximum(accel, np.maximum(brake, 0.0)), accel)
-            accel = np.where(out_high, np.minimum(accel, np.minimum(brake, 0.0)), accel)
-        return accel, None
-
     def _set_hold(self, v: VehicleState, reason: str | None, now: float) -> None:
         if reason != v.hold_reason:
             if reason is None:
@@ -641,8 +757,14 @@ class Bridge:
                            was=v.hold_reason, level=logging.WARNING)
             else:
                 age = now - v.sample_rx_s
+                extra = {}
+                if reason == "geofence" and v.pos_enu_m is not None:
+                    extra["recover_to_enu_m"] = safety.recovery_point(
+                        v.pos_enu_m, self.fence_lo, self.fence_hi, self.safety.recover_margin_m).round(3).tolist()
+                if v.pos_enu_m is not None:
+                    extra["speed_m_s"] = round(float(np.linalg.norm(v.vel_enu_m_s)), 3)
                 self._emit("hold", vehicle=v.cfg.name, reason=reason, telemetry_age_s=round(age, 3),
-                           heartbeat_age_s=round(now - v.last_heartbeat_s, 3), level=logging.WARNING)
+                           heartbeat_age_s=round(now - v.last_heartbeat_s, 3), level=logging.WARNING, **extra)
                 v.hold_since_s = now
                 v.counters["holds"] += 1
             v.hold_reason = reason
@@ -652,31 +774,19 @@ class Bridge:
     def _boot_ms(self) -> int:
         return int(self.clock.now() * 1000) & 0xFFFFFFFF
 
-    def _send_accel(self, v: VehicleState, accel_enu: np.ndarray) -> None:
-        m, w = self._m, self.world
-        a_ned = v.frame.vector_to_local(accel_enu).astype(np.float32)
-        if self.config.setpoint_mode == "velaccel":
-            vel_next = velocity_after(v.vel_enu_m_s, accel_enu, w.time.physics_step_s, w.uav.drag_1_s,
-                                      w.time.substeps)
-            v_ned = v.frame.vector_to_local(vel_next).astype(np.float32)
-            mask = TYPE_MASK_VEL_ACCEL
-        else:
-            v_ned, mask = np.zeros(3, np.float32), TYPE_MASK_ACCEL
+    def _send(self, v: VehicleState, sp: Setpoint) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED; ENU -> the vehicle's NED frame)."""
+        zero = np.zeros(3, np.float32)
+        p = zero if sp.pos_enu_m is None else v.frame.position_to_local(sp.pos_enu_m).astype(np.float32)
+        vel = zero if sp.vel_enu_m_s is None else v.frame.vector_to_local(sp.vel_enu_m_s).astype(np.float32)
+        acc = zero if sp.accel_enu_m_s2 is None else v.frame.vector_to_local(sp.accel_enu_m_s2).astype(np.float32)
         v.link.mav.set_position_target_local_ned_send(self._boot_ms(), v.cfg.sysid, v.compid or 0,
-                                                      m.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, *v_ned, *a_ned, 0, 0)
+                                                      self._m.MAV_FRAME_LOCAL_NED, sp.type_mask, *p, *vel, *acc, 0, 0)
         v.counters["setpoints"] += 1
 
     def _send_hold(self, v: VehicleState) -> None:
-        m = self._m
-        if self.config.hold == "position" and v.pos_enu_m is not None:
-            p = v.pos_ned_m.astype(np.float32)
-            v.link.mav.set_position_target_local_ned_send(self._boot_ms(), v.cfg.sysid, v.compid or 0,
-                                                          m.MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION, *p,
-                                                          0, 0, 0, 0, 0, 0, 0, 0)
-        else:
-            v.link.mav.set_position_target_local_ned_send(self._boot_ms(), v.cfg.sysid, v.compid or 0,
-                                                          m.MAV_FRAME_LOCAL_NED, TYPE_MASK_VELOCITY,
-                                                          0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        self._send(v, position_hold(v.pos_enu_m) if self.config.hold == "position" and v.pos_enu_m is not None
+                   else velocity_hold())
 
     # ------------------------------------------------------------------ exit
     def _shutdown(self) -> None:

@@ -22,7 +22,8 @@ from flightgnn.config import ConfigError
 from flightgnn.paths import write_atomic
 
 AUTOPILOTS = ("ardupilot", "px4")
-SETPOINT_MODES = ("accel", "velaccel")
+SETPOINT_MODES = ("reference", "accel", "velaccel")  # firmware_bridge.setpoints
+ESCALATION_MODES = ("LAND", "LOITER")
 HOLD_MODES = ("velocity", "position")
 _REQUIRED = object()
 
@@ -55,7 +56,7 @@ class BridgeConfig:
     vehicles: tuple[VehicleConfig, ...]
     autopilot: str = "ardupilot"
     rate_hz: float = 20.0
-    setpoint_mode: str = "accel"
+    setpoint_mode: str = "reference"  # not given: reference (ArduPilot), accel (PX4)
     source_component: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
     stale_telemetry_s: float = 0.3
     heartbeat_timeout_s: float = 3.0
@@ -68,6 +69,16 @@ class BridgeConfig:
     takeoff_tolerance_m: float = 0.15
     hold: str = "velocity"
     geofence_margin_m: float = 0.05
+    reference_max_position_error_m: float = 0.5  # reference mode: re-anchor beyond these
+    reference_max_velocity_error_m_s: float = 1.0
+    fence_stop_delay_s: float = 0.485  # stopping distance v·delay + v²/(2·decel) (SITL zero-velocity holds)
+    fence_stop_decel_m_s2: float = 3.03
+    fence_recover_margin_m: float = 0.3  # geofence recovery target this far inside the fence
+    fence_resume_margin_m: float = 0.1  # the policy resumes once this far inside
+    speed_margin_m_s: float = 0.5  # speed clamp: terminal speed a_max/k + this, per axis
+    hold_escalate_s: float = 2.0  # a hold without progress this long: BRAKE, then escalate_mode
+    hold_slow_m_s: float = 0.3
+    escalate_mode: str = "LAND"
     max_steps: int = 0  # control steps before a clean exit (0: run until SIGTERM/SIGINT)
     status_period_s: float = 1.0
     flight_log: Path | None = None
@@ -129,6 +140,16 @@ _BRIDGE_FIELDS = {  # name -> (kind, rule, check)
     "takeoff_tolerance_m": ("number", "a number > 0", lambda v: v > 0),
     "hold": ("string", f"one of {list(HOLD_MODES)}", lambda v: v in HOLD_MODES),
     "geofence_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
+    "reference_max_position_error_m": ("number", "a number > 0", lambda v: v > 0),
+    "reference_max_velocity_error_m_s": ("number", "a number > 0", lambda v: v > 0),
+    "fence_stop_delay_s": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_stop_decel_m_s2": ("number", "a number > 0", lambda v: v > 0),
+    "fence_recover_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_resume_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
+    "speed_margin_m_s": ("number", "a number >= 0", lambda v: v >= 0),
+    "hold_escalate_s": ("number", "a number > 0", lambda v: v > 0),
+    "hold_slow_m_s": ("number", "a number > 0", lambda v: v > 0),
+    "escalate_mode": ("string", f"one of {list(ESCALATION_MODES)}", lambda v: v in ESCALATION_MODES),
     "max_steps": ("integer", "an integer >= 0", lambda v: v >= 0),
     "status_period_s": ("number", "a number > 0", lambda v: v > 0),
     "time_scale": ("number", "a number > 0", lambda v: v > 0),
@@ -167,6 +188,8 @@ def bridge_config_from_dict(data: dict, base_dir: Path = Path("."), source: str 
         raw = _get(table, name, where, "string", _REQUIRED if required else None, rule="a path (string)")
         if raw is not None:
             values[name] = (base_dir / raw).resolve() if not Path(raw).is_absolute() else Path(raw)
+    if "setpoint_mode" not in values and values.get("autopilot") == "px4":
+        values["setpoint_mode"] = "accel"
     values["signing"] = _signing(data.get("signing"), base_dir, source)
     vehicles = data.get("vehicle")
     if not isinstance(vehicles, list) or not vehicles:

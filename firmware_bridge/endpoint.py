@@ -23,7 +23,9 @@ check. What it speaks, after ArduCopter (GCS_MAVLink_Copter.cpp and mode_guided.
 
 Messages addressed to another system or component are ignored, as are unsigned or wrongly signed ones
 when a signing key is set. Motion, contacts and the flight's score are `fleet_sim.FleetSim`.
-`silence(i, seconds)` makes vehicle i stop transmitting for a while (a link or companion-port outage).
+`silence(i, seconds)` makes vehicle i stop transmitting for a while (a link or companion-port outage);
+`ignore_setpoints(i)` makes its GUIDED targets ineffective (a hold that does not hold); BRAKE, LOITER and
+LAND still stop it. `EndpointConfig.motion.vehicle_model` picks the ideal or the ArduCopter response.
 """
 
 from __future__ import annotations
@@ -234,6 +236,17 @@ class SimulatedEndpoint:
         with self._lock:
             self.vehicles[index].silenced_until_s = self.sim.t_s + duration_s
 
+    def ignore_setpoints(self, index: int, ignore: bool = True) -> None:
+        """Fault injection: vehicle `index` accepts GUIDED setpoints but keeps flying its last target
+        (a hold that does not hold); mode changes still work."""
+        with self._lock:
+            self.sim.ignore_setpoints[index] = ignore
+
+    def track_fence(self, low_enu_m, high_enu_m) -> None:
+        """Count how long each vehicle stays outside the box [low, high] (ENU m): `snapshot()["max_outside_fence_s"]`."""
+        with self._lock:
+            self.sim.fence = (np.asarray(low_enu_m, np.float64), np.asarray(high_enu_m, np.float64))
+
     def snapshot(self) -> dict:
         """A consistent copy of the fleet state (ENU) and the counters, for tests and status output."""
         with self._lock:
@@ -245,6 +258,7 @@ class SimulatedEndpoint:
                 "mode": [v.mode for v in self.vehicles],
                 "collisions": s.collisions.copy(), "arrived": s.arrived.copy(),
                 "scored_steps": s.scored_steps.copy(),
+                "max_outside_fence_s": s.max_outside_fence_s.copy(),
                 "setpoints_accepted": [v.setpoints_accepted for v in self.vehicles],
                 "setpoints_rejected": [v.setpoints_rejected for v in self.vehicles],
                 "link_stats": [v.link.stats.as_dict() for v in self.vehicles],
@@ -429,7 +443,7 @@ class SimulatedEndpoint:
             i = v.index
             if name == "LAND" and self.sim.airborne[i]:
                 down = np.array([0.0, 0.0, -fleet_sim.LAND_SPEED_M_S])
-                self.sim.set_target(i, fleet_sim.LAND, v=down, a=self.world.uav.drag_1_s * down)
+                self.sim.set_target(i, fleet_sim.LAND, v=down)
             elif self.sim.airborne[i]:
                 self.sim.hold_here(i)  # entering any mode brakes and holds (GUIDED starts in position hold)
             v.last_setpoint_s = self.sim.t_s
@@ -517,6 +531,10 @@ class SimulatedEndpoint:
             reason = "force setpoints not supported"
         elif not all(math.isfinite(x) for x in fields):
             reason = "non-finite setpoint"
+        if reason is None and self.sim.ignore_setpoints[i]:  # fault injection: accepted, never flown
+            v.setpoints_accepted += 1
+            v.last_setpoint_s = self.sim.t_s
+            return
         if reason is None:
             control = self._guided_target(i, frame, mask, pos_ignore, vel_ignore, acc_ignore, sp)
             if control is None:
@@ -540,10 +558,7 @@ class SimulatedEndpoint:
             p_ned = p_ned + local_pos
         p = ned_to_enu(p_ned) + s.origin_enu[i]
         v = ned_to_enu(np.array([sp.vx, sp.vy, sp.vz], np.float64))
-        if not acc_ignore:
-            a = ned_to_enu(np.array([sp.afx, sp.afy, sp.afz], np.float64))
-        else:  # a velocity target without feed-forward: the autopilot trims its own drag (its integrator)
-            a = self.world.uav.drag_1_s * v
+        a = None if acc_ignore else ned_to_enu(np.array([sp.afx, sp.afy, sp.afz], np.float64))
         if not pos_ignore and not vel_ignore:
             s.set_target(i, fleet_sim.POSITION, p=p, v=v, a=a)
         elif pos_ignore and not vel_ignore:

@@ -1,13 +1,23 @@
 """Vehicle motion, contacts and scoring of the simulated autopilot endpoint (DESIGN §3, §4, §8). Numpy.
 
-Every vehicle is the sphere point mass of DESIGN §3, advanced with `flightgnn.dynamics.physics_step`
-(h = 0.01 s, drag k) under the acceleration its autopilot applies. The autopilot turns its current
-target into a desired acceleration, clipped to a_max per axis, and passes it through an optional
-first-order lag (time constant `tracking_lag_s`, the motors and attitude loop of a real copter):
+Every vehicle is the sphere point mass of DESIGN §3 (h = 0.01 s). How its autopilot flies the targets it is
+sent is `MotionConfig.vehicle_model`:
 
-    accel target (afx..)   a_des = a_sp  (+ an optional constant downward sag: no vertical hold)
-    velocity (+accel)      a_des = a_sp + K_V·(v_sp - v)
-    position (+vel, accel) a_des = K_P·(p_sp - p) + K_D·(v_sp - v) + a_sp   (also hold, takeoff, brake)
+- **ideal**: the DESIGN §3 body with drag k, and an autopilot that knows it: setpoint accelerations are the
+  vehicle's kinematic acceleration, as in ArduPilot and PX4 (the autopilot adds k·v to cancel the drag);
+  GUIDED moves the commanded velocity and position on with the commanded acceleration between setpoints.
+  The desired (kinematic) acceleration, then + k·v, clipped to a_max per axis, through an optional
+  first-order lag (`tracking_lag_s`):
+
+      accel target (afx..)   a_des = a_sp  (+ an optional constant downward sag: no vertical hold)
+      velocity (+accel)      a_des = a_sp + K_V·(v_sp - v)
+      position (+vel, accel) a_des = K_P·(p_sp - p) + K_D·(v_sp - v) + a_sp   (also hold, takeoff, brake)
+
+  So the policy's net acceleration a − k·v, sent as an acceleration setpoint, flies exactly the model of
+  DESIGN §3 (before issue 13 the endpoint applied setpoint accelerations as thrust against the drag, which
+  made raw policy accelerations look right here and hid what ArduCopter does with them).
+- **arducopter**: `flightgnn.vehicle_model.ArduCopterResponse` (GUIDED's sub-modes, shaping, loops, delay,
+  lag and acceleration limit fitted to SITL traces) gives the net acceleration of a drag-free body.
 
 Contacts are physical, like MuJoCo's: after each physics step a UAV that touches a box, a wall or another
 UAV (clearance <= 0) is pushed back to the surface and loses its inward velocity. Scoring follows the
@@ -30,6 +40,10 @@ from flightgnn.dynamics import physics_step
 from flightgnn.geometry import closest_point_on_boxes, min_clearance, norm3
 from flightgnn.metrics import EpisodeStats
 from flightgnn.scene import Scene
+from flightgnn.vehicle_model import (ARDUCOPTER_FIT, POS, POSVELACCEL, VEHICLE_MODELS, ArduCopterParams,
+                                     ArduCopterResponse)
+from flightgnn.vehicle_model import ACCEL as _SUB_ACCEL
+from flightgnn.vehicle_model import VELACCEL as _SUB_VELACCEL
 
 # control laws of the simulated autopilot (gains: position 1/s², damping and velocity 1/s)
 K_P_1_S2 = 2.0
@@ -49,8 +63,12 @@ class MotionConfig:
     tracking_lag_s: float = 0.0  # first-order lag of the applied acceleration (0: ideal tracking)
     accel_only_sag_m_s2: float = 0.0  # downward error under acceleration-only targets (0: none)
     episode_steps: int | None = None  # control steps scored per vehicle (None: the world's episode length)
+    vehicle_model: str = "ideal"  # ideal | arducopter (module docstring)
+    vehicle_params: ArduCopterParams = ARDUCOPTER_FIT  # the arducopter model's parameters
 
     def __post_init__(self) -> None:
+        if self.vehicle_model not in VEHICLE_MODELS:
+            raise ValueError(f"vehicle_model must be one of {list(VEHICLE_MODELS)}, got {self.vehicle_model!r}")
         if self.tracking_lag_s < 0:
             raise ValueError(f"tracking_lag_s must be >= 0, got {self.tracking_lag_s}")
         if self.episode_steps is not None and self.episode_steps < 1:
@@ -100,6 +118,12 @@ class FleetSim:
         self.touching_prev = np.zeros(n, bool)
         self.touching_now = np.zeros(n, bool)
         self.contact_substeps = np.zeros(n, np.int64)
+        self.response = ArduCopterResponse((n,), self.h_s, self.motion.vehicle_params) \
+            if self.motion.vehicle_model == "arducopter" else None
+        self.outside_fence_s = np.zeros(n)  # how long each vehicle has been outside `fence` (if set)
+        self.max_outside_fence_s = np.zeros(n)
+        self.fence: tuple[np.ndarray, np.ndarray] | None = None
+        self.ignore_setpoints = np.zeros(n, bool)  # fault injection: GUIDED targets do not reach the controller
 
     # ------------------------------------------------------------------ targets
     @property
@@ -107,15 +131,31 @@ class FleetSim:
         return self.armed & ~self.landed
 
     def hold_here(self, i: int) -> None:
-        """Stop and hold the current position (ArduPilot's guided init(true) / brake)."""
+        """Stop and hold (ArduPilot's guided stop / brake: ideal holds here, arducopter brakes to a stop)."""
         self.control[i] = HOLD if not self.landed[i] else IDLE
         self.p_sp[i], self.v_sp[i], self.a_sp[i] = self.pos[i], 0.0, 0.0
+        if self.response is not None and not self.landed[i]:
+            self._command(i, _SUB_VELACCEL)
 
     def set_target(self, i: int, control: int, p=None, v=None, a=None) -> None:
+        """A target for vehicle i (ENU); for POSITION, p alone is a position-only setpoint."""
         self.control[i] = control
         self.p_sp[i] = self.pos[i] if p is None else p
         self.v_sp[i] = 0.0 if v is None else v
         self.a_sp[i] = 0.0 if a is None else a
+        if self.response is not None and control != IDLE:
+            if control in (VELACCEL, LAND):
+                sub = _SUB_VELACCEL
+            elif control == ACCEL:
+                sub = _SUB_ACCEL
+            else:
+                sub = POS if v is None and a is None else POSVELACCEL
+            self._command(i, sub)
+
+    def _command(self, i: int, submode: int) -> None:
+        where = np.zeros(self.n, bool)
+        where[i] = True
+        self.response.command(where, submode, self.pos, self.vel, self.p_sp, self.v_sp, self.a_sp)
 
     def start_takeoff(self, i: int, altitude_m: float) -> None:
         self.landed[i] = False
@@ -128,6 +168,7 @@ class FleetSim:
 
     # ------------------------------------------------------------------ physics
     def _desired_accel(self) -> np.ndarray:
+        """Ideal model: the thrust acceleration (the kinematic law + k·v), clipped to a_max."""
         c = self.control[:, None]
         uses_position, uses_velocity = _USES_POSITION_LAW[c], _USES_VELOCITY_LAW[c]
         position_law = K_P_1_S2 * (self.p_sp - self.pos) + K_D_1_S * (self.v_sp - self.vel) + self.a_sp
@@ -136,22 +177,38 @@ class FleetSim:
         a = np.where(uses_position, position_law, 0.0)
         a = np.where(uses_velocity, velocity_law, a)
         a = np.where(c == ACCEL, accel_law, a)
+        a = np.where(c == IDLE, 0.0, a + self.world.uav.drag_1_s * self.vel)
         return np.clip(a, -self.a_max, self.a_max)
+
+    def _advance_targets(self) -> None:
+        """GUIDED moves commanded velocity (and position) on with the commanded acceleration."""
+        h, c = self.h_s, self.control[:, None]
+        moving = (c == POSITION) | (c == VELACCEL)
+        self.p_sp = np.where(c == POSITION, self.p_sp + h * self.v_sp + 0.5 * h * h * self.a_sp, self.p_sp)
+        self.v_sp = np.where(moving, self.v_sp + h * self.a_sp, self.v_sp)
 
     def substep(self) -> None:
         """One physics step of every airborne vehicle, then contacts, landing, takeoff and scoring."""
         fly = self.airborne
-        a_des = self._desired_accel()
-        lag = self.motion.tracking_lag_s
-        alpha = 1.0 if lag <= 0 else 1.0 - np.exp(-self.h_s / lag)
-        self.accel_applied = np.where(fly[:, None], self.accel_applied + alpha * (a_des - self.accel_applied), 0.0)
-        pos, vel = physics_step(self.pos, self.vel, self.accel_applied, self.h_s, self.world.uav.drag_1_s)
+        if self.response is not None:  # drag-free body, net acceleration from the response model
+            a = self.response.step(self.pos, self.vel)
+            self.accel_applied = np.where(fly[:, None], a, 0.0)
+            pos, vel = physics_step(self.pos, self.vel, self.accel_applied, self.h_s, 0.0)
+        else:
+            a_des = self._desired_accel()
+            self._advance_targets()
+            lag = self.motion.tracking_lag_s
+            alpha = 1.0 if lag <= 0 else 1.0 - np.exp(-self.h_s / lag)
+            self.accel_applied = np.where(fly[:, None], self.accel_applied + alpha * (a_des - self.accel_applied),
+                                          0.0)
+            pos, vel = physics_step(self.pos, self.vel, self.accel_applied, self.h_s, self.world.uav.drag_1_s)
         self.pos = np.where(fly[:, None], pos, self.pos)
         self.vel = np.where(fly[:, None], vel, 0.0)
         touching = self._resolve_contacts(fly)
         self._update_phases()
         self.touching_now |= touching
         self.contact_substeps += touching
+        self._track_fence(fly)
         self.t_s += self.h_s
         self.substep_count += 1
         if self.substep_count % self.world.time.substeps == 0:
@@ -168,6 +225,14 @@ class FleetSim:
             self.landed[i], self.armed[i] = True, False
             self.control[i] = IDLE
             self.vel[i] = 0.0
+
+    def _track_fence(self, fly: np.ndarray) -> None:
+        if self.fence is None:
+            return
+        lo, hi = self.fence
+        out = fly & ((self.pos < lo) | (self.pos > hi)).any(axis=1)
+        self.outside_fence_s = np.where(out, self.outside_fence_s + self.h_s, 0.0)
+        self.max_outside_fence_s = np.maximum(self.max_outside_fence_s, self.outside_fence_s)
 
     def _resolve_contacts(self, fly: np.ndarray) -> np.ndarray:
         """(N,) contact at this sub-step; penetrating UAVs are pushed out and lose their inward velocity."""

@@ -28,8 +28,10 @@ from flightgnn.metrics import EpisodeStats
 from flightgnn.geometry import NUM_WALLS, closest_point_on_boxes, norm3, uav_clearance
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE, OBSERVATION_KEYS, build_observation
 from flightgnn.scene import Scene, generate_scene
+from flightgnn.vehicle_model import VEHICLE_MODELS, ArduCopterActuation, ArduCopterParams
 
 BACKENDS = ("mujoco", "pybullet")
+_ACTUATOR_RATIO_LIMIT = 4.0  # |thrust| / a_max allowed under vehicle_model="arducopter" (it cancels drag)
 
 
 def make_backend(name: str, world: WorldConfig, num_envs: int, nthread: int | None = None):
@@ -91,13 +93,25 @@ class StepInfo:
 
 
 class BatchedEnv:
-    """B scenes of one scenario stepped together. Observations are dicts of (B, N, ...) arrays."""
+    """B scenes of one scenario stepped together. Observations are dicts of (B, N, ...) arrays.
+
+    vehicle_model: "ideal" (the default: the action is the commanded acceleration of DESIGN §3, as trained)
+    or "arducopter": the action flies through `flightgnn.vehicle_model.ArduCopterActuation` — the bridge's
+    reference setpoints and ArduCopter GUIDED's response to them (fitted to SITL; `vehicle_params` to use
+    other parameters) — so that a policy is scored as it would fly on ArduCopter (MuJoCo backend only:
+    the motors' control range is widened there, since the autopilot's thrust also cancels the drag).
+    """
 
     def __init__(self, scenario: str | ScenarioConfig = "hard", num_envs: int = 64, backend: str = "mujoco",
                  *, world: WorldConfig | None = None, scene_pool: int | None = None, pool_refresh: float = 0.0,
-                 nthread: int | None = None, **scenario_overrides):
+                 nthread: int | None = None, vehicle_model: str = "ideal",
+                 vehicle_params: ArduCopterParams | None = None, **scenario_overrides):
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+        if vehicle_model not in VEHICLE_MODELS:
+            raise ConfigError(f"unknown vehicle_model {vehicle_model!r}: expected one of {list(VEHICLE_MODELS)}")
+        if vehicle_model != "ideal" and backend != "mujoco":
+            raise ConfigError(f"vehicle_model={vehicle_model!r} needs the mujoco backend, got {backend!r}")
         self.world = world or load_world()
         self.scenario = load_scenario(scenario, **scenario_overrides)
         self.num_envs = num_envs
@@ -126,6 +140,13 @@ class BatchedEnv:
         self._pool = ThreadPoolExecutor(workers) if workers > 1 and num_envs >= 32 * workers else None
         bounds = np.linspace(0, num_envs, workers + 1).astype(int)
         self._chunks = [slice(int(a), int(c)) for a, c in zip(bounds[:-1], bounds[1:])]
+        self.vehicle_model = vehicle_model
+        self._actuation = None
+        if vehicle_model == "arducopter":
+            t = self.world.time
+            kwargs = {} if vehicle_params is None else {"params": vehicle_params}
+            self._actuation = ArduCopterActuation((b, n), t.physics_step_s, self.world.uav.drag_1_s, t.substeps,
+                                                  **kwargs)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, scenes: list[Scene] | None = None) -> dict[str, np.ndarray]:
@@ -153,12 +174,19 @@ class BatchedEnv:
     def _reset_slots(self, ids: np.ndarray, scenes: list[Scene] | None = None) -> None:
         scenes = self.scenes.draw(len(ids)) if scenes is None else scenes
         self.physics.set_scenes(ids, scenes)
+        if self._actuation is not None:
+            for b in ids.tolist():
+                self.physics.model(b).actuator_ctrlrange[:] = (-_ACTUATOR_RATIO_LIMIT, _ACTUATOR_RATIO_LIMIT)
         for b, scene in zip(ids.tolist(), scenes):
             self.obstacle_center[b], self.obstacle_half[b] = scene.obstacles(self.world)
             self.targets[b] = scene.targets_m
             self.pos[b] = scene.starts_m
             self.scene_seeds[b] = -1 if scene.seed is None else scene.seed
         self.vel[ids] = 0.0
+        if self._actuation is not None:
+            where = np.zeros(self.pos.shape[:2], bool)
+            where[ids] = True
+            self._actuation.reset(where, self.pos, self.vel)
         self._update_obstacle_geometry(ids)
         self.dist[ids] = norm3(self.targets[ids] - self.pos[ids])
         self.arrived[ids] = False
@@ -204,6 +232,10 @@ class BatchedEnv:
         if actions.shape != (self.num_envs, self.num_uavs, 3):
             raise ValueError(f"actions must have shape {(self.num_envs, self.num_uavs, 3)}, got {actions.shape}")
         actions = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
+        if self._actuation is not None:  # the autopilot between the policy and the physics
+            a_max = self.world.uav.accel_max_m_s2
+            thrust = self._actuation.thrust(a_max * actions, self.pos, self.vel)
+            actions = np.clip(thrust / a_max, -_ACTUATOR_RATIO_LIMIT, _ACTUATOR_RATIO_LIMIT)
         sub_pos, sub_vel = self.physics.step(actions)  # (B, S, N, 3)
         if self._pool is None:
             parts = [self._advance(slice(None), sub_pos, sub_vel)]

@@ -329,3 +329,45 @@ class ReferenceIntegrator:
     def net_accel(self, accel_m_s2: np.ndarray) -> np.ndarray:
         """The reference's own acceleration now, a − k·v (what its velocity changes by, drag included)."""
         return accel_m_s2 - self.drag_1_s * self.vel_m_s
+
+
+# ----------------------------------------------------------------------------------------------- in the env
+
+
+class ArduCopterActuation:
+    """The policy's accelerations as ArduCopter would fly them, for a physics engine with DESIGN §3's drag.
+
+    Per control step: the reference (`ReferenceIntegrator`, re-anchored like the bridge's) takes the
+    policy's acceleration, its setpoint goes to `ArduCopterResponse` as POSVELACCEL (the bridge's
+    `reference` mode), the response runs `substeps` physics steps from the measured state (drag-free, as
+    the vehicle it models), and the result becomes the one constant thrust acceleration per control step
+    that brings a body with drag k to the response's velocity at the step's end (within the step the
+    positions differ by O(h²·jerk), ~1e-4 m). Shapes (B, N, 3), ENU.
+    """
+
+    def __init__(self, shape: tuple[int, int], h_s: float, drag_1_s: float, substeps: int,
+                 params: ArduCopterParams = ARDUCOPTER_FIT, reference: ReferenceConfig = ReferenceConfig()):
+        self.h_s, self.drag_1_s, self.substeps = h_s, drag_1_s, substeps
+        self.response = ArduCopterResponse(shape, h_s, params)
+        self.reference = ReferenceIntegrator(shape, h_s, drag_1_s, substeps, reference)
+        c = 1.0 / (1.0 + h_s * drag_1_s)
+        self._decay = c ** substeps
+        self._gain = h_s * c * (1.0 - self._decay) / (1.0 - c) if drag_1_s > 0 else h_s * substeps
+
+    def reset(self, where: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> None:
+        """Vehicles `where` (B, N) start hovering at pos_m: position hold, reference anchored there."""
+        self.response.reset(where, pos_m, vel_m_s)
+        self.reference.anchor(where, pos_m, vel_m_s)
+
+    def thrust(self, accel_m_s2: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
+        """(B, N, 3) policy accelerations -> the thrust accelerations [m/s²] to apply for one control step."""
+        ref = self.reference
+        ref.advance(accel_m_s2, pos_m, vel_m_s)
+        self.response.command(np.ones(ref.valid.shape, bool), POSVELACCEL, pos_m, vel_m_s,
+                              ref.pos_m, ref.vel_m_s, ref.net_accel(accel_m_s2))
+        pos, vel = np.array(pos_m, np.float64), np.array(vel_m_s, np.float64)
+        for _ in range(self.substeps):
+            a = self.response.step(pos, vel)
+            vel = vel + self.h_s * a
+            pos = pos + self.h_s * vel
+        return (vel - self._decay * vel_m_s) / self._gain

@@ -22,14 +22,15 @@ import pytest
 
 from fb_helpers import (TIME_SCALE, BridgeThread, Client, bridge_config, easy_scene, greedy_onnx, start_endpoint,
                         wait_for)
-from firmware_bridge.bridge import TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VELOCITY, Bridge
+from firmware_bridge.bridge import Bridge
+from firmware_bridge.setpoints import TYPE_MASK_ACCEL, TYPE_MASK_REFERENCE, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VELOCITY
 from firmware_bridge.config import BridgeConfigError, load_bridge_config, write_bridge_config
 from firmware_bridge.flightlog import flight_metrics, read_flight_log
 from firmware_bridge.frames import enu_to_ned
 from firmware_bridge.link import mavlink_dialect
 from firmware_bridge.relay import TO_CLIENT, TO_SERVER, LossyRelay
 from firmware_bridge.timebase import PacedClock
-from flightgnn.dynamics import velocity_after
+from flightgnn.dynamics import control_step, velocity_after
 from flightgnn.metrics import METRIC_KEYS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -113,7 +114,7 @@ sysid = 1
 
 @pytest.mark.parametrize("bridge_extra, vehicle_extra, message", [
     ("rate_hz = 'fast'", "", r"bridge\.rate_hz must be a number > 0, got 'fast'"),
-    ("setpoint_mode = 'jerk'", "", r"bridge\.setpoint_mode must be one of \['accel', 'velaccel'\]"),
+    ("setpoint_mode = 'jerk'", "", r"bridge\.setpoint_mode must be one of \['reference', 'accel', 'velaccel'\]"),
     ("autopilot = 'inav'", "", r"bridge\.autopilot must be one of"),
     ("stale_telemetry_s = -1", "", r"bridge\.stale_telemetry_s must be a number > 0"),
     ("arm = 1", "", r"bridge\.arm must be true or false"),
@@ -152,7 +153,8 @@ def test_structural_errors_name_what_is_missing(tmp_path, flight):
 def test_defaults_and_scene_targets(tmp_path, flight):
     scene = flight[0]
     cfg = load_bridge_config(_write(tmp_path, GOOD.format(bridge_extra="", vehicle_extra="")))
-    assert (cfg.rate_hz, cfg.setpoint_mode, cfg.source_component, cfg.autopilot) == (20.0, "accel", 191, "ardupilot")
+    assert (cfg.rate_hz, cfg.setpoint_mode, cfg.source_component, cfg.autopilot) == (20.0, "reference", 191,
+                                                                                      "ardupilot")
     np.testing.assert_array_equal(cfg.vehicles[0].target_enu_m, scene.targets_m[0])  # vehicle i -> target i
     assert cfg.scene == (tmp_path / "scene.xml").resolve() and cfg.vehicles[0].source_system == 1
 
@@ -179,10 +181,13 @@ def _exit_holds_relayed(relay, vehicle: int = 0, count: int = 3) -> bool:
     return len(sp) >= count and all(x.type_mask == TYPE_MASK_VELOCITY for x in sp[-count:])
 
 
-@pytest.mark.parametrize("mode", ["accel", "velaccel"])
+@pytest.mark.parametrize("mode", ["reference", "accel", "velaccel"])
 def test_setpoints_on_the_wire(tmp_path, flight, clock, mode):
     """Commands go to the autopilot's component from its heartbeat (7 here); setpoints carry frame 1, the
-    mode's type_mask, the target ids and a_max·u in NED; mode and arming wait for the first position."""
+    mode's type_mask, the target ids and, in NED, what the model of DESIGN §3 does: its net acceleration
+    (accel), its velocity one step ahead and the net acceleration there (velaccel), or the reference
+    trajectory's position, velocity and net acceleration (reference); mode and arming wait for the first
+    position."""
     scene, scene_path, policy_path = flight
     ep = start_endpoint(scene, 2, clock=clock, component_id=7, boot_delay_s=1.0)
     relay, specs = relayed(ep, clock, record=True)
@@ -217,17 +222,33 @@ def test_setpoints_on_the_wire(tmp_path, flight, clock, mode):
     setpoints = [x for x in up if x.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     control = [s for s in setpoints if s.type_mask != TYPE_MASK_VELOCITY]  # not the exit holds
     assert len(control) >= 15
-    a_ned = enu_to_ned(3.0 * u)  # a_max = 3: (1.5, -0.75, 0.3) ENU -> (-0.75, 1.5, -0.3) NED
-    want_mask = TYPE_MASK_ACCEL if mode == "accel" else TYPE_MASK_VEL_ACCEL
+    want_mask = {"reference": TYPE_MASK_REFERENCE, "accel": TYPE_MASK_ACCEL, "velaccel": TYPE_MASK_VEL_ACCEL}[mode]
     for s in control:
         assert (s.coordinate_frame, s.type_mask, s.target_system, s.target_component) == (1, want_mask, 1, 7)
-        np.testing.assert_allclose([s.afx, s.afy, s.afz], a_ned, atol=1e-6)
     assert [s.type_mask for s in setpoints[-3:]] == [TYPE_MASK_VELOCITY] * 3  # the hold at exit
-    if mode == "velaccel":  # velocity = the model one control step ahead of the telemetry the step used
-        steps = records(tmp_path / "flight.jsonl", "step")
-        for s, step in zip(control, steps):
-            v_next = velocity_after(np.array(step["vel_enu_m_s"][0]), 3.0 * u, 0.01, 1.5, 5)
+    steps = records(tmp_path / "flight.jsonl", "step")
+    a = 3.0 * u  # a_max = 3: (1.5, -0.75, 0.3) ENU
+    origin = np.array(cfg.vehicles[0].origin_enu_m)
+    ref_p = ref_v = None
+    for s, step in zip(control, steps):
+        v0, p0 = np.array(step["vel_enu_m_s"][0]), np.array(step["pos_enu_m"][0])
+        if mode == "accel":  # the net acceleration that brings v to the model's velocity one step later
+            want_a = (velocity_after(v0, a, 0.01, 1.5, 5) - v0) / 0.05
+            np.testing.assert_allclose([s.afx, s.afy, s.afz], enu_to_ned(want_a), atol=2e-4)
+            # = a − k·v to first order in k·Δt: within k·Δt·|a − k·v| of it (Δt = 0.05 s)
+            np.testing.assert_allclose(want_a, a - 1.5 * v0, atol=1.5 * 0.05 * (np.abs(a) + 1.5 * np.abs(v0)).max())
+        elif mode == "velaccel":
+            v_next = velocity_after(v0, a, 0.01, 1.5, 5)
             np.testing.assert_allclose([s.vx, s.vy, s.vz], enu_to_ned(v_next), atol=2e-4)
+            np.testing.assert_allclose([s.afx, s.afy, s.afz], enu_to_ned(a - 1.5 * v_next), atol=2e-4)
+        else:  # reference: the model integrated from its own state (anchored at the first step)
+            if ref_p is None:
+                ref_p, ref_v = p0, v0
+            ref_p, ref_v = control_step(ref_p, ref_v, a, 0.01, 1.5, 5)
+            np.testing.assert_allclose([s.x, s.y, s.z], enu_to_ned(ref_p - origin), atol=2e-4)
+            np.testing.assert_allclose([s.vx, s.vy, s.vz], enu_to_ned(ref_v), atol=2e-4)
+            np.testing.assert_allclose([s.afx, s.afy, s.afz], enu_to_ned(a - 1.5 * ref_v), atol=2e-4)
+            assert not any(step["reanchored"]) or step is steps[0]
 
 
 # ----------------------------------------------------------------------------------------------- flights

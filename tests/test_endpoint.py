@@ -34,9 +34,11 @@ def airborne_fleet(scene, world, **motion) -> FleetSim:
 
 
 def fly_control_step(sim: FleetSim, accel_enu: np.ndarray) -> None:
-    for i in range(sim.n):
-        sim.set_target(i, fleet_sim.ACCEL, a=accel_enu[i])
+    """One control step of the env's commanded (thrust) acceleration, sent as what an autopilot flies: the
+    kinematic acceleration a − k·v, at every physics step (the ideal autopilot adds k·v back)."""
     for _ in range(sim.world.time.substeps):
+        for i in range(sim.n):
+            sim.set_target(i, fleet_sim.ACCEL, a=accel_enu[i] - sim.world.uav.drag_1_s * sim.vel[i])
         sim.substep()
 
 

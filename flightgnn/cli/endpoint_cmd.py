@@ -28,7 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=1.0, help="vehicle seconds per wall second")
     p.add_argument("--boot-delay-s", type=float, default=0.0,
                    help="seconds until the EKF has a position (ArduCopter SITL: about 42)")
-    p.add_argument("--tracking-lag-s", type=float, default=0.0, help="first-order lag of the acceleration")
+    p.add_argument("--vehicle-model", choices=("ideal", "arducopter"), default="ideal",
+                   help="ideal: DESIGN §3's point mass tracked perfectly; arducopter: ArduCopter GUIDED's response "
+                        "fitted to SITL traces (flightgnn/vehicle_model.py)")
+    p.add_argument("--tracking-lag-s", type=float, default=0.0, help="first-order lag of the acceleration (ideal)")
     p.add_argument("--sag-m-s2", type=float, default=0.0, help="downward error under acceleration-only targets")
     p.add_argument("--signing-key-file", type=Path, help="MAVLink 2 signing key (32 bytes or 64 hex digits)")
     p.add_argument("--duration-s", type=float, help="stop after this many wall seconds (default: at SIGINT/SIGTERM)")
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     config = EndpointConfig(host=args.host, base_port=args.base_port, sysid_base=args.sysid_base,
                             time_scale=args.time_scale, boot_delay_s=args.boot_delay_s, signing_key=key,
                             autopilot=args.autopilot,
-                            motion=MotionConfig(tracking_lag_s=args.tracking_lag_s, accel_only_sag_m_s2=args.sag_m_s2))
+                            motion=MotionConfig(tracking_lag_s=args.tracking_lag_s, accel_only_sag_m_s2=args.sag_m_s2,
+                                                vehicle_model=args.vehicle_model))
     endpoint = SimulatedEndpoint(scene, args.vehicles, config)
     if args.write_bridge_config:
         write_bridge_config(args.write_bridge_config, args.scene.resolve(), args.policy.resolve(),

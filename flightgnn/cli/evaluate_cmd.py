@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=int, default=100, help="episodes flown side by side")
     p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"), help="physics simulator")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
+    p.add_argument("--vehicle-model", default="ideal", choices=("ideal", "arducopter"),
+                   help="ideal: the trained point mass; arducopter: the actions fly through the bridge's reference "
+                        "setpoints and the ArduCopter GUIDED response fitted to SITL (mujoco backend)")
     p.add_argument("--json", type=Path, help="write the metrics as JSON (its folder must exist)")
     p.add_argument("--csv", type=Path, help="write the metrics as CSV, one row per entry (its folder must exist)")
     p.add_argument("--plot", type=Path, metavar="DIR",
@@ -72,8 +75,9 @@ def run(args: argparse.Namespace) -> int:
     for name, policy, ck in policies:
         for scenario in args.scenario:
             m = evaluate(policy, scenario, args.episodes, seed=args.seed, num_envs=args.num_envs,
-                         backend=args.backend, progress=not args.no_progress)
+                         backend=args.backend, progress=not args.no_progress, vehicle_model=args.vehicle_model)
             m.update(policy=name, scenario=str(scenario), first_seed=args.seed, backend=args.backend,
+                     vehicle_model=args.vehicle_model,
                      checkpoint=str(ck) if ck else None,
                      trained_steps=policy.meta["step"] if ck else None)
             results[f"{name}/{scenario}"] = m
@@ -120,7 +124,7 @@ def _plots(args, name: str, policy, ck: Path | None, seed: int) -> list[Path]:
     if hasattr(policy, "reset"):
         policy.reset(1)
     stats, tracks = run_episodes(policy, scenario, 1, seed=seed, num_envs=1, record_positions=True,
-                                 backend=args.backend)
+                                 backend=args.backend, vehicle_model=args.vehicle_model)
     scene = generate_scene(scenario, seed=int(stats.scene_seeds[0]))
     title = f"{name} on {scenario} seed {int(stats.scene_seeds[0])}: {title_metrics(summarize(stats))}"
     out.append(plot_flight_png(scene, args.plot / f"{name}_{scenario}_trajectory.png", {name: tracks[0]}, title))

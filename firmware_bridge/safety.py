@@ -1,0 +1,119 @@
+"""The bridge's safety layer: geofence braking and recovery, the speed clamp, hold escalation (issue 13).
+
+All in the simulation ENU frame, per vehicle, pure functions and one small state object per vehicle:
+
+- **Fence braking** from the stopping distance: a vehicle moving outward at v (per axis) needs
+  d(v) = v·t_stop + v²/(2·a_stop) to stop (t_stop, a_stop fitted to the zero-velocity holds measured on
+  ArduCopter SITL: 0.68 m from 1 m/s, 1.60 m from 2, 2.95 m from 3 → t_stop 0.485 s, a_stop 3.03 m/s²);
+  where p + d(v) would cross the fence the policy's outward acceleration on that axis becomes full
+  braking (a_max inward).
+- **Geofence recovery**: outside the fence the vehicle is sent a position target at the nearest point
+  inside by `recover_margin`; the policy takes over again once the vehicle is inside by `resume_margin`.
+- **Speed clamp**: the model's terminal speed a_max/k per axis plus a margin. Setpoint velocities are
+  clipped to it (`setpoints`); a vehicle measured faster than it on any axis is held (`overspeed`).
+- **Escalation**: a hold that makes no progress for `escalate_after_s` (a held vehicle slower than
+  `slow_m_s`; a recovering vehicle getting closer to the fence) escalates: BRAKE, then after as long
+  again `final_mode` (LOITER or LAND), each a flight-log event with its reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    stop_delay_s: float = 0.485  # stopping distance d(v) = v·stop_delay + v²/(2·stop_decel)
+    stop_decel_m_s2: float = 3.03
+    recover_margin_m: float = 0.3  # recovery target this far inside the fence
+    resume_margin_m: float = 0.1  # the policy resumes once this far inside
+    speed_margin_m_s: float = 0.5  # speed clamp = terminal speed a_max/k + this, per axis
+    escalate_after_s: float = 2.0  # a hold without progress for this long escalates
+    slow_m_s: float = 0.3  # a held vehicle slower than this has stopped
+    final_mode: str = "LAND"  # after BRAKE: LAND or LOITER
+
+
+ESCALATION_MODES = ("LAND", "LOITER")
+
+
+def stopping_distance_m(speed_m_s: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
+    """Distance to stop from `speed_m_s` (>= 0) under a hold, as measured on ArduCopter SITL."""
+    v = np.maximum(np.asarray(speed_m_s, np.float64), 0.0)
+    return v * cfg.stop_delay_s + v * v / (2.0 * cfg.stop_decel_m_s2)
+
+
+def outside_m(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """How far (m, per-axis worst) a position is outside the box [lo, hi]; 0 inside."""
+    return float(np.max(np.r_[lo - pos, pos - hi, 0.0]))
+
+
+def inside_by(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float) -> bool:
+    return bool(np.all(pos >= lo + margin) and np.all(pos <= hi - margin))
+
+
+def recovery_point(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float) -> np.ndarray:
+    """The nearest point inside the fence by `margin` (ENU m)."""
+    return np.clip(pos, lo + margin, hi - margin)
+
+
+def fence_brake(pos: np.ndarray, vel: np.ndarray, accel: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                accel_max: float, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) accel with full braking on the axes whose stopping point lies beyond the fence; and those axes."""
+    stop = stopping_distance_m(np.abs(vel), cfg)
+    out_high = (vel > 0) & (pos + stop > hi)
+    out_low = (vel < 0) & (pos - stop < lo)
+    accel = np.where(out_high, -accel_max, accel)
+    accel = np.where(out_low, accel_max, accel)
+    return accel, out_high | out_low
+
+
+def overspeed(vel: np.ndarray, speed_limit_m_s: float) -> bool:
+    return bool(np.any(np.abs(vel) > speed_limit_m_s))
+
+
+@dataclass
+class Escalation:
+    """One vehicle's escalation state during a hold (`HoldWatch.update`)."""
+
+    level: int = 0  # 0: none, 1: BRAKE sent, 2: final mode sent
+    last_progress_s: float = 0.0
+    best_outside_m: float = np.inf
+
+
+class HoldWatch:
+    """Decides when a hold escalates. `update` returns None, "BRAKE" or the final mode to switch to."""
+
+    def __init__(self, cfg: SafetyConfig):
+        self.cfg = cfg
+        self.state = Escalation()
+        self.holding = False
+
+    def start(self, now: float) -> None:
+        self.state = Escalation(last_progress_s=now)
+        self.holding = True
+
+    def clear(self) -> None:
+        """The hold ended (the vehicle is back under the policy): nothing to escalate."""
+        self.holding = False
+        if self.state.level == 0:
+            self.state = Escalation()
+
+    def update(self, now: float, speed_m_s: float, outside_fence_m: float, recovering: bool) -> str | None:
+        if not self.holding:
+            return None
+        s, cfg = self.state, self.cfg
+        if recovering and s.level == 0:
+            progress = outside_fence_m < s.best_outside_m - 0.05 or outside_fence_m <= 0.0
+            s.best_outside_m = min(s.best_outside_m, outside_fence_m)
+        else:
+            progress = speed_m_s < cfg.slow_m_s
+        if progress:
+            s.last_progress_s = now
+            return None
+        if now - s.last_progress_s < cfg.escalate_after_s or s.level >= 2:
+            return None
+        s.level += 1
+        s.last_progress_s = now
+        return "BRAKE" if s.level == 1 else cfg.final_mode

@@ -31,6 +31,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+import sys
 import time
 import traceback
 from collections import defaultdict
@@ -93,13 +94,14 @@ def thread_env(cpus: int) -> dict[str, str]:
 
 def run_cells(cells: Mapping[str, Any], work: Work, *, ray: str | None = None, cpus_per_cell: int = 2,
               retries: int = 3, local_cpus: int | None = None, time_limit_s: float | None = None,
-              on_event: Callable[[Event], None] = lambda e: print(progress_line(e), flush=True)
-              ) -> dict[str, Outcome]:
+              on_event: Callable[[Event], None] = lambda e: print(progress_line(e), flush=True),
+              on_outcome: Callable[[str, Outcome], None] = lambda key, outcome: None) -> dict[str, Outcome]:
     """Run `work(cell, report)` for every cell (keys name them); returns {key: Outcome}.
 
     ray: None (in this process, in order), "local" or a cluster address (see the module docstring).
     retries: Ray retries of a cell whose worker died. time_limit_s: cells still running after this many
-    seconds are cancelled and fail with that reason (Ray only; None: no limit).
+    seconds are cancelled and fail with that reason (Ray only; None: no limit). on_outcome(key, outcome)
+    is called as each cell ends, before its end event (to keep its result even if this process dies later).
     """
     if cpus_per_cell < 1:
         raise ValueError(f"cpus_per_cell must be >= 1, got {cpus_per_cell}")
@@ -108,12 +110,13 @@ def run_cells(cells: Mapping[str, Any], work: Work, *, ray: str | None = None, c
     if not cells:
         return {}
     if ray is None:
-        return _run_here(cells, work, on_event)
-    return _run_on_ray(cells, work, ray, cpus_per_cell, retries, local_cpus, time_limit_s, on_event)
+        return _run_here(cells, work, on_event, on_outcome)
+    return _run_on_ray(cells, work, ray, cpus_per_cell, retries, local_cpus, time_limit_s, on_event, on_outcome)
 
 
 # ---------------------------------------------------------------------------------------------- in process
-def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], None]) -> dict[str, Outcome]:
+def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], None],
+              on_outcome: Callable[[str, Outcome], None]) -> dict[str, Outcome]:
     pid, host = os.getpid(), socket.gethostname()
     outcomes = {}
     for key, cell in cells.items():
@@ -129,14 +132,17 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
         except KeyboardInterrupt:
             for rest in list(cells)[len(outcomes):]:
                 outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
+                on_outcome(rest, outcomes[rest])
                 on_event(Event(rest, "interrupted", INTERRUPTED, time.time()))
             break
         except Exception as exc:  # a failed cell is reported; the others still run
             outcomes[key] = Outcome("failed", reason=_one_line(exc), detail=traceback.format_exc(),
                                     attempts=max(attempt, 1))
+            on_outcome(key, outcomes[key])
             on_event(Event(key, "failed", outcomes[key].reason, time.time(), attempt=attempt))
             continue
         outcomes[key] = Outcome("done", result, attempts=max(attempt, 1))
+        on_outcome(key, outcomes[key])
         on_event(Event(key, "end", _summary(result), time.time(), attempt=attempt))
     return outcomes
 
@@ -155,9 +161,11 @@ def _ray_task(work: Work, key: str, cell: Any, queue) -> Any:
 def connect_ray(ray_address: str, local_cpus: int | None = None) -> bool:
     """Start a local Ray ("local") or join a cluster (an address); True when this call did (and the caller
     shuts it down), False when this process already had one. The local Ray listens on 127.0.0.1 only."""
-    if ray_address == "local" and "ray" not in __import__("sys").modules:
-        # set before Ray is imported: on Linux Ray otherwise binds a local instance to the outward address
+    if ray_address == "local" and "ray" not in sys.modules:
+        # set before Ray is imported: on Linux Ray otherwise binds a local instance to the outward address;
+        # and a throwaway local instance reports no usage statistics
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
 
     if ray.is_initialized():
@@ -171,8 +179,8 @@ def connect_ray(ray_address: str, local_cpus: int | None = None) -> bool:
 
 
 def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per_cell: int, retries: int,
-                local_cpus: int | None, time_limit_s: float | None,
-                on_event: Callable[[Event], None]) -> dict[str, Outcome]:
+                local_cpus: int | None, time_limit_s: float | None, on_event: Callable[[Event], None],
+                on_outcome: Callable[[str, Outcome], None]) -> dict[str, Outcome]:
     import ray
     from ray.util.queue import Empty, Queue
 
@@ -199,6 +207,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
             for ref, key in pending.items():
                 ray.cancel(ref, force=True)
                 outcomes[key] = Outcome(status, reason=reason, attempts=attempts[key])
+                on_outcome(key, outcomes[key])
                 on_event(Event(key, status, reason, time.time(), attempt=attempts[key]))
             pending.clear()
 
@@ -209,6 +218,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
                 for ref in ready:
                     key = pending.pop(ref)
                     outcomes[key] = o = _collect(ray, ref, attempts[key], retries)
+                    on_outcome(key, o)
                     on_event(Event(key, "end" if o.status == "done" else "failed",
                                    _summary(o.result) if o.status == "done" else o.reason, time.time(),
                                    attempt=attempts[key]))

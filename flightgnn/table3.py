@@ -394,9 +394,8 @@ def reproduce(settings: Settings, cells: list[Cell], *, paper: dict | None = Non
         else:
             todo[cell.name] = cell
     outcomes = run_cells(todo, _Work(settings), ray=ray, cpus_per_cell=settings.cpus, retries=retries,
-                         local_cpus=local_cpus, time_limit_s=time_limit_s, on_event=handle)
-    for name, outcome in outcomes.items():
-        _record(settings, todo[name], outcome)
+                         local_cpus=local_cpus, time_limit_s=time_limit_s, on_event=handle,
+                         on_outcome=lambda name, outcome: _record(settings, todo[name], outcome))
     table = assemble(cells, settings, paper, not_run, command=command)
     write_json(settings.out / f"{table_name}.json", table)
     write_atomic(settings.out / f"{table_name}.md", markdown(table))

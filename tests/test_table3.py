@@ -213,8 +213,11 @@ def test_run_cells_in_process_reports_every_cell_and_a_failure_stops_no_other():
         report("checkpoint", "half way", step=1)
         return {"summary": f"did {cell}"}
 
-    outcomes = run_cells({"a": "a", "b": "b", "c": "c"}, work, on_event=events.append)
+    kept = []
+    outcomes = run_cells({"a": "a", "b": "b", "c": "c"}, work, on_event=events.append,
+                         on_outcome=lambda key, o: kept.append((key, o.status, len(events))))
     assert {k: o.status for k, o in outcomes.items()} == {"a": "done", "b": "failed", "c": "done"}
+    assert kept == [("a", "done", 2), ("b", "failed", 4), ("c", "done", 7)]  # each kept before its end line
     assert outcomes["b"].reason == "ValueError: bad preset" and "Traceback" in outcomes["b"].detail
     assert [(e.cell, e.kind) for e in events] == [("a", "start"), ("a", "checkpoint"), ("a", "end"), ("b", "start"),
                                                  ("b", "failed"), ("c", "start"), ("c", "checkpoint"), ("c", "end")]

@@ -186,6 +186,9 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
 
     started = connect_ray(ray_address, local_cpus)
     try:
+        cpus = ray.cluster_resources().get("CPU", 0)
+        if cpus < cpus_per_cell:  # the tasks would wait forever
+            raise ValueError(f"cpus_per_cell={cpus_per_cell}, but the Ray cluster has {cpus:g} CPUs")
         queue = Queue(actor_options={"num_cpus": 0})
         task = ray.remote(_ray_task).options(num_cpus=cpus_per_cell, max_retries=retries, retry_exceptions=False,
                                              runtime_env={"env_vars": thread_env(cpus_per_cell)})
@@ -223,7 +226,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
                                    _summary(o.result) if o.status == "done" else o.reason, time.time(),
                                    attempt=attempts[key]))
                 if deadline is not None and time.monotonic() > deadline:
-                    stop("failed", f"time limit of {time_limit_s:g} s reached")
+                    stop("failed", f"time limit of {time_limit_s:g} s reached (run the sweep again to resume it)")
             drain()
         except KeyboardInterrupt:
             stop("interrupted", INTERRUPTED)

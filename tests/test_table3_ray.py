@@ -21,7 +21,7 @@ import torch
 
 from flightgnn import table3
 from flightgnn.checkpoint import load_checkpoint
-from flightgnn.sweep import connect_ray
+from flightgnn.sweep import connect_ray, run_cells
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = table3.load_paper(ROOT / "results" / "table3" / "paper_table3.json")
@@ -144,3 +144,8 @@ def test_a_cell_that_fails_for_good_is_reported_and_the_others_finish(local_ray,
     assert "| RMAPPO | **missing** |" in md and "- RMAPPO/easy: failed: ConfigError: rollout_steps (7)" in md
     record = json.loads((out / "cells" / "RMAPPO__easy__100__seed0__1.json").read_text())
     assert record["status"] == "failed" and 'flightgnn/train.py", line' in record["detail"]  # the worker's traceback
+
+
+def test_cells_that_ask_for_more_cpus_than_the_cluster_has_are_refused(local_ray):
+    with pytest.raises(ValueError, match="cpus_per_cell=4, but the Ray cluster has 2 CPUs"):
+        run_cells({"a": 1}, lambda cell, report: pytest.fail("ran"), ray="local", cpus_per_cell=4)

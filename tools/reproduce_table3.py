@@ -120,10 +120,13 @@ def main(argv: list[str] | None = None, on_event=None) -> int:
     cells = plan_cells(args.algos, args.scenarios, args.seeds, args.budget, use=use, controllers=args.controllers,
                        distilled=distilled)
     command = shlex.join(["tools/reproduce_table3.py", *argv])
-    table = reproduce(settings, cells, paper=paper, given_only=args.given_only,
-                      ray=None if args.ray == "none" else args.ray, retries=args.retries,
-                      local_cpus=args.local_cpus, time_limit_s=time_limit, on_event=on_event,
-                      table_name=args.table_name, command=command)
+    try:
+        table = reproduce(settings, cells, paper=paper, given_only=args.given_only,
+                          ray=None if args.ray == "none" else args.ray, retries=args.retries,
+                          local_cpus=args.local_cpus, time_limit_s=time_limit, on_event=on_event,
+                          table_name=args.table_name, command=command)
+    except ValueError as exc:  # e.g. more CPUs per cell than the cluster has (a cell's own errors fail the cell)
+        p.error(str(exc))
     md, js = args.out / f"{args.table_name}.md", args.out / f"{args.table_name}.json"
     print(md.read_text())
     print(f"wrote {md} and {js}")

@@ -11,9 +11,9 @@ All in the simulation ENU frame, per vehicle, pure functions and one small state
   inside by `recover_margin`; the policy takes over again once the vehicle is inside by `resume_margin`.
 - **Speed clamp**: the model's terminal speed a_max/k per axis plus a margin. Setpoint velocities are
   clipped to it (`setpoints`); a vehicle measured faster than it on any axis is held (`overspeed`).
-- **Escalation**: a hold that makes no progress for `escalate_after_s` (a held vehicle slower than
-  `slow_m_s`; a recovering vehicle getting closer to the fence) escalates: BRAKE, then after as long
-  again `final_mode` (LOITER or LAND), each a flight-log event with its reason.
+- **Escalation**: a hold that makes no progress for `escalate_after_s` (progress: a held vehicle slows
+  down by 0.2 m/s or is slower than `slow_m_s`; a recovering vehicle comes 0.05 m closer to the fence)
+  escalates: BRAKE, then after as long again `final_mode` (LOITER or LAND), each a flight-log event.
 """
 
 from __future__ import annotations
@@ -77,9 +77,10 @@ def overspeed(vel: np.ndarray, speed_limit_m_s: float) -> bool:
 class Escalation:
     """One vehicle's escalation state during a hold (`HoldWatch.update`)."""
 
-    level: int = 0  # 0: none, 1: BRAKE sent, 2: final mode sent
+    level: int = 0  # 0: none, 1: BRAKE sent, 2: final mode sent, 3: stopped after BRAKE (done)
     last_progress_s: float = 0.0
     best_outside_m: float = np.inf
+    best_speed_m_s: float = np.inf
 
 
 class HoldWatch:
@@ -105,12 +106,21 @@ class HoldWatch:
             return None
         s, cfg = self.state, self.cfg
         if recovering and s.level == 0:
+            if s.best_outside_m == np.inf:
+                s.best_outside_m = outside_fence_m
             progress = outside_fence_m < s.best_outside_m - 0.05 or outside_fence_m <= 0.0
-            s.best_outside_m = min(s.best_outside_m, outside_fence_m)
-        else:
-            progress = speed_m_s < cfg.slow_m_s
+            if progress:
+                s.best_outside_m = outside_fence_m
+        else:  # slowing down (by 0.2 m/s since the slowest seen) or stopped
+            if s.best_speed_m_s == np.inf:
+                s.best_speed_m_s = speed_m_s
+            progress = speed_m_s < cfg.slow_m_s or speed_m_s < s.best_speed_m_s - 0.2
+            if progress:
+                s.best_speed_m_s = speed_m_s
         if progress:
             s.last_progress_s = now
+            if s.level >= 1 and speed_m_s < cfg.slow_m_s:
+                s.level = 3  # the escalation stopped it: done
             return None
         if now - s.last_progress_s < cfg.escalate_after_s or s.level >= 2:
             return None

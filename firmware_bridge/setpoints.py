@@ -19,9 +19,10 @@ far past the model's terminal speed. Each mode therefore sends what the model it
 - **reference**: `flightgnn.vehicle_model.ReferenceIntegrator` integrates the model one control step ahead
   under the policy's acceleration from the reference's own state (re-anchored to the measured state when
   they drift apart by more than `reference_max_position_error_m` / `..._velocity_error_m_s`, and when the
-  vehicle resumes after a hold); it streams that reference's position, velocity (clamped per axis to the
-  speed limit) and net acceleration a − k·v. GUIDED moves position and velocity on with the acceleration
-  until the next setpoint, and its position loop tracks the model's trajectory.
+  vehicle resumes after a hold); it streams the reference's position and velocity at the step's start
+  (velocity clamped per axis to the speed limit) and its net acceleration a − k·v. GUIDED moves position
+  and velocity on with that acceleration until the next setpoint, so its position loop tracks the trained
+  model's trajectory.
 - **accel**: the net acceleration that takes the measured velocity to the model's velocity one control
   step later, (v(Δt) − v)/Δt = a − k·v to first order in k·Δt.
 - **velaccel**: the model's velocity one control step ahead of the measured one, and the net acceleration
@@ -103,14 +104,11 @@ class SetpointBuilder:
         if self.mode == "reference":
             ref = self.reference
             ref.valid &= active
-            before = ref.pos_m.copy(), ref.vel_m_s.copy()
-            anchored = ref.advance(accel, pos_enu_m, vel_enu_m_s) & active
-            ref.pos_m = np.where(active[:, None], ref.pos_m, before[0])
-            ref.vel_m_s = np.where(active[:, None], ref.vel_m_s, before[1])
-            vel = np.clip(ref.vel_m_s, -self.speed_limit_m_s, self.speed_limit_m_s)
-            net = accel - k * ref.vel_m_s
+            p_sp, v_sp, a_sp, anchored = ref.update(accel, pos_enu_m, vel_enu_m_s)
+            anchored &= active
+            vel = np.clip(v_sp, -self.speed_limit_m_s, self.speed_limit_m_s)
             for i in np.flatnonzero(active):
-                out[i] = Setpoint(TYPE_MASK_REFERENCE, ref.pos_m[i].copy(), vel[i], net[i])
+                out[i] = Setpoint(TYPE_MASK_REFERENCE, p_sp[i], vel[i], a_sp[i])
             return out, anchored
         vel_next = velocity_after(vel_enu_m_s, accel, h, k, s)
         for i in np.flatnonzero(active):

@@ -29,9 +29,11 @@ scalars with their own gains. `ARDUCOPTER_FIT` holds the parameters fitted to th
 Parameters may be arrays broadcastable to the state's leading shape (the fit evaluates many sets at once).
 
 **`ReferenceIntegrator`** — the trajectory the policy was trained on: the point mass of DESIGN §3
-(`dynamics.control_step`, drag k) integrated one control step at a time under the policy's commanded
-acceleration, re-anchored to the measured state when the two drift apart by more than a bound. Its state
-(position, velocity) and net acceleration a − k·v are what the bridge's `reference` mode streams.
+(`dynamics.control_step`, drag k) integrated one control step ahead at a time under the policy's
+commanded acceleration, re-anchored to the measured state when the two drift apart by more than a bound.
+Each step's setpoint is the reference at the step's start (position, velocity) with its net acceleration
+a − k·v, which GUIDED carries on over the step: a perfect autopilot then flies the trained model (to
+O(k·a·Δt²) ~ 1 mm per step). This is what the bridge's `reference` mode streams.
 """
 
 from __future__ import annotations
@@ -295,9 +297,7 @@ class ReferenceConfig:
 class ReferenceIntegrator:
     """The policy's point-mass model (DESIGN §3) run as a reference trajectory, per vehicle (module doc).
 
-    state: pos_m, vel_m_s of leading shape `shape` (+ (3,)). `advance(accel, pos, vel)` re-anchors where
-    the measured (pos, vel) are too far from the reference, then integrates one control step of
-    `control_step` under `accel` [m/s²]; it returns which vehicles were re-anchored.
+    state: pos_m, vel_m_s of leading shape `shape` (+ (3,)), the reference at the next step's start.
     """
 
     def __init__(self, shape: tuple[int, ...], h_s: float, drag_1_s: float, substeps: int,
@@ -318,17 +318,19 @@ class ReferenceIntegrator:
         return ~self.valid | (_norm(self.pos_m - pos)[..., 0] > c.max_position_error_m) | \
             (_norm(self.vel_m_s - vel)[..., 0] > c.max_velocity_error_m_s)
 
-    def advance(self, accel_m_s2: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        """Re-anchor the drifted, then one control step under `accel_m_s2`; returns the re-anchored mask."""
+    def update(self, accel_m_s2: np.ndarray, pos: np.ndarray, vel: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One control step under `accel_m_s2` [m/s²]: re-anchor where (pos, vel) drifted, take the
+        setpoint — the reference now (position, velocity) and its net acceleration a − k·v, which the
+        autopilot carries on over the step — then integrate the reference to the step's end.
+        Returns (p_sp, v_sp, a_sp, re-anchored mask)."""
         drifted = self.drifted(pos, vel)
         self.anchor(drifted, pos, vel)
+        p_sp, v_sp = self.pos_m.copy(), self.vel_m_s.copy()
+        a_sp = accel_m_s2 - self.drag_1_s * v_sp
         self.pos_m, self.vel_m_s = control_step(self.pos_m, self.vel_m_s, accel_m_s2, self.h_s, self.drag_1_s,
                                                 self.substeps)
-        return drifted
-
-    def net_accel(self, accel_m_s2: np.ndarray) -> np.ndarray:
-        """The reference's own acceleration now, a − k·v (what its velocity changes by, drag included)."""
-        return accel_m_s2 - self.drag_1_s * self.vel_m_s
+        return p_sp, v_sp, a_sp, drifted
 
 
 # ----------------------------------------------------------------------------------------------- in the env
@@ -362,9 +364,8 @@ class ArduCopterActuation:
     def thrust(self, accel_m_s2: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
         """(B, N, 3) policy accelerations -> the thrust accelerations [m/s²] to apply for one control step."""
         ref = self.reference
-        ref.advance(accel_m_s2, pos_m, vel_m_s)
-        self.response.command(np.ones(ref.valid.shape, bool), POSVELACCEL, pos_m, vel_m_s,
-                              ref.pos_m, ref.vel_m_s, ref.net_accel(accel_m_s2))
+        p_sp, v_sp, a_sp, _ = ref.update(accel_m_s2, pos_m, vel_m_s)
+        self.response.command(np.ones(ref.valid.shape, bool), POSVELACCEL, pos_m, vel_m_s, p_sp, v_sp, a_sp)
         pos, vel = np.array(pos_m, np.float64), np.array(vel_m_s, np.float64)
         for _ in range(self.substeps):
             a = self.response.step(pos, vel)

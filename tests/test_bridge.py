@@ -244,11 +244,11 @@ def test_setpoints_on_the_wire(tmp_path, flight, clock, mode):
         else:  # reference: the model integrated from its own state (anchored at the first step)
             if ref_p is None:
                 ref_p, ref_v = p0, v0
-            ref_p, ref_v = control_step(ref_p, ref_v, a, 0.01, 1.5, 5)
             np.testing.assert_allclose([s.x, s.y, s.z], enu_to_ned(ref_p - origin), atol=2e-4)
             np.testing.assert_allclose([s.vx, s.vy, s.vz], enu_to_ned(ref_v), atol=2e-4)
             np.testing.assert_allclose([s.afx, s.afy, s.afz], enu_to_ned(a - 1.5 * ref_v), atol=2e-4)
             assert not any(step["reanchored"]) or step is steps[0]
+            ref_p, ref_v = control_step(ref_p, ref_v, a, 0.01, 1.5, 5)
 
 
 # ----------------------------------------------------------------------------------------------- flights

@@ -26,8 +26,8 @@ import argparse
 import csv
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,8 +54,7 @@ def ned_to_enu(x: np.ndarray) -> np.ndarray:
     return np.stack([x[..., 1], x[..., 0], -x[..., 2]], axis=-1)
 
 
-@dataclass
-class Trace:
+class Trace(NamedTuple):
     """One replay: setpoints (times, sub-modes, ENU targets) and telemetry (times, ENU position, velocity)."""
 
     name: str

@@ -185,6 +185,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
     from ray.util.queue import Empty, Queue
 
     started = connect_ray(ray_address, local_cpus)
+    queue = None
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < cpus_per_cell:  # the tasks would wait forever
@@ -232,6 +233,8 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
             stop("interrupted", INTERRUPTED)
         return outcomes
     finally:
+        if queue is not None:
+            queue.shutdown(force=True)
         if started:
             ray.shutdown()
 

@@ -393,7 +393,12 @@ def reproduce(settings: Settings, cells: list[Cell], *, paper: dict | None = Non
             not_run[cell.name] = _not_run_reason(cell, settings)
         else:
             todo[cell.name] = cell
-    outcomes = run_cells(todo, _Work(settings), ray=ray, cpus_per_cell=settings.cpus, retries=retries,
+    # what a worker reads, as absolute paths: its working folder need not be this process's
+    work = _Work(dataclasses.replace(settings, out=settings.out.resolve(),
+                                     presets=tuple((row, str(Path(path).resolve())) for row, path in settings.presets)))
+    payload = {name: dataclasses.replace(c, checkpoint=str(Path(c.checkpoint).resolve())) if c.checkpoint else c
+               for name, c in todo.items()}
+    outcomes = run_cells(payload, work, ray=ray, cpus_per_cell=settings.cpus, retries=retries,
                          local_cpus=local_cpus, time_limit_s=time_limit_s, on_event=handle,
                          on_outcome=lambda name, outcome: _record(settings, todo[name], outcome))
     table = assemble(cells, settings, paper, not_run, command=command)

@@ -675,9 +675,17 @@ class Bridge:
                 compute_ms=round(elapsed * 1e3, 3))
 
     def _fence_brake(self, v: VehicleState, pos: np.ndarray, vel: np.ndarray, accel: np.ndarray) -> np.ndarray:
-        """Brake where the measured stopping distance would carry the vehicle through the fence."""
-        braked, axes = safety.fence_brake(pos, vel, accel, self.fence_lo, self.fence_hi,
-                                          self.world.uav.accel_max_m_s2, self.safety)
+        """Brake where the measured stopping distance would carry the vehicle, or the reference it is
+        tracking (reference mode: the vehicle lags it and will get there), through the fence."""
+        a_max = self.world.uav.accel_max_m_s2
+        braked, axes = safety.fence_brake(pos, vel, accel, self.fence_lo, self.fence_hi, a_max, self.safety)
+        i = self.vehicles.index(v)
+        ref = self.setpoints.reference
+        if self.config.setpoint_mode == "reference" and ref.valid[i]:
+            braked_ref, axes_ref = safety.fence_brake(ref.pos_m[i], ref.vel_m_s[i], accel, self.fence_lo,
+                                                      self.fence_hi, a_max, self.safety)
+            braked = np.where(axes_ref & ~axes, braked_ref, braked)
+            axes = axes | axes_ref
         if axes.any() and not v.braking:
             v.counters["fence_brakes"] += 1
             self._emit("fence_brake", vehicle=v.cfg.name, axes="".join(a for a, on in zip("xyz", axes) if on),

@@ -73,7 +73,7 @@ class BridgeConfig:
     reference_max_velocity_error_m_s: float = 1.0
     fence_stop_delay_s: float = 0.485  # stopping distance v·delay + v²/(2·decel) (SITL zero-velocity holds)
     fence_stop_decel_m_s2: float = 3.03
-    fence_recover_margin_m: float = 0.3  # geofence recovery target this far inside the fence
+    fence_recover_margin_m: float = 1.0  # geofence recovery target this far inside the fence
     fence_resume_margin_m: float = 0.1  # the policy resumes once this far inside
     speed_margin_m_s: float = 0.5  # speed clamp: terminal speed a_max/k + this, per axis
     hold_escalate_s: float = 2.0  # a hold without progress this long: BRAKE, then escalate_mode

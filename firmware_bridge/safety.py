@@ -27,7 +27,7 @@ import numpy as np
 class SafetyConfig:
     stop_delay_s: float = 0.485  # stopping distance d(v) = v·stop_delay + v²/(2·stop_decel)
     stop_decel_m_s2: float = 3.03
-    recover_margin_m: float = 0.3  # recovery target this far inside the fence
+    recover_margin_m: float = 1.0  # recovery target this far inside the fence
     resume_margin_m: float = 0.1  # the policy resumes once this far inside
     speed_margin_m_s: float = 0.5  # speed clamp = terminal speed a_max/k + this, per axis
     escalate_after_s: float = 2.0  # a hold without progress for this long escalates

@@ -69,13 +69,14 @@ class LossParts:
 def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor,
              new_values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, entropy: torch.Tensor,
              clip: float = 0.2, value_clip: float | None = 0.2, vf_coef: float = 0.5,
-             ent_coef: float = 0.0) -> LossParts:
+             ent_coef: float = 0.0, huber_delta: float | None = None) -> LossParts:
     """The MAPPO loss on one minibatch; every input has the same shape (e.g. [M, N]).
 
     ratio r = exp(new_log_prob - old_log_prob);
     policy = -mean(min(r A, clip(r, 1 - clip, 1 + clip) A));
     value  = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, +-value_clip) - R)^2))  (plain MSE when
-             value_clip is None); values and returns in normalised units;
+             value_clip is None); values and returns in normalised units; with huber_delta, each squared
+             error e^2/2 becomes the Huber loss of e (MAPPO's default, delta 10);
     total  = policy + vf_coef value - ent_coef mean(entropy).
     `advantages` are used as given (normalise them before, per batch).
     """
@@ -83,11 +84,16 @@ def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages:
     ratio = log_ratio.exp()
     surrogate = torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
     policy = -surrogate.mean()
-    err = (new_values - returns).pow(2)
+    def half_square(e: torch.Tensor) -> torch.Tensor:
+        if huber_delta is None:
+            return 0.5 * e.pow(2)
+        return nn.functional.huber_loss(e, torch.zeros_like(e), reduction="none", delta=huber_delta)
+
+    err = half_square(new_values - returns)
     if value_clip is not None:
         clipped = old_values + (new_values - old_values).clamp(-value_clip, value_clip)
-        err = torch.max(err, (clipped - returns).pow(2))
-    value = 0.5 * err.mean()
+        err = torch.max(err, half_square(clipped - returns))
+    value = err.mean()
     ent = entropy.mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1.0) - log_ratio).mean()

@@ -63,6 +63,7 @@ class PPOConfig:
     ent_coef: float
     max_grad_norm: float
     target_kl: float | None = None  # stop an update's epochs once an epoch's mean approx KL exceeds it
+    huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
 
 
 @dataclass(frozen=True)
@@ -429,7 +430,8 @@ class Trainer:
                 logp, ent, v = self._evaluate_actions(ro, obs, data["actions"], idx)
                 parts = mappo.ppo_loss(logp, pick(data["logp"], idx), pick(data["adv"], idx), v,
                                        pick(data["old_v"], idx), pick(data["ret"], idx), ent, clip=p.clip,
-                                       value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef)
+                                       value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
+                                       huber_delta=p.huber_delta)
                 self.optimizer.zero_grad(set_to_none=True)
                 parts.total.backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)

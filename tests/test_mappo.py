@@ -72,6 +72,11 @@ def test_ppo_loss_arithmetic():
     # without value clipping: 0.5 * (1 + 1 + 0 + 4) / 4 = 0.75
     plain = mappo.ppo_loss(new, old, adv, new_v, old_v, ret, ent, value_clip=None)
     assert plain.value.item() == pytest.approx(0.75)
+    # Huber with delta 1 (errors -1, -1, 0, 2): 0.5, 0.5, 0, 1 * (2 - 0.5) = 1.5 -> mean 0.625; delta 10 = MSE
+    huber = mappo.ppo_loss(new, old, adv, new_v, old_v, ret, ent, value_clip=None, huber_delta=1.0)
+    assert huber.value.item() == pytest.approx(0.625)
+    wide = mappo.ppo_loss(new, old, adv, new_v, old_v, ret, ent, value_clip=None, huber_delta=10.0)
+    assert wide.value.item() == pytest.approx(0.75)
 
 
 def test_ppo_loss_gradient_is_zero_where_clipped():

@@ -16,6 +16,10 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     entropy  + entropy bonus 0.01 (MAPPO/InforMARL's default)
     encoder  + InforMARL-style encoder: entity MLP with LayerNorm on node || ego, the ego beside the aggregate
     both     entropy + encoder
+    mappo    both + MAPPO's/InforMARL's optimisation defaults: 15 epochs, 1 minibatch, Huber value loss (10)
+    kl       both + target_kl 0.02 (an update stops its epochs once the policy has moved that far)
+`--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
+options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
 over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
 results/ladder/<rung>__<variant>__<steps>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
@@ -47,17 +51,27 @@ VARIANTS = {
     "entropy": {"ppo_ent_coef": 0.01},
     "encoder": {"model": ENCODER},
     "both": {"ppo_ent_coef": 0.01, "model": ENCODER},
+    "mappo": {"ppo_ent_coef": 0.01, "model": ENCODER, "ppo_epochs": 15, "ppo_minibatches": 1, "ppo_huber_delta": 10.0},
+    "kl": {"ppo_ent_coef": 0.01, "model": ENCODER, "ppo_target_kl": 0.02},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 
 
+def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo") -> str:
+    prefix = "" if algo == "ec-informappo" else f"{algo}__"
+    return f"{prefix}{rung}__{variant}__{steps // 1000}k"
+
+
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
-             threads: int = 2) -> dict:
+             threads: int = 2, algo: str = "ec-informappo") -> dict:
     """Train one (rung, variant) from scratch and evaluate it; returns the result dict."""
     scenario, overrides = RUNGS[rung]
-    cfg = load_train_config("ec-informappo", (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
-                            scenario_overrides=overrides, checkpoint_every_steps=10**12, **VARIANTS[variant])
-    out = runs_dir / f"{rung}__{variant}__{steps // 1000}k"
+    over = dict(VARIANTS[variant])
+    if algo == "rmappo":
+        over.pop("model", None)  # the encoder options are the graph networks'
+    cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
+                            scenario_overrides=overrides, checkpoint_every_steps=10**12, **over)
+    out = runs_dir / result_name(rung, variant, steps, algo)
     t0 = time.perf_counter()
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     try:
@@ -69,7 +83,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         rows = list(csv.DictReader(f))
     m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
                  num_envs=min(100, episodes), **overrides)
-    return {"rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
+    return {"algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
             "success_rate": m["success_rate"], "success_rate_ci95": m["success_rate_ci95"],
             "collision_rate": m["collision_rate"], "collision_rate_ci95": m["collision_rate_ci95"],
             "arrival_rate": m["arrival_rate"], "avg_reward": m["avg_reward"], "episodes": m["episodes"],
@@ -82,12 +96,12 @@ def summary(folder: Path = OUT) -> str:
     """A Markdown table of every result under `folder`, rungs in ladder order."""
     results = [json.loads(p.read_text()) for p in sorted(folder.glob("*__*.json"))]
     order = {r: i for i, r in enumerate(RUNGS)}
-    results.sort(key=lambda r: (order.get(r["rung"], 99), r["variant"], r["steps"]))
-    lines = ["| rung | variant | steps | success | collisions | arrival | final action std | train time |",
-             "|---|---|---|---|---|---|---|---|"]
+    results.sort(key=lambda r: (r.get("algo", "ec-informappo"), order.get(r["rung"], 99), r["variant"], r["steps"]))
+    lines = ["| algorithm | rung | variant | steps | success | collisions | arrival | final action std | train time |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         std = r["training_curve"]["action_std"][-1] if r["training_curve"]["action_std"] else float("nan")
-        lines.append(f"| {r['rung']} | {r['variant']} | {r['steps']:,} | {100 * r['success_rate']:.1f} % | "
+        lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {r['variant']} | {r['steps']:,} | {100 * r['success_rate']:.1f} % | "
                      f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {std:.2f} | "
                      f"{r['train_s'] / 60:.1f} min |")
     return "\n".join(lines)
@@ -95,6 +109,7 @@ def summary(folder: Path = OUT) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--algo", default="ec-informappo", choices=["ec-informappo", "informappo", "rmappo"])
     ap.add_argument("--rungs", nargs="+", default=list(RUNGS), choices=list(RUNGS))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--steps", default="200k", help="environment steps per run (default: %(default)s)")
@@ -109,13 +124,13 @@ def main() -> None:
         steps = parse_steps(args.steps)
         for rung in args.rungs:
             for variant in args.variants:
-                path = OUT / f"{rung}__{variant}__{steps // 1000}k.json"
+                path = OUT / f"{result_name(rung, variant, steps, args.algo)}.json"
                 if path.exists() and not args.force:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
-                result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads)
+                result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo)
                 write_json(path, result)
-                print(f"{rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
+                print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)
     table = summary()
     (OUT / "ladder.md").parent.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,8 @@ All in the simulation ENU frame, per vehicle, pure functions and one small state
 - **Speed clamp**: the model's terminal speed a_max/k per axis plus a margin. Setpoint velocities are
   clipped to it (`setpoints`); a vehicle measured faster than it on any axis is held (`overspeed`).
 - **Escalation**: a hold that makes no progress for `escalate_after_s` (progress: a held vehicle slows
-  down by 0.2 m/s or is slower than `slow_m_s`; a recovering vehicle comes 0.05 m closer to the fence)
+  down by 0.2 m/s or is slower than `slow_m_s`; a recovering vehicle comes 0.05 m closer to the fence or
+  is stopped)
   escalates: BRAKE, then after as long again `final_mode` (LOITER or LAND), each a flight-log event.
 """
 
@@ -108,7 +109,9 @@ class HoldWatch:
         if recovering and s.level == 0:
             if s.best_outside_m == np.inf:
                 s.best_outside_m = outside_fence_m
-            progress = outside_fence_m < s.best_outside_m - 0.05 or outside_fence_m <= 0.0
+            # coming closer, back inside, or stopped (blocked by an obstacle on the way in: it holds)
+            progress = outside_fence_m < s.best_outside_m - 0.05 or outside_fence_m <= 0.0 or \
+                speed_m_s < cfg.slow_m_s
             if progress:
                 s.best_outside_m = outside_fence_m
         else:  # slowing down (by 0.2 m/s since the slowest seen) or stopped

@@ -16,7 +16,9 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    `memory`) keeps whole UAV-episodes, its memory running along the flight it flew;
 3. the student's mean is fitted to the labels (clipped to +-target_clip, so tanh is not driven into
    saturation) by weighted MSE, `epochs` passes over the buffer; weight 1 + near_weight where the nearest
-   observed obstacle or UAV is closer than near_m (surface clearance). A recurrent student is unrolled over
+   observed obstacle or UAV is closer than near_m (surface clearance), + escape_weight where the teacher is on
+   a committed stall escape (~6 % of the states, where a feed-forward student's error is ~10x the rest's:
+   every UAV it lost on hard had stalled). A recurrent student is unrolled over
    whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps).
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
@@ -54,6 +56,7 @@ class DistillConfig:
     lr_final: float | None = None  # the learning rate falls linearly to this over the rounds (None: constant)
     near_weight: float = 4.0
     near_m: float = 0.5
+    escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
     init_from: str | None = None  # start the student from this checkpoint's actor (its env steps count too)
@@ -180,17 +183,20 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
     labels = np.empty((t_len, b, env.num_uavs, 3), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
+    escaping = np.zeros((t_len, b, env.num_uavs), bool)
     for t in range(t_len):
         for k in OBSERVATION_KEYS:
             store[k][t] = obs[k]
         labels[t] = teacher(obs)
+        if getattr(teacher, "escaping", None) is not None:
+            escaping[t] = teacher.escaping
         if recurrent:
             student, h = actor.step(*_tensors(obs), h)
         else:
             student = actor.mean(*_tensors(obs))
         act = np.where(by_teacher[:, None, None], labels[t], student.numpy())
         obs, rewards[t], done, info = env.step(act)
-    weights = near_weights(store, cfg, env.world.uav.radius_m).astype(np.float32)
+    weights = (near_weights(store, cfg, env.world.uav.radius_m) + cfg.escape_weight * escaping).astype(np.float32)
     items = _per_flight if recurrent else _per_uav
     data = ({k: items(v) for k, v in store.items()}, items(labels), items(weights))
     ep = info.episodes

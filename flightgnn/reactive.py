@@ -138,6 +138,11 @@ class ReactiveController:
         self.escape_dir = np.zeros((b, n, 3))
         self.reset_slots(np.ones(b, bool))
 
+    @property
+    def escaping(self) -> np.ndarray | None:
+        """(B, N) True where a UAV is on a committed stall-escape detour (None before the first call)."""
+        return None if self._shape is None else self.escape_left > 0
+
     def reset_slots(self, done: np.ndarray) -> None:
         """Clear the memory of the scenes that start a new episode: done (B,) bool."""
         if self._shape is None:

@@ -187,3 +187,23 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
     other = build_actor(ModelConfig(hidden=32, entity_mlp=16, head_ego=True, memory=16))
     with pytest.raises(CheckpointError, match="does not fit this network"):
         init_student(other, str(path))
+
+
+def test_states_on_the_teachers_stall_escape_weigh_more():
+    """escape_weight is added where the teacher reports `escaping` (the reactive controller's committed
+    detours), on top of the near-obstacle weight."""
+
+    class Teacher:
+        escaping = None
+
+        def __call__(self, obs):
+            self.escaping = np.zeros(obs["ego"].shape[:2], bool)
+            self.escaping[:, 0] = True  # UAV 0 of every scene is always "escaping"
+            return np.zeros(obs["ego"].shape[:2] + (3,))
+
+    cfg = DistillConfig(rounds=1, escape_weight=7.0)
+    with BatchedEnv("easy", num_envs=2, nthread=1) as env:
+        (_, _, w), *_ = fly_round(env, env.reset(seed=0), Hover(), Teacher(), 1.0, cfg, np.random.default_rng(0), 0.99)
+    w = w.reshape(250, 2, 5)
+    assert np.all(w[:, :, 0] >= 8.0) and np.all(w[:, :, 1:] <= 1.0 + cfg.near_weight)
+    assert ReactiveController().escaping is None

@@ -243,7 +243,8 @@ class SimulatedEndpoint:
             self.sim.ignore_setpoints[index] = ignore
 
     def track_fence(self, low_enu_m, high_enu_m) -> None:
-        """Count how long each vehicle stays outside the box [low, high] (ENU m): `snapshot()["max_outside_fence_s"]`."""
+        """Count how long each vehicle stays outside the box [low, high] (ENU m) during its scored flight (from
+        the first policy setpoint): `snapshot()["max_outside_fence_s"]`."""
         with self._lock:
             self.sim.fence = (np.asarray(low_enu_m, np.float64), np.asarray(high_enu_m, np.float64))
 

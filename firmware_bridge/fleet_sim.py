@@ -120,7 +120,7 @@ class FleetSim:
         self.contact_substeps = np.zeros(n, np.int64)
         self.response = ArduCopterResponse((n,), self.h_s, self.motion.vehicle_params) \
             if self.motion.vehicle_model == "arducopter" else None
-        self.outside_fence_s = np.zeros(n)  # how long each vehicle has been outside `fence` (if set)
+        self.outside_fence_s = np.zeros(n)  # how long each scored vehicle has been outside `fence` (if set)
         self.max_outside_fence_s = np.zeros(n)
         self.fence: tuple[np.ndarray, np.ndarray] | None = None
         self.ignore_setpoints = np.zeros(n, bool)  # fault injection: GUIDED targets do not reach the controller
@@ -230,7 +230,7 @@ class FleetSim:
         if self.fence is None:
             return
         lo, hi = self.fence
-        out = fly & ((self.pos < lo) | (self.pos > hi)).any(axis=1)
+        out = fly & self.scoring & ((self.pos < lo) | (self.pos > hi)).any(axis=1)  # in the scored flight
         self.outside_fence_s = np.where(out, self.outside_fence_s + self.h_s, 0.0)
         self.max_outside_fence_s = np.maximum(self.max_outside_fence_s, self.outside_fence_s)
 

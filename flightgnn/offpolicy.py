@@ -354,7 +354,7 @@ class OffPolicyTrainer:
     def _open_env(self, env_state: dict | None = None) -> None:
         cfg = self.cfg
         self.env = BatchedEnv(cfg.stages[0].scenario, num_envs=cfg.num_envs, backend=cfg.backend, world=self.world,
-                              scene_pool=cfg.scene_pool or None, pool_refresh=cfg.pool_refresh,
+                              nthread=cfg.threads, scene_pool=cfg.scene_pool or None, pool_refresh=cfg.pool_refresh,
                               **cfg.scenario_overrides)
         obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=cfg.seed * 1000)
         self.obs = flatten_observation(obs)

@@ -313,7 +313,7 @@ class Trainer:
             self.env.close()
         stage = self.cfg.stages[stage_idx]
         self.env = BatchedEnv(stage.scenario, num_envs=self.cfg.num_envs, backend=self.cfg.backend,
-                              world=self.world, scene_pool=self.cfg.scene_pool or None,
+                              world=self.world, nthread=self.cfg.threads, scene_pool=self.cfg.scene_pool or None,
                               pool_refresh=self.cfg.pool_refresh, **self.cfg.scenario_overrides)
         obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=self._stage_seed(stage_idx))
         self.obs = to_torch(obs)

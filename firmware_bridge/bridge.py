@@ -18,7 +18,7 @@ observation builder (`flightgnn.observation.build_observation`), runs the ONNX p
 vehicles, and sends each vehicle SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED in its setpoint mode
 (`setpoints`: the model's reference trajectory as position + velocity + acceleration, 0x0C00, the ArduPilot
 default; or its net acceleration, 0x0C3F; or velocity + acceleration, 0x0C07). The policy's recurrent state
-(if it has one: `policy.reset(vehicles)`) is zeroed for all vehicles when control starts and for a vehicle
+(if it has one: `policy.reset_vehicles(vehicles)`) is zeroed for all vehicles when control starts and for a vehicle
 whenever it begins a new flight (it is back in the control mode, armed, after having been out of it).
 The loop runs at the control rate, phase-locked to the telemetry: a step fires as soon
 as every streaming vehicle has a new sample (at most one control period after the last step, never much
@@ -571,9 +571,9 @@ class Bridge:
 
     def _reset_policy(self, vehicles: list[int] | None, reason: str) -> None:
         """Zero the policy's recurrent state of `vehicles` (None: all), if it has one, and log it."""
-        if not hasattr(self.policy, "reset"):
+        if not hasattr(self.policy, "reset_vehicles"):
             return
-        self.policy.reset(vehicles)
+        self.policy.reset_vehicles(vehicles)
         names = [v.cfg.name for v in self.vehicles] if vehicles is None else [self.vehicles[i].cfg.name
                                                                             for i in vehicles]
         self._emit("policy_reset", vehicles=names, reason=reason)

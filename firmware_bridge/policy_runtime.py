@@ -8,7 +8,8 @@ period) and its input/output signature against the observation builder, and refu
 
 A recurrent policy (metadata flightgnn.state_dim = H > 0: inputs + state_in, outputs + state_out) keeps
 its GRU state here, one row per vehicle (per scene and vehicle for batched calls), zeros at first; the
-caller starts a vehicle's new flight with `reset([i])` and everyone's with `reset()`. A call with a
+caller starts a vehicle's new flight with `reset_vehicles([i])` and everyone's with `reset_vehicles()`
+(`reset(num_envs)`, the evaluator's call before a batch of episodes, clears it all too). A call with a
 different (batch, vehicles) shape than the state starts from zeros.
 """
 
@@ -92,12 +93,15 @@ class OnnxPolicy:
                 problems.append(f"outputs are {outputs}, expected {name!r} among them")
         return problems
 
-    def reset(self, vehicles=None) -> None:
+    def reset(self, num_envs: int | None = None) -> None:
+        """Clear the recurrent state of every scene and vehicle (flightgnn.evaluate calls this before each
+        batch of episodes)."""
+        self.state = None
+
+    def reset_vehicles(self, vehicles=None) -> None:
         """Zero the recurrent state of `vehicles` (indices on the vehicle axis; None: every vehicle), as at
-        the start of a flight. A stateless policy has nothing to reset."""
-        if self.state is None:
-            return
-        if vehicles is None:
+        the start of a flight (the bridge calls this). A stateless policy has nothing to reset."""
+        if self.state is None or vehicles is None:
             self.state = None
         else:
             self.state[:, np.asarray(vehicles, np.intp)] = 0.0

@@ -124,9 +124,9 @@ def save_policy_only(src: str | Path, dst: str | Path) -> Path:
 
 
 def load_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
-    """(actor, meta) from a checkpoint file. actor.forward(ego, nodes, edges, mask) -> (B, N, 3) in [-1, 1].
-
-    For RMAPPO, forward is one step from a zero hidden state (meta["recurrent"] is True); use
-    `actor.step(..., h)` or `flightgnn.policy.load_policy` to carry the hidden state.
+    """(actor, meta) from a checkpoint file. A feed-forward actor: actor.forward(ego, nodes, edges, mask)
+    -> (B, N, 3) in [-1, 1]. A recurrent one (RMAPPO, the off-policy baselines, a graph actor with memory;
+    meta["recurrent"] is True) acts through `actor.step(..., h)`: use `flightgnn.policy.load_policy`, which
+    carries the hidden state.
     """
     return actor_from_payload(load_checkpoint(path), str(path))

@@ -29,7 +29,9 @@ to `log_std_after`, so that PPO fine-tuning starts from the distilled policy wit
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,10 +40,13 @@ from torch import nn
 from flightgnn import controllers
 from flightgnn.env import BatchedEnv
 from flightgnn.mappo import ValueNorm
+from flightgnn.nets import ModelConfig
 from flightgnn.metrics import EpisodeStats, summarize
 from flightgnn.observation import OBSERVATION_KEYS
 from flightgnn.reactive import obstacle_points
 from flightgnn.warm_start import bootstrapped_returns
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True)
@@ -107,22 +112,31 @@ class Buffer:
         self.size = min(self.capacity, self.size + len(idx))
 
 
-def init_student(actor: nn.Module, path: str) -> int:
-    """Load the actor of checkpoint `path` into `actor`; returns the checkpoint's environment steps.
+def resolve_init(path: str | Path) -> Path:
+    """`init_from` as given if it exists (relative to the working folder), else relative to the repository."""
+    p = Path(path)
+    return p if p.is_absolute() or p.exists() else REPO_ROOT / p
 
-    The encoder and head must have the same shapes, except that a student with memory may start from a
-    feed-forward actor: its GRU keeps its fresh initialisation and the head's weights on the GRU output start
-    at zero, so the student first acts exactly as the loaded actor and learns what memory adds from there.
+
+def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> int:
+    """Load the actor of checkpoint `path` into `actor` (built from `model_cfg`); returns the checkpoint's
+    environment steps.
+
+    The source's network must be the student's (algorithm, encoder, widths; the log-std's start may differ),
+    except that a student with memory may start from the same network without it: its GRU keeps its fresh
+    initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
+    as the loaded actor and learns what memory adds from there.
     """
-    from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint
+    from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
 
     payload = load_checkpoint(path)
-    source, meta = actor_from_payload(payload, path)
+    source_cfg = saved_model_config(payload, str(path))
+    want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
+    if source_cfg not in (want, dataclasses.replace(want, memory=0)):
+        raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
+                              f"(apart from the GRU: memory)")
+    source, meta = actor_from_payload(payload, str(path))
     mine, theirs = actor.state_dict(), source.state_dict()
-    problems = [k for k in theirs if k not in mine or (mine[k].shape != theirs[k].shape and k != "head.0.weight")]
-    if problems:
-        raise CheckpointError(f"[distill] init_from {path}: its actor does not fit this network ({problems[:3]}...): "
-                              f"the encoder options must be the same")
     with torch.no_grad():
         for k, v in theirs.items():
             if mine[k].shape == v.shape:

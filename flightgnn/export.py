@@ -9,7 +9,7 @@
     output   accel_ratio (batch, uavs, 3)  float32   the Gaussian mean clipped to [-1, 1], as the policy acts
 
 with `batch` and `uavs` dynamic and K = K_u + K_o + 1 static. A recurrent actor (the EC actor with
-memory, RMAPPO) has one more input and output, its GRU state, which the caller carries from step to step
+memory, RMAPPO; RMADDPG/RMATD3 share RMAPPO's actor) has one more input and output, its GRU state, which the caller carries from step to step
 per vehicle (zeros at the start of a flight):
 
     input    state_in  (batch, uavs, H)    float32   the state the previous step returned
@@ -121,8 +121,8 @@ def _export(module: nn.Module, meta: dict, checkpoint: Path, out: Path, world: W
         import onnx
 
         onnx.save(model, tmp)
-        random = [[obs] for obs in random_observations(world, seed)]
-        diff_random, n_random = verify_onnx(tmp, module, random, tolerance, "random", random_state=True)
+        shuffled = [[obs] for obs in random_observations(world, seed)]  # flights of one step each
+        diff_random, n_random = verify_onnx(tmp, module, shuffled, tolerance, "random", random_state=True)
         diff_real, n_real = verify_onnx(tmp, module, real_flights(module, world, seed), tolerance, "real")
     return ExportReport(out, meta["algo"], meta["step"], diff_random, diff_real, n_random, n_real, metadata)
 

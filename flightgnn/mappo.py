@@ -66,6 +66,13 @@ class LossParts:
     clip_fraction: torch.Tensor
 
 
+def value_error(e: torch.Tensor, huber_delta: float | None = None) -> torch.Tensor:
+    """e^2 / 2 per element, or the Huber loss of e with `huber_delta` (quadratic inside, linear outside)."""
+    if huber_delta is None:
+        return 0.5 * e.pow(2)
+    return nn.functional.huber_loss(e, torch.zeros_like(e), reduction="none", delta=huber_delta)
+
+
 def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor,
              new_values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, entropy: torch.Tensor,
              clip: float = 0.2, value_clip: float | None = 0.2, vf_coef: float = 0.5,
@@ -84,15 +91,10 @@ def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages:
     ratio = log_ratio.exp()
     surrogate = torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
     policy = -surrogate.mean()
-    def half_square(e: torch.Tensor) -> torch.Tensor:
-        if huber_delta is None:
-            return 0.5 * e.pow(2)
-        return nn.functional.huber_loss(e, torch.zeros_like(e), reduction="none", delta=huber_delta)
-
-    err = half_square(new_values - returns)
+    err = value_error(new_values - returns, huber_delta)
     if value_clip is not None:
         clipped = old_values + (new_values - old_values).clamp(-value_clip, value_clip)
-        err = torch.max(err, half_square(clipped - returns))
+        err = torch.max(err, value_error(clipped - returns, huber_delta))
     value = err.mean()
     ent = entropy.mean()
     with torch.no_grad():

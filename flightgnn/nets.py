@@ -269,7 +269,7 @@ class GraphActor(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.hidden = cfg.memory
+        self.hidden = cfg.memory  # the recurrent state's width, as RecurrentActor.hidden
         self.recurrent = cfg.memory > 0
         self.gru = nn.GRU(self.encoder.out_dim, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory, cfg.hidden, ACTION_DIM, out_gain=0.01)
@@ -356,7 +356,7 @@ class RecurrentActor(nn.Module):
     """RMAPPO actor on the flat padded observation.
 
     step(ego, nodes, edges, mask, h (..., N, d)) -> (mean (..., N, 3), h'); forward(ego, nodes, edges,
-    mask) is one step from a zero hidden state (the stateless export form).
+    mask) is one step from a zero hidden state (a first step; flying it every step would drop the memory).
     """
 
     recurrent = True

@@ -1,7 +1,7 @@
 """A trained checkpoint as a numpy policy callable, for `flightgnn.evaluate`, `fly` and `demo`.
 
 `load_policy(path)(obs) -> actions (B, N, 3)`, obs being the observation dict of `BatchedEnv` (numpy).
-Recurrent policies (RMAPPO) keep their GRU state between calls; `reset(num_envs)` clears it (the
+Recurrent policies (RMAPPO, the off-policy baselines, the EC actor with memory) keep their GRU state between calls; `reset(num_envs)` clears it (the
 evaluator calls it at the start of every batch of episodes).
 """
 

@@ -125,9 +125,11 @@ class ReactiveController:
         self.cfg = cfg or ReactiveConfig()
         self.world = world or load_world()
         self._shape: tuple[int, int] | None = None
+        self._escaping: np.ndarray | None = None
 
     def reset(self, num_envs: int | None = None) -> None:
         self._shape = None
+        self._escaping = None
 
     def _init_memory(self, b: int, n: int) -> None:
         self._shape = (b, n)
@@ -140,8 +142,8 @@ class ReactiveController:
 
     @property
     def escaping(self) -> np.ndarray | None:
-        """(B, N) True where a UAV is on a committed stall-escape detour (None before the first call)."""
-        return None if self._shape is None else self.escape_left > 0
+        """(B, N) True where the last call's action was a committed stall-escape detour (None before any call)."""
+        return self._escaping
 
     def reset_slots(self, done: np.ndarray) -> None:
         """Clear the memory of the scenes that start a new episode: done (B,) bool."""
@@ -208,6 +210,7 @@ class ReactiveController:
             self.since_progress[stalled] = 0
             self.best_dist[stalled] = dist[stalled]
         escaping = self.escape_left > 0
+        self._escaping = escaping
         self.escape_left = np.maximum(self.escape_left - 1, 0)
         ended = escaping & (self.escape_left == 0)  # progress is measured again from where the detour ends
         self.best_dist[ended] = dist[ended]

@@ -37,7 +37,7 @@ import torch
 from flightgnn import mappo
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
-from flightgnn.distill import DistillConfig, distill, init_student
+from flightgnn.distill import DistillConfig, distill, init_student, resolve_init
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
@@ -110,6 +110,10 @@ class TrainConfig:
                               "rmappo's flat recurrent actor is not one of them")
         if self.model.get("memory", 0) and self.warm_start is not None:
             raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
+        for name in ("target_kl", "huber_delta"):
+            value = getattr(self.ppo, name)
+            if value is not None and not value > 0:
+                raise ConfigError(f"ppo.{name} must be > 0 (or absent), got {value!r}")
         if self.distill is not None and self.warm_start is not None:
             raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
 
@@ -296,7 +300,7 @@ class Trainer:
         dc = self.cfg.distill
         budget = 0 if dc is None else dc.rounds * self.cfg.num_envs * self.world.time.episode_steps
         if dc is not None and dc.init_from is not None:
-            budget += int(load_checkpoint(dc.init_from)["step"])
+            budget += int(load_checkpoint(resolve_init(dc.init_from))["step"])
         if self.cfg.total_steps > budget:
             raise ConfigError(
                 f"this actor has memory (a GRU, [model] memory = {self.model_cfg.memory}) and learns by [distill] "
@@ -442,7 +446,7 @@ class Trainer:
                 n_mb += 1
                 epoch_kl, epoch_mb = epoch_kl + parts.approx_kl.item(), epoch_mb + 1
             if p.target_kl is not None and epoch_kl / epoch_mb > p.target_kl:
-                break  # the policy moved far enough for this rollout (CleanRL's / SB3's target_kl)
+                break  # the policy moved far enough for this rollout (after CleanRL's target_kl, per epoch mean)
         out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
         out["action_std"] = self.actor.log_std.exp().mean().item()
@@ -569,16 +573,17 @@ class Trainer:
             if self.cfg.warm_start is not None:
                 self._warm_start()
             if self.cfg.distill is not None and self.cfg.distill.init_from is not None:
-                self.step = init_student(self.actor, self.cfg.distill.init_from)
+                self.step = init_student(self.actor, self.model_cfg, resolve_init(self.cfg.distill.init_from))
                 self.log(f"distill: student initialised from {self.cfg.distill.init_from}; its {self.step:,} "
                          f"environment steps count in this run's budget")
         # the log drops what an interrupted run wrote after its checkpoint before anything is trained again
         logger = _Logs(self.out, self.use_tb, from_step=self.step)
         bar = None
         try:
+            # written first, so that a run interrupted even during distillation resumes with `--resume` alone
+            (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
             if self.cfg.distill is not None and self.distill_round < self.cfg.distill.rounds:
                 self._distill(start_round=self.distill_round)
-            (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2) + "\n")
             bar = _bar(self.cfg.total_steps, self.step, self.progress)
             since_ckpt, episodes, diag_rows, row = 0, [], [], {}
             t_mark, steps_mark = time.perf_counter(), self.step

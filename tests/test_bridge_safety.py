@@ -24,7 +24,7 @@ from flightgnn.vehicle_model import ReferenceConfig
 
 
 class ConstantPolicy:
-    """The same acceleration ratio for every vehicle; records its reset() calls."""
+    """The same acceleration ratio for every vehicle; records its reset_vehicles() calls."""
 
     metadata: dict = {}
     algorithm = "constant"
@@ -36,7 +36,7 @@ class ConstantPolicy:
         self.calls += 1
         return np.broadcast_to(self.u, (obs["ego"].shape[0], 3)).copy()
 
-    def reset(self, vehicles=None):
+    def reset_vehicles(self, vehicles=None):
         self.resets.append(None if vehicles is None else list(vehicles))
 
 

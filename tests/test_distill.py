@@ -175,8 +175,9 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
     torch.nn.init.normal_(ff.head[2].weight, std=1.0)
     path = save_checkpoint(tmp_path / "ff.pt", {"algo": "ec-informappo", "model": ff_cfg.to_dict(),
                                                 "actor": ff.state_dict(), "step": 777})
-    student = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
-    assert init_student(student, str(path)) == 777
+    student_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, log_std_init=-1.0)
+    student = build_actor(student_cfg)
+    assert init_student(student, student_cfg, path) == 777
     b, n, k = 3, 5, 13
     obs = (torch.randn(b, n, 6), torch.randn(b, n, k, 14), torch.randn(b, n, k, 7), torch.rand(b, n, k) < 0.6)
     with torch.no_grad():
@@ -184,9 +185,13 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
         assert want.abs().max() > 0.3
         for h in (student.initial_state(b, n), torch.randn(b, n, 16)):
             torch.testing.assert_close(student.step(*obs, h)[0], want, atol=1e-6, rtol=0)
-    other = build_actor(ModelConfig(hidden=32, entity_mlp=16, head_ego=True, memory=16))
-    with pytest.raises(CheckpointError, match="does not fit this network"):
-        init_student(other, str(path))
+    # another encoder, or one whose head input has the same width for another reason (no ego beside the
+    # aggregate, but a GRU as wide as the ego embedding): refused, not copied into the wrong places
+    for other in (ModelConfig(hidden=32, entity_mlp=16, head_ego=True, memory=16),
+                  ModelConfig(hidden=32, entity_mlp=32, head_ego=False, memory=32),
+                  ModelConfig(algo="informappo", hidden=32, entity_mlp=32, head_ego=True, memory=16)):
+        with pytest.raises(CheckpointError, match="is not this student's"):
+            init_student(build_actor(other), other, path)
 
 
 def test_states_on_the_teachers_stall_escape_weigh_more():
@@ -207,3 +212,23 @@ def test_states_on_the_teachers_stall_escape_weigh_more():
     w = w.reshape(250, 2, 5)
     assert np.all(w[:, :, 0] >= 8.0) and np.all(w[:, :, 1:] <= 1.0 + cfg.near_weight)
     assert ReactiveController().escaping is None
+
+
+def test_the_reactive_controllers_escaping_marks_exactly_its_escape_actions():
+    """`escaping` is True on exactly the steps whose velocity command was the committed detour (all 30 of
+    each, the last included), measured on a hard scene where UAVs stall."""
+    ctl = ReactiveController()
+    with BatchedEnv("hard", num_envs=4, nthread=1) as env:
+        obs = env.reset(seed=1_000_003)
+        ctl.reset(4)
+        lengths = []
+        run = np.zeros((4, 5), int)
+        for _ in range(250):
+            before = ctl.escape_left.copy() if ctl.escaping is not None else np.zeros((4, 5), int)
+            obs, *_ = env.step(ctl(obs))
+            started = (before == 0) & ctl.escaping
+            assert np.all(ctl.escaping == ((before > 0) | started))
+            ended = (run > 0) & ~ctl.escaping
+            lengths += run[ended].tolist()
+            run = np.where(ctl.escaping, run + 1, 0)
+    assert lengths and set(lengths) == {ctl.cfg.escape_steps}

@@ -152,7 +152,7 @@ def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, a
         assert stateless_gap > 1e-2  # the carried state changes the actions
         one = {k: v[0] for k, v in obs.items()}
         carried = onnx_policy.state.copy()
-        onnx_policy.reset([2])
+        onnx_policy.reset_vehicles([2])
         assert np.all(onnx_policy.state[:, 2] == 0) and np.array_equal(np.delete(onnx_policy.state, 2, 1),
                                                                         np.delete(carried, 2, 1))
         after = onnx_policy(one)
@@ -234,3 +234,16 @@ def test_bridge_demo_path_never_imports_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_a_recurrent_onnx_policy_starts_every_batch_of_evaluation_episodes_afresh(tmp_path):
+    """flightgnn.evaluate calls reset(num_envs) before each batch: the ONNX policy clears its state there, so
+    the second batch of an evaluation scores exactly what a fresh policy scores on those seeds."""
+    from flightgnn.evaluate import EVAL_SEED_BASE, run_episodes
+
+    ckpt = make_checkpoint(tmp_path / "actor.pt", "ec-informappo", **RECURRENT_EC)
+    export_onnx(ckpt, tmp_path / "policy.onnx")
+    both, _ = run_episodes(OnnxPolicy(tmp_path / "policy.onnx"), "easy", 4, num_envs=2)
+    second, _ = run_episodes(OnnxPolicy(tmp_path / "policy.onnx"), "easy", 2, num_envs=2, seed=EVAL_SEED_BASE + 2)
+    np.testing.assert_array_equal(both.returns[2:], second.returns)
+    assert not np.array_equal(both.returns[:2], second.returns)

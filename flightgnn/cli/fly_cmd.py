@@ -20,6 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="first scene seed (default: the evaluation seeds)")
     p.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"), help="physics backend")
     p.add_argument("--num-envs", type=int, default=50, help="scenes stepped together")
+    p.add_argument("--vehicle-model", default="ideal", choices=("ideal", "arducopter"),
+                   help="ideal: the trained point mass; arducopter: through the fitted ArduCopter GUIDED response")
     p.add_argument("--json", type=Path, help="write the metrics as JSON")
 
 
@@ -42,8 +44,9 @@ def run(args: argparse.Namespace) -> int:
     policy, name = make_policy(args.controller, args.checkpoint)
     seed = EVAL_SEED_BASE if args.seed is None else args.seed
     metrics = evaluate(policy, args.scenario, args.episodes, seed=seed, num_envs=args.num_envs,
-                       backend=args.backend, progress=True)
-    metrics.update(policy=name, scenario=str(args.scenario), backend=args.backend, first_seed=seed)
+                       backend=args.backend, progress=True, vehicle_model=args.vehicle_model)
+    metrics.update(policy=name, scenario=str(args.scenario), backend=args.backend, first_seed=seed,
+                   vehicle_model=args.vehicle_model)
     print(format_table({f"{name} / {args.scenario}": metrics}))
     if args.json:
         write_json(args.json, metrics)

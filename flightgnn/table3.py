@@ -40,6 +40,8 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
+import hashlib
 import json
 import math
 import time
@@ -125,14 +127,28 @@ class Cell:
 
     @property
     def file_id(self) -> str:
-        """Names the cell's files (the names earlier versions of this tool gave them, kept so that their
-        cached evaluations still count)."""
+        """Names the cell's files (trained and controller cells as earlier versions of this tool named them,
+        so that their cached evaluations still count)."""
         row = self.row.replace(" ", "-")
         if self.kind == "train":
             return f"{row}__{self.scenario}__{self.steps}__seed{self.seed}"
-        if self.kind == "checkpoint":
-            return f"{row}__{self.scenario}__given-{Path(self.checkpoint).stem}"
+        if self.kind == "checkpoint":  # the file's content is in the name: a replaced file is scored anew
+            return f"{row}__{self.scenario}__given-{Path(self.checkpoint).stem}-{file_digest(self.checkpoint)}"
         return f"controller-{self.controller}__{self.scenario}"
+
+
+def file_digest(path: str | Path) -> str:
+    """The first 8 hex digits of the file's SHA-256 ("missing" if it does not exist)."""
+    p = Path(path)
+    if not p.is_file():
+        return "missing"
+    st = p.stat()
+    return _digest(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=64)
+def _digest(path: str, mtime_ns: int, size: int) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:8]
 
 
 @dataclass(frozen=True)

@@ -136,18 +136,14 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
                               f"(apart from the GRU: memory)")
     source, meta = actor_from_payload(payload, str(path))
-    mine, theirs = actor.state_dict(), source.state_dict()
+    mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
-        for k, v in theirs.items():
+        for k, v in source.state_dict().items():
             if mine[k].shape == v.shape:
                 mine[k].copy_(v)
-            else:  # head.0.weight (hidden, d [+ memory]): the columns on the GRU output start at zero
-                if mine[k].shape[0] != v.shape[0] or mine[k].shape[1] < v.shape[1]:
-                    raise CheckpointError(f"[distill] init_from {path}: head {tuple(v.shape)} does not fit "
-                                          f"{tuple(mine[k].shape)}")
+            else:  # the configs match, so only head.0.weight differs: (hidden, d + memory) against (hidden, d)
                 mine[k].zero_()
                 mine[k][:, :v.shape[1]].copy_(v)
-    actor.load_state_dict(mine)
     return int(meta["step"])
 
 

@@ -4,7 +4,8 @@
   u = clip(kp * (p_target - p) - kd * v, -1, 1). It ignores obstacles and other UAVs: the floor.
 - `hover`: zero command (drag brings the UAV to rest).
 - `reactive` (`flightgnn.reactive`): observation only, with a little per-UAV memory; flies around
-  what it sees with a braking-distance safety filter.
+  what it sees with a braking-distance safety filter. `reactive-arducopter`: the same, tuned to fly
+  through ArduCopter's response (`flightgnn.reactive.ARDUCOPTER`).
 - `planner` (`flightgnn.planner`): privileged — it reads the scene, plans paths on a clearance grid and
   tracks them with the same kind of local safety layer.
 
@@ -18,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-CONTROLLERS = ("greedy", "hover", "reactive", "planner")
+CONTROLLERS = ("greedy", "hover", "reactive", "reactive-arducopter", "planner")
 PRIVILEGED = ("planner",)  # they read the scene: they need `bind(env)` before flying
 
 
@@ -43,6 +44,10 @@ def get_controller(name: str) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
         from flightgnn.reactive import ReactiveController
 
         return ReactiveController()
+    if name == "reactive-arducopter":
+        from flightgnn.reactive import ARDUCOPTER, ReactiveController
+
+        return ReactiveController(ARDUCOPTER)
     if name == "planner":
         from flightgnn.planner import PlannerController
 

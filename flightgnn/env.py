@@ -98,20 +98,26 @@ class BatchedEnv:
     vehicle_model: "ideal" (the default: the action is the commanded acceleration of DESIGN §3, as trained)
     or "arducopter": the action flies through `flightgnn.vehicle_model.ArduCopterActuation` — the bridge's
     reference setpoints and ArduCopter GUIDED's response to them (fitted to SITL; `vehicle_params` to use
-    other parameters) — so that a policy is scored as it would fly on ArduCopter (MuJoCo backend only:
+    other parameters; `vehicle_spread` > 0 redraws each vehicle's response around them at every episode
+    start, from the scene's seed, for training that must not fit one autopilot tune) — so that a policy is
+    scored as it would fly on ArduCopter (MuJoCo backend only:
     the motors' control range is widened there, since the autopilot's thrust also cancels the drag).
     """
 
     def __init__(self, scenario: str | ScenarioConfig = "hard", num_envs: int = 64, backend: str = "mujoco",
                  *, world: WorldConfig | None = None, scene_pool: int | None = None, pool_refresh: float = 0.0,
                  nthread: int | None = None, vehicle_model: str = "ideal",
-                 vehicle_params: ArduCopterParams | None = None, **scenario_overrides):
+                 vehicle_params: ArduCopterParams | None = None, vehicle_spread: float = 0.0,
+                 **scenario_overrides):
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
         if vehicle_model not in VEHICLE_MODELS:
             raise ConfigError(f"unknown vehicle_model {vehicle_model!r}: expected one of {list(VEHICLE_MODELS)}")
         if vehicle_model != "ideal" and backend != "mujoco":
             raise ConfigError(f"vehicle_model={vehicle_model!r} needs the mujoco backend, got {backend!r}")
+        if vehicle_spread < 0 or (vehicle_spread > 0 and vehicle_model == "ideal"):
+            raise ConfigError(f"vehicle_spread must be >= 0 and needs a vehicle_model other than 'ideal', got "
+                              f"{vehicle_spread!r} with {vehicle_model!r}")
         self.world = world or load_world()
         self.scenario = load_scenario(scenario, **scenario_overrides)
         self.num_envs = num_envs
@@ -141,6 +147,7 @@ class BatchedEnv:
         bounds = np.linspace(0, num_envs, workers + 1).astype(int)
         self._chunks = [slice(int(a), int(c)) for a, c in zip(bounds[:-1], bounds[1:])]
         self.vehicle_model = vehicle_model
+        self.vehicle_spread = float(vehicle_spread)
         self._actuation = None
         if vehicle_model == "arducopter":
             t = self.world.time
@@ -187,6 +194,11 @@ class BatchedEnv:
             where = np.zeros(self.pos.shape[:2], bool)
             where[ids] = True
             self._actuation.reset(where, self.pos, self.vel)
+            for b in ids.tolist() if self.vehicle_spread > 0 else ():  # each scene's draw follows its seed
+                one = np.zeros_like(where)
+                one[b] = True
+                self._actuation.randomise(one, np.random.default_rng([int(self.scene_seeds[b]) + 1, 13]),
+                                          self.vehicle_spread)
         self._update_obstacle_geometry(ids)
         self.dist[ids] = norm3(self.targets[ids] - self.pos[ids])
         self.arrived[ids] = False

@@ -16,7 +16,8 @@ step, vectorised over (B, N):
    side and penalising going back), then returns to step 1.
 4. Safety filter in velocity space. For every observed obstacle point (box or wall) and every observed
    UAV, with unit vector n towards it and clearance c (surface to surface), the approach speed is
-   limited by the distance that can still be braked:  v·n ≤ sqrt(2 · a_brake · (c − margin)),
+   limited by the distance that can still be braked:  v·n ≤ sqrt(2 · a_brake · (c − margin)), or with a
+   response time τ = `reaction_s` before braking starts, v·τ + v²/(2 · a_brake) ≤ c − margin,
    and inside the margin the limit turns negative (an outward push, `push_gain` per metre of
    intrusion). For a UAV, the limit applies to the closing speed (v − v_j)·n with the larger margin
    `uav_margin_m`, and a right-hand rule adds a sideways component for UAVs closing head-on. The
@@ -49,6 +50,7 @@ class ReactiveConfig:
     a_arrive_m_s2: float = 1.2  # braking profile towards the target
     arrive_gain_1_s: float = 2.0  # |v_nom| <= gain * d near the target
     a_brake_m_s2: float = 1.5  # assumed braking for the safety limit (actual: 3 m/s² + drag)
+    reaction_s: float = 0.0  # time before braking starts (an autopilot's response lag): shrinks the limit
     margin_m: float = 0.12  # clearance kept from boxes and walls
     uav_margin_m: float = 0.2  # clearance kept from other UAVs
     push_gain_1_s: float = 4.0  # outward speed per metre inside the margin
@@ -64,6 +66,14 @@ class ReactiveConfig:
     escape_speed_m_s: float = 1.2
     velocity_gain_1_s: float = 8.0
     alternate_sides: bool = False  # side preference +1/-1 by UAV index; False: +1 for all (a function of the observation)
+
+
+# Under ArduCopter's response (`flightgnn.vehicle_model`, env vehicle_model="arducopter") the vehicle follows
+# a command ~0.3-0.5 s late and jerk-limited, so the default gain of 8 on the measured velocity oscillates
+# and the braking limit arrives too late: a low gain, a response time in the safety filter, gentler braking
+# and a lower cruise speed. Chosen on training seeds (5000 + k, hard, 100 episodes) from a grid over those
+# five (results/arducopter/reactive_grid.txt); `flightgnn fly --controller reactive-arducopter`.
+ARDUCOPTER = ReactiveConfig(velocity_gain_1_s=0.6, reaction_s=0.75, v_max_m_s=1.25, a_brake_m_s2=1.0, margin_m=0.12)
 
 
 def _unit(v: np.ndarray, eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +113,10 @@ def safety_filter(obs: dict[str, np.ndarray], v_des: np.ndarray, cfg: ReactiveCo
     n, _ = _unit(offset)  # (B, N, K, 3) towards the point
     margin = np.where(is_uav, cfg.uav_margin_m, cfg.margin_m)
     room = clearance - margin
-    limit = np.where(room > 0, np.sqrt(2 * cfg.a_brake_m_s2 * np.maximum(room, 0.0)), cfg.push_gain_1_s * room)
+    # the largest v with v·τ + v²/(2a) <= room: the distance covered before braking starts, then braked away
+    a_tau = cfg.a_brake_m_s2 * cfg.reaction_s
+    limit = np.where(room > 0, np.sqrt(a_tau**2 + 2 * cfg.a_brake_m_s2 * np.maximum(room, 0.0)) - a_tau,
+                     cfg.push_gain_1_s * room)
     # a UAV's limit is on the closing speed (v - v_j)·n: v·n <= limit + v_j·n, with v_j = v_i + rel_vel
     v_own = obs["ego"][..., 3:6].astype(np.float64)
     limit = limit + np.where(is_uav, np.einsum("...kc,...kc->...k", v_own[..., None, :] + rel_vel, n), 0.0)

@@ -43,6 +43,7 @@ from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
 from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
+from flightgnn.vehicle_model import VEHICLE_MODELS
 
 CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "episodes", "ep_reward",
               "success_rate", "collision_rate", "avg_collision_count", "policy_loss", "value_loss", "entropy",
@@ -95,6 +96,8 @@ class TrainConfig:
     scenario_overrides: dict = field(default_factory=dict)  # e.g. {"num_uavs": 1} (tests only)
     warm_start: WarmStartConfig | None = None  # behaviour-clone a controller first (flightgnn.warm_start)
     distill: DistillConfig | None = None  # DAgger from a scripted teacher first (flightgnn.distill)
+    vehicle_model: str = "ideal"  # "arducopter": train through the autopilot's response (flightgnn.vehicle_model)
+    vehicle_spread: float = 0.0  # ... each vehicle's response redrawn around the fit per episode (BatchedEnv)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -116,6 +119,11 @@ class TrainConfig:
                 raise ConfigError(f"ppo.{name} must be > 0 (or absent), got {value!r}")
         if self.distill is not None and self.warm_start is not None:
             raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
+        if self.vehicle_model not in VEHICLE_MODELS:
+            raise ConfigError(f"run.vehicle_model must be one of {list(VEHICLE_MODELS)}, got {self.vehicle_model!r}")
+        if self.vehicle_spread < 0 or (self.vehicle_spread > 0 and self.vehicle_model == "ideal"):
+            raise ConfigError(f"run.vehicle_spread must be >= 0, and > 0 only with a vehicle_model other than "
+                              f"'ideal'; got {self.vehicle_spread!r} with {self.vehicle_model!r}")
 
     @property
     def steps_per_update(self) -> int:
@@ -318,7 +326,8 @@ class Trainer:
         stage = self.cfg.stages[stage_idx]
         self.env = BatchedEnv(stage.scenario, num_envs=self.cfg.num_envs, backend=self.cfg.backend,
                               world=self.world, nthread=self.cfg.threads, scene_pool=self.cfg.scene_pool or None,
-                              pool_refresh=self.cfg.pool_refresh, **self.cfg.scenario_overrides)
+                              pool_refresh=self.cfg.pool_refresh, vehicle_model=self.cfg.vehicle_model,
+                              vehicle_spread=self.cfg.vehicle_spread, **self.cfg.scenario_overrides)
         obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=self._stage_seed(stage_idx))
         self.obs = to_torch(obs)
         b, n = self.cfg.num_envs, self.env.num_uavs

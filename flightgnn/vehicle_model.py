@@ -172,6 +172,15 @@ class ArduCopterResponse:
         if np.any(self._delay_steps > self._buf_len - 2):
             raise ValueError(f"delay exceeds max_delay_s = {max_delay_s}")
 
+    def scale_params(self, where: np.ndarray, factors: dict[str, np.ndarray]) -> None:
+        """Vehicles `where` (bool, `shape`) get parameter k = `params`.k * factors[k] (arrays of `shape`)."""
+        w = np.asarray(where, bool)
+        for k, f in factors.items():
+            if np.ndim(self._p[k]) == 0:
+                self._p[k] = np.full(self.shape + (1,), float(self._p[k]))
+            self._p[k][w, 0] = np.asarray(getattr(self.params, k), np.float64) * np.asarray(f)[w]
+        self._delay_steps = self._per_axis("delay_xy_s", "delay_z_s") / self.dt
+
     # ------------------------------------------------------------------ inputs
     def _per_axis(self, xy: str, z: str) -> np.ndarray:
         """A (..., 3) array of a horizontal and a vertical parameter."""
@@ -360,6 +369,14 @@ class ArduCopterActuation:
         """Vehicles `where` (B, N) start hovering at pos_m: position hold, reference anchored there."""
         self.response.reset(where, pos_m, vel_m_s)
         self.reference.anchor(where, pos_m, vel_m_s)
+
+    def randomise(self, where: np.ndarray, rng: np.random.Generator, spread: float) -> None:
+        """Redraw the response of vehicles `where` (B, N) around the fit: every fitted gain, limit and lag
+        (not the delays, fitted at ~0) times its own factor, log-uniform in [1 / (1 + spread), 1 + spread]."""
+        names = [k for k in ArduCopterParams.FIELDS_FITTED if not k.startswith("delay")]
+        span = np.log1p(spread)
+        factors = {k: np.exp(rng.uniform(-span, span, self.response.shape)) for k in names}
+        self.response.scale_params(where, factors)
 
     def thrust(self, accel_m_s2: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
         """(B, N, 3) policy accelerations -> the thrust accelerations [m/s²] to apply for one control step."""

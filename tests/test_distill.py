@@ -232,3 +232,31 @@ def test_the_reactive_controllers_escaping_marks_exactly_its_escape_actions():
             lengths += run[ended].tolist()
             run = np.where(ctl.escaping, run + 1, 0)
     assert lengths and set(lengths) == {ctl.cfg.escape_steps}
+
+
+def test_distillation_through_the_arducopter_response_flies_its_scenes_there(tmp_path, monkeypatch):
+    """[run] vehicle_model / vehicle_spread reach the training env, and the tuned teacher labels there."""
+    preset = PRESET_DIR / "train_distill.toml"
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), preset, total_steps=500, num_envs=2, scene_pool=4,
+                            checkpoint_every_steps=10**9, threads=1, vehicle_model="arducopter", vehicle_spread=0.2)
+    cfg = dataclasses.replace(cfg, distill=DistillConfig(teacher="reactive-arducopter", rounds=1, buffer_size=1_000,
+                                                         epochs=1),
+                              model={"hidden": 16, "heads": 2, "entity_mlp": 16, "head_ego": True})
+    assert train_mod.TrainConfig.from_dict(cfg.to_dict()) == cfg  # what config.json keeps for --resume
+    opened = []
+
+    def env(*args, **kwargs):
+        opened.append(BatchedEnv(*args, **kwargs))
+        return opened[-1]
+
+    monkeypatch.setattr(train_mod, "BatchedEnv", env)
+    trainer = Trainer(cfg, tmp_path / "run", progress=False, tensorboard=False, log=lambda line: None)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    assert [(e.vehicle_model, e.vehicle_spread) for e in opened] == [("arducopter", 0.2)]
+    assert trainer.step == 500 and (tmp_path / "run" / "final.pt").exists()
+    for bad in ({"vehicle_model": "px4"}, {"vehicle_spread": 0.2}, {"vehicle_model": "arducopter", "vehicle_spread": -1}):
+        with pytest.raises(ConfigError, match="vehicle_"):
+            load_train_config("ec-informappo", (Stage("easy"),), preset, **bad)

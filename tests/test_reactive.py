@@ -37,6 +37,27 @@ def test_safety_filter_limits_the_approach_speed_to_the_braking_distance():
     np.testing.assert_array_equal(safety_filter(free, np.array([[[1.0, 0, 0]]]), cfg), [[[1.0, 0, 0]]])
 
 
+def test_a_response_time_shrinks_the_braking_limit_by_the_distance_flown_before_braking():
+    cfg = ReactiveConfig(reaction_s=0.5)
+    obs = _one_uav_obs([0, 0, 2], [0, 0, 0], [3, 0, 2], [[1.0, 0, 2]], [[0.5, 0.5, 0.5]])
+    v = safety_filter(obs, np.array([[[2.0, 0.0, 0.0]]]), cfg)[0, 0, 0]
+    room = 0.4 - cfg.margin_m
+    assert abs(v * cfg.reaction_s + v * v / (2 * cfg.a_brake_m_s2) - room) < 1e-9  # stops exactly at the margin
+    assert v < np.sqrt(2 * cfg.a_brake_m_s2 * room) - 0.3  # well below the limit without a response time
+
+
+def test_the_arducopter_tuning_flies_through_the_response_where_the_default_crashes():
+    """Four hard training scenes through the fitted ArduCopter response (measured on 100: the tuned
+    controller ~71 % success / ~5 % collisions, the default ~0 % / ~97 %)."""
+    from flightgnn.reactive import ARDUCOPTER
+
+    kwargs = dict(num_envs=4, seed=5000, vehicle_model="arducopter")
+    tuned, _ = run_episodes(ReactiveController(ARDUCOPTER), "hard", 4, **kwargs)
+    default, _ = run_episodes(ReactiveController(), "hard", 4, **kwargs)
+    assert (default.collisions > 0).mean() >= 0.6, default.collisions
+    assert (tuned.collisions > 0).mean() <= 0.25 and tuned.arrived.mean() >= 0.4, (tuned.collisions, tuned.arrived)
+
+
 def test_flies_around_a_box_on_the_straight_line(make_scene, hand_env):
     """A box across the start -> target line: the reactive controller gets round it without touching it."""
     scene = make_scene([[-3.2, 0.0, 2.0]], [[3.2, 0.0, 2.0]], [[0.0, 0.0, 2.0]], [[0.5, 0.8, 0.8]])

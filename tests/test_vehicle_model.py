@@ -230,3 +230,33 @@ def test_unknown_vehicle_model_is_refused():
         BatchedEnv("easy", num_envs=1, vehicle_model="px4")
     with pytest.raises(ConfigError, match="mujoco"):
         BatchedEnv("easy", num_envs=1, backend="pybullet", vehicle_model="arducopter")
+
+
+def test_vehicle_spread_redraws_each_vehicle_around_the_fit_from_its_scene_seed():
+    from flightgnn.config import ConfigError
+
+    def drawn(env):
+        p = env._actuation.response._p
+        shape = env.pos.shape[:2] + (1,)
+        return {k: np.array(np.broadcast_to(p[k], shape)[..., 0])
+                for k in ("lag_xy_s", "kp_vel_xy_1_s", "jerk_z_m_s3", "delay_xy_s")}
+
+    with BatchedEnv("easy", num_envs=3, vehicle_model="arducopter", vehicle_spread=0.3, nthread=1) as env, \
+            BatchedEnv("easy", num_envs=3, vehicle_model="arducopter", vehicle_spread=0.3, nthread=1) as again:
+        env.reset(seed=77)
+        again.reset(seed=77)
+        first = drawn(env)
+        for k, v in first.items():
+            np.testing.assert_array_equal(v, drawn(again)[k])  # the same scenes draw the same vehicles
+            ratio = v / getattr(ARDUCOPTER_FIT, k)
+            if k.startswith("delay"):
+                np.testing.assert_array_equal(ratio, 1.0)  # delays stay at the fit
+            else:
+                assert ratio.min() >= 1 / 1.3 - 1e-12 and ratio.max() <= 1.3 + 1e-12
+                assert len(np.unique(ratio)) == ratio.size  # every vehicle its own draw
+        env.reset(seed=78)
+        assert not np.array_equal(drawn(env)["lag_xy_s"], first["lag_xy_s"])
+    with pytest.raises(ConfigError, match="vehicle_spread"):
+        BatchedEnv("easy", num_envs=1, vehicle_spread=0.2)  # the ideal model has nothing to spread
+    with pytest.raises(ConfigError, match="vehicle_spread"):
+        BatchedEnv("easy", num_envs=1, vehicle_model="arducopter", vehicle_spread=-0.1)

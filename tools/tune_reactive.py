@@ -1,0 +1,53 @@
+"""Fly the reactive controller with other parameters: one line of success / collisions per setting.
+
+Used to tune `flightgnn.reactive.ARDUCOPTER` for ArduCopter's response, on training seeds (5000 + k) so
+that the evaluation seeds (1,000,000 + k) stay unseen:
+
+    python tools/tune_reactive.py --grid velocity_gain_1_s=0.3,0.6 reaction_s=0.75,1.0 \
+        v_max_m_s=1.25,1.5 margin_m=0.12,0.2 --set a_brake_m_s2=1.0 --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+
+from flightgnn.evaluate import run_episodes
+from flightgnn.metrics import summarize
+from flightgnn.reactive import ReactiveConfig, ReactiveController
+
+
+def _assignments(items: list[str]) -> dict[str, list[float]]:
+    out = {}
+    for item in items:
+        name, _, values = item.partition("=")
+        if name not in ReactiveConfig.__dataclass_fields__ or not values:
+            raise SystemExit(f"{item!r}: expected NAME=V1,V2,... with NAME a ReactiveConfig field")
+        out[name] = [float(v) for v in values.split(",")]
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--grid", nargs="*", default=[], help="NAME=V1,V2,...: every combination is flown")
+    p.add_argument("--set", nargs="*", default=[], help="NAME=V: fixed for every setting")
+    p.add_argument("--scenario", default="hard")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=5000, help="first scene seed (default: training seeds)")
+    p.add_argument("--vehicle-model", default="arducopter", choices=("ideal", "arducopter"))
+    args = p.parse_args(argv)
+    grid, fixed = _assignments(args.grid), {k: v[0] for k, v in _assignments(args.set).items()}
+    for values in itertools.product(*grid.values()):
+        setting = {**fixed, **dict(zip(grid, values))}
+        start = time.perf_counter()
+        stats, _ = run_episodes(ReactiveController(ReactiveConfig(**setting)), args.scenario, args.episodes,
+                                seed=args.seed, num_envs=min(args.episodes, 50), vehicle_model=args.vehicle_model)
+        m = summarize(stats)
+        print(f"success {m['success_rate']:.3f} collisions {m['collision_rate']:.3f} "
+              f"({time.perf_counter() - start:.0f} s) {json.dumps(setting)}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

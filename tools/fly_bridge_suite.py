@@ -78,8 +78,8 @@ def fly_scene(seed: int, policy_path: Path, vehicle_model: str, time_scale: floa
 
 
 def env_success(policy_path: Path, vehicle_model: str, seed: int, scenes: int) -> tuple[dict, np.ndarray]:
-    onnx = OnnxPolicy(policy_path)
-    stats, _ = run_episodes(lambda obs: onnx(obs), "hard", scenes, seed=seed, num_envs=scenes,
+    onnx = OnnxPolicy(policy_path)  # its reset(num_envs) restarts a recurrent policy's state per batch
+    stats, _ = run_episodes(onnx, "hard", scenes, seed=seed, num_envs=scenes,
                             vehicle_model=vehicle_model)
     return summarize(stats), stats.arrived & (stats.collisions == 0)
 

@@ -40,7 +40,9 @@ from flightgnn.evaluate import EVAL_SEED_BASE, run_episodes  # noqa: E402
 from flightgnn.metrics import summarize  # noqa: E402
 from flightgnn.scene import generate_scene  # noqa: E402
 
-DEFAULT_POLICY = REPO / "models" / "policies" / "ec_informappo_distilled.onnx"
+POLICIES = REPO / "models" / "policies"
+DEFAULT_POLICY = {"ideal": POLICIES / "ec_informappo_distilled.onnx",  # the best policy of the trained model
+                  "arducopter": POLICIES / "ec_informappo_arducopter.onnx"}  # the one trained through the response
 
 
 def fly_scene(seed: int, policy_path: Path, vehicle_model: str, time_scale: float, folder: Path,
@@ -89,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicle-model", choices=("ideal", "arducopter"), default="arducopter")
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="first scene seed")
-    ap.add_argument("--policy", type=Path, default=DEFAULT_POLICY, help="ONNX policy")
+    ap.add_argument("--policy", type=Path, help="ONNX policy (default: the shipped one for --vehicle-model: "
+                    + ", ".join(f"{k}: {v.name}" for k, v in DEFAULT_POLICY.items()) + ")")
     ap.add_argument("--time-scale", type=float, default=4.0, help="vehicle seconds per wall second")
     ap.add_argument("--bridge", nargs="*", default=[], metavar="KEY=VALUE",
                     help="bridge.toml [bridge] overrides, e.g. fence_recover_margin_m=1.0 (values parsed as TOML)")
@@ -98,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     import tomllib
 
     overrides = tomllib.loads("\n".join(args.bridge))
+    args.policy = args.policy or DEFAULT_POLICY[args.vehicle_model]
+    if not args.policy.is_file():
+        ap.error(f"policy not found: {args.policy}")
     t0 = time.time()
     env_metrics, env_ok = env_success(args.policy, args.vehicle_model, args.seed, args.scenes)
     rows = []

@@ -28,7 +28,7 @@ from flightgnn.metrics import EpisodeStats
 from flightgnn.geometry import NUM_WALLS, closest_point_on_boxes, norm3, uav_clearance
 from flightgnn.observation import F_EDGE, F_EGO, F_NODE, OBSERVATION_KEYS, build_observation
 from flightgnn.scene import Scene, generate_scene
-from flightgnn.vehicle_model import VEHICLE_MODELS, ArduCopterActuation, ArduCopterParams
+from flightgnn.vehicle_model import ArduCopterActuation, ArduCopterParams, vehicle_options_problem
 
 BACKENDS = ("mujoco", "pybullet")
 _ACTUATOR_RATIO_LIMIT = 4.0  # |thrust| / a_max allowed under vehicle_model="arducopter" (it cancels drag)
@@ -111,13 +111,9 @@ class BatchedEnv:
                  **scenario_overrides):
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
-        if vehicle_model not in VEHICLE_MODELS:
-            raise ConfigError(f"unknown vehicle_model {vehicle_model!r}: expected one of {list(VEHICLE_MODELS)}")
-        if vehicle_model != "ideal" and backend != "mujoco":
-            raise ConfigError(f"vehicle_model={vehicle_model!r} needs the mujoco backend, got {backend!r}")
-        if vehicle_spread < 0 or (vehicle_spread > 0 and vehicle_model == "ideal"):
-            raise ConfigError(f"vehicle_spread must be >= 0 and needs a vehicle_model other than 'ideal', got "
-                              f"{vehicle_spread!r} with {vehicle_model!r}")
+        problem = vehicle_options_problem(vehicle_model, vehicle_spread, backend)
+        if problem:
+            raise ConfigError(problem)
         self.world = world or load_world()
         self.scenario = load_scenario(scenario, **scenario_overrides)
         self.num_envs = num_envs

@@ -43,7 +43,7 @@ from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
 from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
-from flightgnn.vehicle_model import VEHICLE_MODELS
+from flightgnn.vehicle_model import vehicle_options_problem
 
 CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "episodes", "ep_reward",
               "success_rate", "collision_rate", "avg_collision_count", "policy_loss", "value_loss", "entropy",
@@ -119,11 +119,9 @@ class TrainConfig:
                 raise ConfigError(f"ppo.{name} must be > 0 (or absent), got {value!r}")
         if self.distill is not None and self.warm_start is not None:
             raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
-        if self.vehicle_model not in VEHICLE_MODELS:
-            raise ConfigError(f"run.vehicle_model must be one of {list(VEHICLE_MODELS)}, got {self.vehicle_model!r}")
-        if self.vehicle_spread < 0 or (self.vehicle_spread > 0 and self.vehicle_model == "ideal"):
-            raise ConfigError(f"run.vehicle_spread must be >= 0, and > 0 only with a vehicle_model other than "
-                              f"'ideal'; got {self.vehicle_spread!r} with {self.vehicle_model!r}")
+        problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
+        if problem:
+            raise ConfigError(f"[run] {problem}")
 
     @property
     def steps_per_update(self) -> int:

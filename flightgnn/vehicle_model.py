@@ -47,6 +47,18 @@ from flightgnn.dynamics import control_step
 
 VEHICLE_MODELS = ("ideal", "arducopter")
 
+
+def vehicle_options_problem(vehicle_model: str, vehicle_spread: float, backend: str = "mujoco") -> str | None:
+    """What is wrong with an environment's vehicle options (None: nothing); shared by the env and the trainer."""
+    if vehicle_model not in VEHICLE_MODELS:
+        return f"unknown vehicle_model {vehicle_model!r}: expected one of {list(VEHICLE_MODELS)}"
+    if vehicle_model != "ideal" and backend != "mujoco":
+        return f"vehicle_model={vehicle_model!r} needs the mujoco backend, got {backend!r}"
+    if vehicle_spread < 0 or (vehicle_spread > 0 and vehicle_model == "ideal"):
+        return (f"vehicle_spread must be >= 0 and needs a vehicle_model other than 'ideal', got "
+                f"{vehicle_spread!r} with {vehicle_model!r}")
+    return None
+
 # GUIDED sub-modes (ArduCopter ModeGuided::SubMode, the ones a SET_POSITION_TARGET_LOCAL_NED selects)
 NONE, POS, VELACCEL, ACCEL, POSVELACCEL = range(5)
 SUBMODE_NAMES = ("none", "pos", "velaccel", "accel", "posvelaccel")

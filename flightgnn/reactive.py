@@ -1,7 +1,7 @@
 """The reactive controller: collision-free flight from the observation alone (no scene access).
 
 It reads only the observation dict of `flightgnn.observation` — the same input as the policy, so the
-bridge could fly it — plus a little per-UAV memory (a side preference and a stall escape). Per control
+bridge could fly it — plus a little per-UAV memory (the stall escape). Per control
 step, vectorised over (B, N):
 
 1. Nominal velocity towards the target: v_nom = v_max · ĝ, slowed for arrival by the braking profile
@@ -13,7 +13,10 @@ step, vectorised over (B, N):
 3. Stall escape: if the distance to the target has not improved by `stall_progress_m` over
    `stall_steps` control steps, the UAV commits for `escape_steps` to the freest of a fixed set of
    directions (free distance along the direction from the observed obstacle points, favouring the goal
-   side and penalising going back), then returns to step 1.
+   side and penalising going back; a direction that leaves less than 0.3 m of flyable room past the
+   margin is a last resort, so a UAV wedged in a pocket backs out of it), then returns to step 1.
+   Short stalls and escapes (10 and 20 steps) beat long ones (25 and 30): 99.3 % against 97.9 % on 600
+   hard training scenes (results/controllers/reactive_grid.txt, `tools/tune_reactive.py`).
 4. Safety filter in velocity space. For every observed obstacle point (box or wall) and every observed
    UAV, with unit vector n towards it and clearance c (surface to surface), the approach speed is
    limited by the distance that can still be braked:  v·n ≤ sqrt(2 · a_brake · (c − margin)), or with a
@@ -60,10 +63,11 @@ class ReactiveConfig:
     up_bias: float = 0.3  # share of the slide direction given to climbing
     head_on_cos: float = 0.7  # a UAV closing within this cosine of dead ahead gets the right-hand rule
     right_hand_m_s: float = 0.5
-    stall_steps: int = 25
+    stall_steps: int = 10
     stall_progress_m: float = 0.15
-    escape_steps: int = 30
+    escape_steps: int = 20
     escape_speed_m_s: float = 1.2
+    escape_momentum: float = 0.3  # preference of the escape for the direction already flown
     velocity_gain_1_s: float = 8.0
     alternate_sides: bool = False  # side preference +1/-1 by UAV index; False: +1 for all (a function of the observation)
 
@@ -73,7 +77,8 @@ class ReactiveConfig:
 # and the braking limit arrives too late: a low gain, a response time in the safety filter, gentler braking
 # and a lower cruise speed. Chosen on training seeds (5000 + k, hard, 100 episodes) from a grid over those
 # five (results/arducopter/reactive_grid.txt); `flightgnn fly --controller reactive-arducopter`.
-ARDUCOPTER = ReactiveConfig(velocity_gain_1_s=0.6, reaction_s=0.75, v_max_m_s=1.25, a_brake_m_s2=1.0, margin_m=0.12)
+ARDUCOPTER = ReactiveConfig(velocity_gain_1_s=0.6, reaction_s=0.75, v_max_m_s=1.25, a_brake_m_s2=1.0, margin_m=0.12,
+                            stall_steps=25, escape_steps=30)
 
 
 def _unit(v: np.ndarray, eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +151,6 @@ class ReactiveController:
 
     def _init_memory(self, b: int, n: int) -> None:
         self._shape = (b, n)
-        self.side = np.ones((b, n))  # (B, N) the side to slide to when the goal is dead ahead
         self.best_dist = np.full((b, n), np.inf)
         self.since_progress = np.zeros((b, n), np.int64)
         self.escape_left = np.zeros((b, n), np.int64)
@@ -162,8 +166,6 @@ class ReactiveController:
         """Clear the memory of the scenes that start a new episode: done (B,) bool."""
         if self._shape is None:
             return
-        n = self._shape[1]
-        self.side[done] = np.where(np.arange(n) % 2 == 0, 1.0, -1.0) if self.cfg.alternate_sides else 1.0
         self.best_dist[done] = np.inf
         self.since_progress[done] = 0
         self.escape_left[done] = 0
@@ -183,7 +185,7 @@ class ReactiveController:
         points = obstacle_points(obs, world.uav.radius_m)
         offset, clearance, is_uav, _ = points
         v_nom = v_nom + self._slide(offset, clearance, is_uav, g_hat, dist)
-        v_nom = self._stall_escape(v_nom, offset, clearance, g_hat, dist)
+        v_nom = self._stall_escape(v_nom, offset, clearance, g_hat, dist, v)
         v_nom = v_nom + self._right_hand(obs, offset, is_uav, v)
 
         v_cmd = safety_filter(obs, v_nom, cfg, world, points)
@@ -201,7 +203,9 @@ class ReactiveController:
         lateral = g_hat - ahead[..., None] * n_hat  # the goal's component along the face
         lat_hat, lat_norm = _unit(lateral)
         # dead ahead: the fixed side preference picks a horizontal direction along the face
-        side_dir, _ = _unit(np.cross(n_hat, np.array([0.0, 0.0, 1.0])) * self.side[..., None])
+        n_uav = g_hat.shape[-2]
+        side = np.where(np.arange(n_uav) % 2 == 0, 1.0, -1.0) if cfg.alternate_sides else np.ones(n_uav)
+        side_dir, _ = _unit(np.cross(n_hat, np.array([0.0, 0.0, 1.0])) * side[:, None])
         pick = np.where((lat_norm < 0.2)[..., None], side_dir, lat_hat)
         up = np.array([0.0, 0.0, 1.0]) - n_hat[..., 2:3] * n_hat  # climbing, along the face
         direction, _ = _unit(pick + cfg.up_bias * up)
@@ -209,7 +213,7 @@ class ReactiveController:
         weight = np.clip(1.0 - c / cfg.slide_range_m, 0.0, 1.0) * ahead
         return direction * (cfg.slide_speed_m_s * weight * blocked)[..., None]
 
-    def _stall_escape(self, v_nom, offset, clearance, g_hat, dist) -> np.ndarray:
+    def _stall_escape(self, v_nom, offset, clearance, g_hat, dist, v) -> np.ndarray:
         """Commit to the freest direction after a stall (step 3). (B, N, 3)"""
         cfg = self.cfg
         improved = dist < self.best_dist - cfg.stall_progress_m
@@ -217,9 +221,8 @@ class ReactiveController:
         self.since_progress = np.where(improved, 0, self.since_progress + 1)
         stalled = (self.since_progress >= cfg.stall_steps) & (self.escape_left == 0) & (dist > 0.3)
         if stalled.any():
-            self.escape_dir[stalled] = self._freest(offset, clearance, g_hat)[stalled]
+            self.escape_dir[stalled] = self._freest(offset, clearance, g_hat, v)[stalled]
             self.escape_left[stalled] = cfg.escape_steps
-            self.side[stalled] *= -1.0  # the side that stalled is not tried first again
             self.since_progress[stalled] = 0
             self.best_dist[stalled] = dist[stalled]
         escaping = self.escape_left > 0
@@ -230,15 +233,19 @@ class ReactiveController:
         self.since_progress[ended] = 0
         return np.where(escaping[..., None], self.escape_dir * cfg.escape_speed_m_s, v_nom)
 
-    def _freest(self, offset, clearance, g_hat) -> np.ndarray:
+    def _freest(self, offset, clearance, g_hat, v) -> np.ndarray:
         """For each UAV, the direction of _DIRS with the most free distance, scored with the goal. (B, N, 3)"""
         radius = self.world.uav.radius_m
         along = np.einsum("...kc,dc->...dk", offset, _DIRS)  # (B, N, D, K) distance along each direction
         across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
         blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius + 0.25)
         free = np.where(blocks, along, 2.0).min(axis=-1)  # (B, N, D)
+        usable = free - radius - self.cfg.margin_m  # what the safety filter lets the UAV fly
         goal_cos = np.einsum("...c,dc->...d", g_hat, _DIRS)
-        score = np.minimum(free, 2.0) + 0.6 * goal_cos - 1.5 * (goal_cos < -0.2)
+        v_hat, _ = _unit(v)
+        along_v = np.einsum("...c,dc->...d", v_hat, _DIRS)
+        score = (np.minimum(free, 2.0) + 0.6 * goal_cos + self.cfg.escape_momentum * along_v - 1.5 * (goal_cos < -0.2)
+                 - 5.0 * (usable < 0.3))
         return _DIRS[np.argmax(score, axis=-1)]
 
     def _right_hand(self, obs, offset, is_uav, v) -> np.ndarray:

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
         stats, _ = run_episodes(ReactiveController(ReactiveConfig(**setting)), args.scenario, args.episodes,
                                 seed=args.seed, num_envs=min(args.episodes, 50), vehicle_model=args.vehicle_model)
         m = summarize(stats)
-        print(f"success {m['success_rate']:.3f} collisions {m['collision_rate']:.3f} "
+        print(f"success {m['success_rate']:.4f} collisions {m['collision_rate']:.4f} "
               f"({time.perf_counter() - start:.0f} s) {json.dumps(setting)}", flush=True)
 
 

@@ -73,8 +73,27 @@ def test_flies_around_a_box_on_the_straight_line(make_scene, hand_env):
     assert off_line > 0.8  # it went round the box (half-extents 0.8 across the line)
 
 
+def _fly(env, ctrl) -> tuple[int, bool]:
+    obs, events, arrived = env.observe(), 0, False
+    for _ in range(env.world.time.episode_steps - 1):
+        obs, _, _, info = env.step(ctrl(obs))
+        events += int(info.collision_events.sum())
+        arrived |= bool(info.arrived.all())
+    return events, arrived
+
+
+def test_backs_out_of_a_corner_that_blocks_every_direction_towards_the_goal(make_scene, hand_env):
+    """Faces 0.22 m away on +x, +y and +z (inside the margin's reach) with the goal up and beyond them:
+    the stall escape must pick a direction it can fly, away from the faces (it once picked one of them
+    and hovered in the corner for the rest of the episode)."""
+    scene = make_scene([[0.03, 0.03, 2.03]], [[3.0, 2.0, 3.2]], [[0.45, 0, 2], [0, 0.45, 2], [0, 0, 2.45]],
+                       [[0.1, 0.6, 0.6], [0.6, 0.1, 0.6], [0.6, 0.6, 0.1]])
+    events, arrived = _fly(hand_env(scene), ReactiveController())
+    assert events == 0 and arrived
+
+
 def test_evaluation_scenes_without_collisions():
-    """Five hard evaluation scenes (measured on 1000: ~97 % success, no collisions)."""
+    """Five hard evaluation scenes (measured on 1000: ~99 % success, ~0.1 % collisions)."""
     stats, _ = run_episodes(ReactiveController(), "hard", 5, num_envs=5, seed=EVAL_SEED_BASE)
     assert stats.collisions.sum() == 0
     assert stats.arrived.mean() >= 0.8, stats.arrived

@@ -76,9 +76,12 @@ class ReactiveConfig:
 # a command ~0.3-0.5 s late and jerk-limited, so the default gain of 8 on the measured velocity oscillates
 # and the braking limit arrives too late: a low gain, a response time in the safety filter, gentler braking
 # and a lower cruise speed. Chosen on training seeds (5000 + k, hard, 100 episodes) from a grid over those
-# five (results/arducopter/reactive_grid.txt); `flightgnn fly --controller reactive-arducopter`.
+# five (results/arducopter/reactive_grid.txt).
+# Its stall rule stays longer than the default's: 72.8 % with 25/20 steps against 66.6 % with 10/20 on 200
+# such scenes (results/arducopter/reactive_grid_escape.txt): a lagging vehicle needs longer to show progress.
+# `flightgnn fly --controller reactive-arducopter`.
 ARDUCOPTER = ReactiveConfig(velocity_gain_1_s=0.6, reaction_s=0.75, v_max_m_s=1.25, a_brake_m_s2=1.0, margin_m=0.12,
-                            stall_steps=25, escape_steps=30)
+                            stall_steps=25, escape_steps=20)
 
 
 def _unit(v: np.ndarray, eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:

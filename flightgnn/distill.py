@@ -19,7 +19,9 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    observed obstacle or UAV is closer than near_m (surface clearance), + escape_weight where the teacher is on
    a committed stall escape (~6 % of the states, where a feed-forward student's error is ~10x the rest's:
    every UAV it lost on hard had stalled). A recurrent student is unrolled over
-   whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps).
+   whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps); with
+   `memory_weight` its GRU is also fitted, through a linear probe, to what the teacher remembers (its
+   `memory_features`: a stall under way, an escape and its direction).
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
@@ -47,6 +49,7 @@ from flightgnn.reactive import obstacle_points
 from flightgnn.warm_start import bootstrapped_returns
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+MEMORY_FEATURES = 5  # the width of a teacher's `memory_features` (reactive.ReactiveController.memory_features)
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,7 @@ class DistillConfig:
     near_weight: float = 4.0
     near_m: float = 0.5
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
+    memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
     init_from: str | None = None  # start the student from this checkpoint's actor (its env steps count too)
@@ -75,6 +79,8 @@ class DistillConfig:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):
             raise ValueError(f"distill: every beta must be in [0, 1], got {self.beta}")
+        if self.memory_weight < 0:
+            raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
         if not 0 < self.target_clip < 1:
             raise ValueError(f"distill: target_clip must be in (0, 1), got {self.target_clip}")
 
@@ -191,20 +197,23 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
         teacher.reset(b)
     h = actor.initial_state(b, env.num_uavs) if recurrent else None  # the student's memory
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
-    labels = np.empty((t_len, b, env.num_uavs, 3), np.float32)
+    n_memory = MEMORY_FEATURES if recurrent and cfg.memory_weight > 0 else 0
+    labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory), np.float32)  # action | teacher's memory
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
     for t in range(t_len):
         for k in OBSERVATION_KEYS:
             store[k][t] = obs[k]
-        labels[t] = teacher(obs)
+        labels[t, ..., :3] = teacher(obs)
+        if n_memory:
+            labels[t, ..., 3:] = teacher.memory_features
         if getattr(teacher, "escaping", None) is not None:
             escaping[t] = teacher.escaping
         if recurrent:
             student, h = actor.step(*_tensors(obs), h)
         else:
             student = actor.mean(*_tensors(obs))
-        act = np.where(by_teacher[:, None, None], labels[t], student.numpy())
+        act = np.where(by_teacher[:, None, None], labels[t, ..., :3], student.numpy())
         obs, rewards[t], done, info = env.step(act)
     weights = (near_weights(store, cfg, env.world.uav.radius_m) + cfg.escape_weight * escaping).astype(np.float32)
     items = _per_flight if recurrent else _per_uav
@@ -220,38 +229,52 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
 
 
 def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
-              gen: torch.Generator) -> float:
+              gen: torch.Generator, probe: nn.Module | None = None) -> tuple[float, float]:
     """`epochs` passes of weighted MSE between the student's means and the clipped labels; returns the
-    last pass's mean loss. A minibatch is `minibatch` UAV-steps: single steps for a feed-forward actor,
-    whole episodes unrolled from a zero state (BPTT through the episode) for a recurrent one."""
+    last pass's mean loss and mean memory loss (nan without a probe). A minibatch is `minibatch` UAV-steps:
+    single steps for a feed-forward actor, whole episodes unrolled from a zero state (BPTT through the
+    episode) for a recurrent one.
+
+    With a `probe` (a linear map from the GRU's output to the teacher's memory features, labels[..., 3:])
+    the loss adds memory_weight x the MSE of the probe's prediction: the student's memory is asked to hold
+    what the teacher's holds (a stall under way, an escape and its direction), which the action loss alone
+    teaches only through the few steps where that memory changes the action. The probe is trained beside
+    the actor and not kept: the policy does not use it."""
     recurrent = getattr(actor, "recurrent", False)
     per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
     batch = max(1, cfg.minibatch // per_item)
-    loss_sum, count = 0.0, 0
     for _ in range(cfg.epochs):
         perm = torch.randperm(buffer.size, generator=gen).numpy()
-        loss_sum, count = 0.0, 0
+        loss_sum, memory_sum, count = 0.0, 0.0, 0
         for start in range(0, buffer.size, batch):
             idx = np.sort(perm[start:start + batch])
             # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
             o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]) for k in OBSERVATION_KEYS]
-            target = torch.from_numpy(buffer.labels[idx]).clamp(-cfg.target_clip, cfg.target_clip)
+            labels = torch.from_numpy(buffer.labels[idx])
+            target = labels[..., :3].clamp(-cfg.target_clip, cfg.target_clip)
             w = torch.from_numpy(buffer.weights[idx])
             if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
                 o = [x.transpose(0, 1) for x in o]
-                pred = actor.unroll(*o)[..., 0, :].transpose(0, 1)  # (S, T, 3)
+                pred, memory = actor.unroll(*o, with_memory=True)
+                pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
             else:
                 pred = actor.mean(*o)[:, 0]
             err = (pred - target).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
+            if probe is not None:
+                memory_loss = (probe(memory) - labels[..., 3:]).pow(2).sum(-1).mean()
+                memory_sum += memory_loss.item()
+                loss_sum += loss.item()
+                loss = loss + cfg.memory_weight * memory_loss
+            else:
+                loss_sum += loss.item()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:
                 nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             opt.step()
-            loss_sum += loss.item()
             count += 1
-    return loss_sum / max(count, 1)
+    return loss_sum / max(count, 1), (memory_sum / max(count, 1) if probe is not None else float("nan"))
 
 
 def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.ndarray], returns: np.ndarray,
@@ -289,7 +312,15 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
     gen = torch.Generator().manual_seed(seed * 1000 + start_round)
     steps_per_item = env.world.time.episode_steps if getattr(actor, "recurrent", False) else 1
     buffer = Buffer(max(1, cfg.buffer_size // steps_per_item))
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    probe = None
+    if cfg.memory_weight > 0:
+        if not getattr(actor, "recurrent", False) or not hasattr(type(teacher), "memory_features"):
+            raise ValueError(f"distill: memory_weight needs a recurrent student (model memory > 0) and a teacher "
+                             f"with memory_features (the reactive controllers); got teacher {cfg.teacher!r}, "
+                             f"recurrent student {getattr(actor, 'recurrent', False)}")
+        probe = nn.Linear(actor.hidden, MEMORY_FEATURES)  # trained beside the actor, not kept
+    params = list(actor.parameters()) + (list(probe.parameters()) if probe is not None else [])
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     history = []
     store = returns = None
     round_steps = env.num_envs * env.world.time.episode_steps
@@ -301,9 +332,11 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                 group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
-        loss = fit_actor(actor, buffer, cfg, opt, gen)
+        loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,
                "loss": loss}
+        if probe is not None:
+            row["memory_loss"] = memory_loss
         if stats is not None:
             m = summarize(stats)
             row.update(student_success=m["success_rate"], student_collision=m["collision_rate"],
@@ -312,7 +345,9 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         flown = (f"student (before refit) success {row['student_success']:.3f}, collisions "
                  f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
                  else "teacher only")
-        log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}")
+        memory = f", memory MSE {memory_loss:.4f}" if probe is not None else ""
+        log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}"
+            f"{memory}")
         if r == cfg.rounds - 1:
             finish(actor, critic, value_norm, cfg, store, returns, gen, log)
         if on_round is not None:

@@ -290,13 +290,15 @@ class GraphActor(nn.Module):
         y = y.reshape(lead + (self.hidden,))
         return torch.tanh(self.head(torch.cat([x, y], dim=-1))), y
 
-    def unroll(self, ego, nodes, edges, mask) -> torch.Tensor:
-        """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state."""
+    def unroll(self, ego, nodes, edges, mask, with_memory: bool = False):
+        """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
+        (means, the GRU's outputs (T, ..., N, memory))."""
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
         lead = x.shape[:-1]
         y, _ = self.gru(x.reshape(lead[0], -1, x.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (self.hidden,))
-        return torch.tanh(self.head(torch.cat([x, y], dim=-1)))
+        means = torch.tanh(self.head(torch.cat([x, y], dim=-1)))
+        return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""

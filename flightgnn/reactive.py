@@ -165,6 +165,17 @@ class ReactiveController:
         """(B, N) True where the last call's action was a committed stall-escape detour (None before any call)."""
         return self._escaping
 
+    @property
+    def memory_features(self) -> np.ndarray | None:
+        """(B, N, 5) what the controller remembers after the last call, as numbers a student's memory can be
+        trained to hold: escaping (0/1), the escape's direction (3, zero when not escaping) and the stall
+        counter's share of `stall_steps` (0..1). None before any call."""
+        if self._escaping is None:
+            return None
+        esc = self._escaping.astype(np.float64)
+        stall = np.minimum(self.since_progress / self.cfg.stall_steps, 1.0)
+        return np.concatenate([esc[..., None], self.escape_dir * esc[..., None], stall[..., None]], axis=-1)
+
     def reset_slots(self, done: np.ndarray) -> None:
         """Clear the memory of the scenes that start a new episode: done (B,) bool."""
         if self._shape is None:

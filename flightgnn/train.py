@@ -521,9 +521,11 @@ class Trainer:
                  f"the {self.cfg.num_envs} training scenes of {self.cfg.stages[0].scenario}")
         path = self.out / "distill.csv"
         fields = ("round", "beta", "env_steps", "buffer", "loss", "student_success", "student_collision",
-                  "student_episodes", "step", "wall_s")
+                  "student_episodes", "step", "wall_s", "memory_loss")
         if start_round == 0 or not path.exists():
             path.write_text(",".join(fields) + "\n")
+        else:  # a resumed run keeps the columns its file has (older files lack memory_loss)
+            fields = tuple(path.read_text().splitlines()[0].split(","))
         t0 = time.perf_counter()
 
         def on_round(r: int, env_steps: int, obs: dict, row: dict) -> None:
@@ -534,7 +536,8 @@ class Trainer:
             self.obs = to_torch(obs)
             self.distill_round = r + 1
             with path.open("a", newline="") as f:
-                csv.DictWriter(f, fieldnames=fields).writerow({**row, "step": self.step, "wall_s": round(self.wall_s, 1)})
+                csv.DictWriter(f, fieldnames=fields, extrasaction="ignore").writerow(
+                    {**row, "step": self.step, "wall_s": round(self.wall_s, 1)})
             self.save()
 
         obs = {k: v.numpy() for k, v in self.obs.items()}

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from flightgnn.config import PRESET_DIR, ConfigError
-from flightgnn.distill import Buffer, DistillConfig, fit_actor, fly_round
+from flightgnn.distill import MEMORY_FEATURES, Buffer, DistillConfig, distill, fit_actor, fly_round
 from flightgnn.env import BatchedEnv
 from flightgnn.nets import ModelConfig, build_actor
 from flightgnn.reactive import ReactiveController
@@ -66,7 +66,7 @@ def test_behaviour_cloning_loss_falls_on_a_fixed_batch():
     actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True))
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(0)
-    losses = [fit_actor(actor, buf, cfg, opt, gen) for _ in range(6)]
+    losses = [fit_actor(actor, buf, cfg, opt, gen)[0] for _ in range(6)]
     assert losses[-1] < 0.7 * losses[0], losses
 
 
@@ -151,7 +151,7 @@ def test_a_recurrent_student_learns_from_whole_flights():
     assert buf.size == 8 and buf.labels.shape == (8, 250, 3)
     gen = torch.Generator().manual_seed(0)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
-    losses = [fit_actor(actor, buf, cfg, opt, gen) for _ in range(8)]
+    losses = [fit_actor(actor, buf, cfg, opt, gen)[0] for _ in range(8)]
     assert losses[-1] < 0.7 * losses[0], losses
 
 
@@ -215,7 +215,7 @@ def test_states_on_the_teachers_stall_escape_weigh_more():
 
 
 def test_the_reactive_controllers_escaping_marks_exactly_its_escape_actions():
-    """`escaping` is True on exactly the steps whose velocity command was the committed detour (all 30 of
+    """`escaping` is True on exactly the steps whose velocity command was the committed detour (all of
     each, the last included), measured on a hard scene where UAVs stall."""
     ctl = ReactiveController()
     with BatchedEnv("hard", num_envs=4, nthread=1) as env:
@@ -232,6 +232,33 @@ def test_the_reactive_controllers_escaping_marks_exactly_its_escape_actions():
             lengths += run[ended].tolist()
             run = np.where(ctl.escaping, run + 1, 0)
     assert lengths and set(lengths) == {ctl.cfg.escape_steps}
+
+
+def test_a_recurrent_students_memory_is_fitted_to_the_teachers():
+    """memory_weight: fly_round appends the reactive teacher's memory features to the labels (escaping,
+    escape direction, stall counter), and the probe's loss falls on a fixed batch; a feed-forward student
+    is refused."""
+    cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0, memory_weight=1.0)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
+    teacher = ReactiveController()
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, teacher, 1.0, cfg,
+                                                np.random.default_rng(1), 0.99)
+    assert labels.shape == (10, 250, 3 + MEMORY_FEATURES)
+    escaping = labels[..., 3]
+    assert set(np.unique(escaping)) <= {0.0, 1.0} and escaping.any()  # UAVs of this scene stall and escape
+    np.testing.assert_allclose(np.linalg.norm(labels[..., 4:7], axis=-1), escaping, atol=1e-6)  # unit while escaping
+    assert labels[..., 7].min() >= 0.0 and labels[..., 7].max() <= 1.0
+    buf = Buffer(capacity=10)
+    buf.add(data, labels, weights)
+    probe = torch.nn.Linear(16, MEMORY_FEATURES)
+    opt = torch.optim.Adam(list(actor.parameters()) + list(probe.parameters()), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(0)
+    memory_losses = [fit_actor(actor, buf, cfg, opt, gen, probe)[1] for _ in range(8)]
+    assert memory_losses[-1] < 0.7 * memory_losses[0], memory_losses
+    with BatchedEnv("easy", num_envs=2, nthread=1) as env, pytest.raises(ValueError, match="memory_weight needs a recurrent"):
+        distill(env, env.reset(seed=0), build_actor(ModelConfig(hidden=32, entity_mlp=32)), None, None, cfg, 0.99, 0)
 
 
 def test_distillation_through_the_arducopter_response_flies_its_scenes_there(tmp_path, monkeypatch):

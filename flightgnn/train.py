@@ -65,6 +65,7 @@ class PPOConfig:
     max_grad_norm: float
     target_kl: float | None = None  # stop an update's epochs once an epoch's mean approx KL exceeds it
     huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
+    critic_warmup_updates: int = 0  # the run's first PPO updates train the critic only (fine-tuning a policy)
 
 
 @dataclass(frozen=True)
@@ -288,9 +289,8 @@ class Trainer:
         self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
                                           lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.recurrent = bool(self.actor.recurrent)
-        if self.recurrent and not self.critic.recurrent:
-            self._check_distill_only()
+        self.recurrent = bool(self.actor.recurrent)  # RMAPPO's actor, or a graph actor with a GRU (memory)
+        self.critic_recurrent = bool(self.critic.recurrent)  # RMAPPO's critic; the graph critic is feed-forward
         self.step = self.update = self.stage_idx = self.stage_start = 0
         self.wall_s = 0.0
         self.success_history: list[float] = []
@@ -299,20 +299,6 @@ class Trainer:
         self.actor_h = self.critic_h = None
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
-
-    def _check_distill_only(self) -> None:
-        """A graph actor with memory learns by distillation only: PPO here rolls out recurrent actors with
-        recurrent critics (RMAPPO), and fine-tuning a GRU graph actor with a feed-forward critic is not built."""
-        dc = self.cfg.distill
-        budget = 0 if dc is None else dc.rounds * self.cfg.num_envs * self.world.time.episode_steps
-        if dc is not None and dc.init_from is not None:
-            budget += int(load_checkpoint(resolve_init(dc.init_from))["step"])
-        if self.cfg.total_steps > budget:
-            raise ConfigError(
-                f"this actor has memory (a GRU, [model] memory = {self.model_cfg.memory}) and learns by [distill] "
-                f"only; PPO fine-tuning of it is not built. Set total_steps <= the distillation's "
-                f"{budget:,} steps (rounds x num_envs x {self.world.time.episode_steps}, plus init_from's), "
-                f"got {self.cfg.total_steps:,}")
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -330,8 +316,9 @@ class Trainer:
         self.obs = to_torch(obs)
         b, n = self.cfg.num_envs, self.env.num_uavs
         self.prev_done = torch.ones(b, dtype=torch.bool)
-        if self.recurrent and self.critic.recurrent:
+        if self.recurrent:
             self.actor_h = self.actor.initial_state(b, n)
+        if self.critic_recurrent:
             self.critic_h = self.critic.initial_state(b, n)
 
     # ------------------------------------------------------------------ rollout
@@ -339,7 +326,7 @@ class Trainer:
     def _value(self, obs: dict, h: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Raw-unit value of obs (and the critic's next recurrent state)."""
         o = [obs[k] for k in OBSERVATION_KEYS]
-        if self.recurrent:
+        if self.critic_recurrent:
             v, h = self.critic.step(*o, h)
         else:
             v = self.critic(*o)
@@ -356,17 +343,20 @@ class Trainer:
         ends, starts = torch.empty(t_len, b, dtype=torch.bool), torch.empty(t_len, b, dtype=torch.bool)
         actor_h0 = critic_h0 = None
         if self.recurrent:  # the state before step 0; masked by starts[0] like every other step
-            actor_h0, critic_h0 = self.actor_h.clone(), self.critic_h.clone()
+            actor_h0 = self.actor_h.clone()
+        if self.critic_recurrent:
+            critic_h0 = self.critic_h.clone()
         episodes = []
         std = self.actor.log_std.exp()
         for t in range(t_len):
             obs = self.obs
             o = [obs[k] for k in OBSERVATION_KEYS]
             starts[t] = self.prev_done
+            keep = (~self.prev_done).float()[:, None, None]
+            if self.critic_recurrent:
+                self.critic_h = self.critic_h * keep
             if self.recurrent:
-                keep = (~self.prev_done).float()[:, None, None]
-                self.actor_h, self.critic_h = self.actor_h * keep, self.critic_h * keep
-                mean, self.actor_h = self.actor.step(*o, self.actor_h)
+                mean, self.actor_h = self.actor.step(*o, self.actor_h * keep)
             else:
                 mean = self.actor.mean(*o)
             value, self.critic_h = self._value(obs, self.critic_h)
@@ -398,17 +388,23 @@ class Trainer:
             o = [obs[k][idx] for k in OBSERVATION_KEYS]
             mean, v = self.actor.mean(*o), self.critic(*o)
             a = actions[idx]
-        else:
-            ha, hc = ro.actor_h0[idx], ro.critic_h0[idx]
+        else:  # whole sequences from the rollout's first state, reset where an episode starts
+            ha = ro.actor_h0[idx]
+            hc = ro.critic_h0[idx] if self.critic_recurrent else None
             means, vs = [], []
             for t in range(self.cfg.rollout_steps):
                 o = [ro.obs[k][t, idx] for k in OBSERVATION_KEYS]
                 keep = (~ro.starts[t, idx]).float()[:, None, None]
                 m, ha = self.actor.step(*o, ha * keep)
-                vt, hc = self.critic.step(*o, hc * keep)
                 means.append(m)
-                vs.append(vt)
-            mean, v = torch.stack(means), torch.stack(vs)  # [T, b, N, ...]
+                if self.critic_recurrent:
+                    vt, hc = self.critic.step(*o, hc * keep)
+                    vs.append(vt)
+            mean = torch.stack(means)  # [T, b, N, 3]
+            if self.critic_recurrent:
+                v = torch.stack(vs)
+            else:  # a feed-forward critic on all T steps at once
+                v = self.critic(*[ro.obs[k][:, idx] for k in OBSERVATION_KEYS])
             a = ro.actions[:, idx]
         return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v
 
@@ -444,7 +440,8 @@ class Trainer:
                                        value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                                        huber_delta=p.huber_delta)
                 self.optimizer.zero_grad(set_to_none=True)
-                parts.total.backward()
+                warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
+                (p.vf_coef * parts.value if warming else parts.total).backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.parameters(), p.max_grad_norm)
                 self.optimizer.step()

@@ -155,12 +155,45 @@ def test_a_recurrent_student_learns_from_whole_flights():
     assert losses[-1] < 0.7 * losses[0], losses
 
 
-def test_a_student_with_memory_refuses_ppo_fine_tuning(tmp_path):
+def _gru_run(tmp_path, warmup: int) -> tuple[dict, dict, dict]:
+    """One DAgger round into a small GRU student on 2 scenes, then 5 PPO updates (one episode): the
+    actor and critic after distillation and at the end."""
     cfg = load_train_config("ec-informappo", (Stage("hard"),), PRESET_DIR / "train_distill_gru.toml",
-                            num_envs=2, total_steps=10 * 2 * 250 + 1)
-    cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=10, init_from=None))
-    with pytest.raises(ConfigError, match="PPO fine-tuning of it is not built.*5,000 steps"):
-        Trainer(cfg, tmp_path, progress=False, tensorboard=False)
+                            num_envs=2, total_steps=2 * 2 * 250, scene_pool=4, threads=1)
+    cfg = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=1, init_from=None, buffer_size=500),
+                              ppo=dataclasses.replace(cfg.ppo, critic_warmup_updates=warmup),
+                              model={"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "memory": 16})
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    seen = {}
+    real = trainer._distill
+
+    def distill_then_copy(*a, **k):
+        real(*a, **k)
+        seen["actor"] = {k: v.clone() for k, v in trainer.actor.state_dict().items()}
+        seen["critic"] = {k: v.clone() for k, v in trainer.critic.state_dict().items()}
+
+    trainer._distill = distill_then_copy
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    assert (tmp_path / "final.pt").exists() and trainer.update == 5
+    return seen, trainer.actor.state_dict(), trainer.critic.state_dict()
+
+
+def _changed(before: dict, after: dict) -> bool:
+    return any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_a_student_with_memory_fine_tunes_with_ppo_after_a_critic_warm_up(tmp_path):
+    """A GRU graph actor is rolled out with its state carried (reset at episode starts) and updated by PPO
+    through its rollout sequences; critic_warmup_updates holds the actor still while the critic learns."""
+    seen, actor, critic = _gru_run(tmp_path / "a", warmup=0)
+    assert _changed(seen["actor"], actor) and _changed(seen["critic"], critic)
+    seen, actor, critic = _gru_run(tmp_path / "b", warmup=100)
+    assert not _changed(seen["actor"], actor) and _changed(seen["critic"], critic)
+    rows = list(csv.DictReader((tmp_path / "b" / "progress.csv").open()))
+    assert rows and all(np.isfinite(float(r["value_loss"])) for r in rows)
 
 
 def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialised_from(tmp_path):

@@ -83,6 +83,10 @@ PAPER_ROWS = {r.name: r for r in (
     Row("EC-InforMAPPO-CL-3M-2M", "ec-informappo", ("hard",), "3M-2M"),
 )}
 REFERENCE_CONTROLLERS = ("greedy", "reactive", "planner")
+# the module that defines each controller's behaviour: its content is in the cached evaluation's name, so
+# a controller whose code changed is flown again instead of scored from the cache
+CONTROLLER_SOURCES = {name: Path(__file__).with_name(f"{module}.py") for name, module in
+                      (("greedy", "controllers"), ("reactive", "reactive"), ("planner", "planner"))}
 DISTILLED_ROW = "EC-InforMAPPO distilled"
 REFERENCE_NOTES = {
     "greedy": "controller, trains nothing: flies straight at the target (the floor)",
@@ -127,14 +131,14 @@ class Cell:
 
     @property
     def file_id(self) -> str:
-        """Names the cell's files (trained and controller cells as earlier versions of this tool named them,
-        so that their cached evaluations still count)."""
+        """Names the cell's files (trained cells as earlier versions of this tool named them, so that their
+        cached evaluations still count)."""
         row = self.row.replace(" ", "-")
         if self.kind == "train":
             return f"{row}__{self.scenario}__{self.steps}__seed{self.seed}"
         if self.kind == "checkpoint":  # the file's content is in the name: a replaced file is scored anew
             return f"{row}__{self.scenario}__given-{Path(self.checkpoint).stem}-{file_digest(self.checkpoint)}"
-        return f"controller-{self.controller}__{self.scenario}"
+        return f"controller-{self.controller}-{file_digest(CONTROLLER_SOURCES[self.controller])}__{self.scenario}"
 
 
 def file_digest(path: str | Path) -> str:

@@ -146,8 +146,16 @@ def test_controllers_and_the_distilled_policy_are_rows_not_the_papers(tmp_path, 
     assert "paper" not in reactive and data["cells"][f"{table3.DISTILLED_ROW}/easy"]["trained_steps"][0] > 0
     md = (tmp_path / "table3.md").read_text()
     assert md.count("| *not the paper's*") == 3 and "| reactive controller |" in md and "RMAPPO/easy" in md
+    real_run_cell = table3.run_cell
     monkeypatch.setattr(table3, "run_cell", lambda *a: pytest.fail("a cached evaluation was run again"))
     assert tool.main(args) == 0
+    # a controller whose module changed is flown again; the others stay cached
+    source = tmp_path / "reactive.py"
+    source.write_text(table3.CONTROLLER_SOURCES["reactive"].read_text() + "\n# changed\n")
+    monkeypatch.setitem(table3.CONTROLLER_SOURCES, "reactive", source)
+    flown = []
+    monkeypatch.setattr(table3, "run_cell", lambda cell, *a: flown.append(cell.name) or real_run_cell(cell, *a))
+    assert tool.main(args) == 0 and flown == ["reactive controller/easy"]
 
 
 def _fake_cell(settings, cell, success_uavs: int, record: dict | None = None):

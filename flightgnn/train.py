@@ -484,6 +484,11 @@ class Trainer:
         self.actor.load_state_dict(ck["actor"])
         self.critic.load_state_dict(ck["critic"])
         self.optimizer.load_state_dict(ck["optimizer"])
+        saved_lr = self.optimizer.param_groups[0]["lr"]
+        for group in self.optimizer.param_groups:  # the run's config sets the rate, not the saved optimiser
+            group["lr"] = self.cfg.ppo.lr
+        if saved_lr != self.cfg.ppo.lr:
+            self.log(f"resume: [ppo] lr {self.cfg.ppo.lr:g} from the run's config (the checkpoint's optimiser had {saved_lr:g})")
         self.value_norm.load_state_dict(ck["value_norm"])
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.update, self.wall_s = int(ck["step"]), int(ck["update"]), float(ck.get("wall_s", 0.0))

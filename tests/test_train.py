@@ -76,6 +76,22 @@ def test_resume_continues_step_counter_and_reproduces_the_next_update(tmp_path):
     b.close()
 
 
+def test_resume_takes_the_learning_rate_from_the_runs_config_not_the_saved_optimiser(tmp_path):
+    """A run resumed with another [ppo] lr (e.g. to fine-tune what a run distilled) trains at that rate:
+    the optimiser's saved state keeps its moments, not its rate (it once silently kept 3e-4)."""
+    cfg = _cfg(total_steps=1_000, num_envs=4, scene_pool=8)
+    a = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    a.run()
+    a.close()
+    slow = dataclasses.replace(cfg, total_steps=2_000, ppo=dataclasses.replace(cfg.ppo, lr=5e-6))
+    logs = []
+    b = Trainer(slow, tmp_path, progress=False, tensorboard=False, log=logs.append)
+    b.run(resume=True, max_updates=1)
+    assert [g["lr"] for g in b.optimizer.param_groups] == [5e-6]
+    assert any("lr 5e-06 from the run's config" in line for line in logs), logs
+    b.close()
+
+
 def test_curriculum_advances_on_budget_and_transfers_parameters(tmp_path):
     stages = stages_from_budgets([parse_steps("1k")])  # easy 1000 steps, medium 0 -> the rest on hard
     assert [s.scenario for s in stages] == ["easy", "medium", "hard"]

@@ -468,6 +468,10 @@ class OffPolicyTrainer:
                                   f"cannot resume") from None
         self.actor_opt.load_state_dict(ck["actor_optimizer"])
         self.critic_opt.load_state_dict(ck["critic_optimizer"])
+        hp = self.cfg.hp  # the run's config sets the rates, not the saved optimisers (as train.Trainer)
+        for opt, lr in ((self.actor_opt, hp.lr_actor), (self.critic_opt, hp.lr_critic)):
+            for group in opt.param_groups:
+                group["lr"] = lr
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.updates, self.update_credit = int(ck["step"]), int(ck["update"]), int(ck["update_credit"])
         self.wall_s, self.last_actor_loss = float(ck["wall_s"]), float(ck["last_actor_loss"])

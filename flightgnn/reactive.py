@@ -13,10 +13,11 @@ step, vectorised over (B, N):
 3. Stall escape: if the distance to the target has not improved by `stall_progress_m` over
    `stall_steps` control steps, the UAV commits for `escape_steps` to the freest of a fixed set of
    directions (free distance along the direction from the observed obstacle points, favouring the goal
-   side and penalising going back; a direction that leaves less than 0.3 m of flyable room past the
-   margin is a last resort, so a UAV wedged in a pocket backs out of it), then returns to step 1.
-   Short stalls and escapes (10 and 20 steps) beat long ones (25 and 30): 99.3 % against 97.9 % on 600
-   hard training scenes (results/controllers/reactive_grid.txt, `tools/tune_reactive.py`).
+   side and the direction already flown, `escape_momentum`, and penalising going back; a direction that
+   leaves less than 0.3 m of flyable room past the margin is a last resort, so a UAV wedged in a pocket
+   backs out of it), then returns to step 1. Short stalls and escapes (10 and 20 steps) beat long ones
+   (25 and 30): 99.1 % against 98.0 % on 600 hard training scenes (results/controllers/reactive_grid.txt,
+   `tools/tune_reactive.py`).
 4. Safety filter in velocity space. For every observed obstacle point (box or wall) and every observed
    UAV, with unit vector n towards it and clearance c (surface to surface), the approach speed is
    limited by the distance that can still be braked:  v·n ≤ sqrt(2 · a_brake · (c − margin)), or with a

@@ -261,13 +261,11 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 pred = actor.mean(*o)[:, 0]
             err = (pred - target).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
+            loss_sum += loss.item()
             if probe is not None:
                 memory_loss = (probe(memory) - labels[..., 3:]).pow(2).sum(-1).mean()
                 memory_sum += memory_loss.item()
-                loss_sum += loss.item()
                 loss = loss + cfg.memory_weight * memory_loss
-            else:
-                loss_sum += loss.item()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:

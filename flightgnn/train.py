@@ -427,6 +427,7 @@ class Trainer:
         data = {k: flat(v) for k, v in dict(actions=ro.actions, logp=ro.log_probs, adv=adv, ret=ret_n,
                                              old_v=old_v_n).items()}
         size = math.ceil(count / p.minibatches)
+        warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
         sums: dict[str, float] = {}
         n_mb = 0
         for _ in range(p.epochs):
@@ -440,7 +441,6 @@ class Trainer:
                                        value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                                        huber_delta=p.huber_delta)
                 self.optimizer.zero_grad(set_to_none=True)
-                warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
                 (p.vf_coef * parts.value if warming else parts.total).backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.parameters(), p.max_grad_norm)

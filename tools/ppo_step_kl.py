@@ -48,14 +48,13 @@ def main(argv: list[str] | None = None) -> None:
             opt = torch.optim.Adam(params, lr=args.lr, eps=1e-5)
             kls = []
             for step in range(args.steps + 1):
-                logp, _, _ = trainer._evaluate_actions(ro, None, None, scenes)
-                ratio = (logp - ro.log_probs).exp()
-                kls.append(((ratio - 1) - (logp - ro.log_probs)).mean().item())
+                logp, ent, v = trainer._evaluate_actions(ro, None, None, scenes)
+                parts = mappo.ppo_loss(logp, ro.log_probs, adv, v, v.detach(), v.detach(), ent, clip=cfg.ppo.clip)
+                kls.append(parts.approx_kl.item())
                 if step == args.steps:
                     break
-                loss = -torch.min(ratio * adv, ratio.clamp(1 - cfg.ppo.clip, 1 + cfg.ppo.clip) * adv).mean()
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                parts.policy.backward()
                 torch.nn.utils.clip_grad_norm_(trainer.actor.parameters(), cfg.ppo.max_grad_norm)
                 opt.step()
             print(f"{which}, lr {args.lr:g}: KL after 0..{args.steps} steps " + " ".join(f"{k:.4f}" for k in kls))

@@ -102,8 +102,11 @@ class ScenarioConfig:
     voxel_m: float
     voxel_inflation_m: float
     max_retries: int
+    boxes_on_path: int = 0  # the first n boxes sit on the first n UAVs' straight lines (a ladder rung; presets: 0)
 
     def __post_init__(self) -> None:
+        if not 0 <= self.boxes_on_path <= min(self.num_obstacles, self.num_uavs):
+            raise ConfigError(f"boxes_on_path must be in [0, min(num_obstacles, num_uavs)], got {self.boxes_on_path}")
         if self.num_obstacles < 0:
             raise ConfigError(f"num_obstacles must be >= 0, got {self.num_obstacles}")
         if self.num_uavs < 1:
@@ -128,7 +131,7 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
     unknown = set(data) - set(fields)
     if unknown:
         raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}")
-    missing = set(fields) - set(data)
+    missing = {n for n, f in fields.items() if f.default is dataclasses.MISSING} - set(data)
     if missing:
         raise ConfigError(f"{where}: missing field(s) {sorted(missing)}")
     values = {}

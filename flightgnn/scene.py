@@ -159,6 +159,10 @@ def _attempt(cfg: ScenarioConfig, world: WorldConfig, rng: np.random.Generator, 
     if targets is None:
         return None, "targets"
     targets = targets[rng.permutation(cfg.num_uavs)]
+    if cfg.boxes_on_path:  # centred on a uniform point of the middle third of each UAV's straight line
+        k = cfg.boxes_on_path
+        frac = rng.uniform(1 / 3, 2 / 3, size=(k, 1))
+        center[:k] = starts[:k] + frac * (targets[:k] - starts[:k])
     scene = Scene(cfg.name, seed, lo, hi, center, half, starts, targets)
     if not is_solvable(scene, world, cfg.voxel_m, cfg.voxel_inflation_m):
         return None, "solvable"

@@ -337,3 +337,24 @@ def test_check_scene_file_rejects_uncompilable_and_unsolvable(scene_file, tmp_pa
     path = blocked.save(tmp_path / "blocked.xml")
     with pytest.raises(SceneError, match=r"not connected.*uav0: .*cut off by box0"):
         check_scene_file(path)
+
+
+def test_boxes_on_path_sit_on_the_straight_lines_and_scenes_stay_valid():
+    """The ladder's one-box rung: the first n boxes are centred on the first n UAVs' start -> target lines
+    (the middle third), the rest are drawn as usual; the scene is still solvable."""
+    for seed in SEEDS:
+        scene = generate_scene("easy", seed=seed, num_uavs=2, num_obstacles=3, boxes_on_path=2)
+        for k in range(2):
+            s, t, c = scene.starts_m[k], scene.targets_m[k], scene.box_center_m[k]
+            frac = np.dot(c - s, t - s) / np.dot(t - s, t - s)
+            assert 1 / 3 - 1e-9 <= frac <= 2 / 3 + 1e-9
+            np.testing.assert_allclose(c, s + frac * (t - s), atol=1e-9)
+        assert is_solvable(scene)
+    plain = generate_scene("easy", seed=0)
+    assert load_scenario("easy").boxes_on_path == 0 and plain == generate_scene("easy", seed=0, boxes_on_path=0)
+
+
+@pytest.mark.parametrize("value", [-1, 2])
+def test_boxes_on_path_beyond_the_uavs_or_boxes_names_the_parameter(value):
+    with pytest.raises(ConfigError, match="boxes_on_path"):
+        generate_scene("easy", seed=0, num_uavs=1, boxes_on_path=value)

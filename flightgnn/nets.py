@@ -22,9 +22,9 @@ computation over the K padded neighbour slots of each UAV (no scatter, no dynami
 V_ij = W_V x_j + W_E d_ij with one shared edge matrix on the distance alone — torch_geometric's
 `TransformerConv(edge_dim=1)`. `RMAPPO` is an MLP + GRU on the flat padded observation.
 
-Actors are Gaussian over the 3 acceleration ratios: mean = tanh(head(.)), a state-independent log
-standard deviation; samples are clipped to [-1, 1] by the environment, the deterministic action is the
-mean. Critics are centralised: V_i(S) = MLP(mean_n x'_n || x'_i) — the mean-pooled team embedding of
+Actors are Gaussian over the 3 acceleration ratios: mean = tanh(head(.)) (or head(.) itself with
+`squash = False`), a state-independent log standard deviation; samples are clipped to [-1, 1] by the
+environment, the deterministic action is the mean, clipped likewise. Critics are centralised: V_i(S) = MLP(mean_n x'_n || x'_i) — the mean-pooled team embedding of
 DESIGN §6, plus the UAV's own embedding because rewards (and so values) are per UAV.
 """
 
@@ -62,9 +62,11 @@ class ModelConfig:
     node_embed: int = 0  # > 0: x_j = tanh(W node_j + b) of this width instead of the raw scaled features
     # InforMARL-style encoder (all off by default, which is the shipped paper network):
     entity_mlp: int = 0  # > 0: x_j = MLP(LayerNorm(node_j || ego_i)), two ReLU layers of this width
+    entity_norm: bool = True  # the entity MLP's input LayerNorm (False: the scaled features as they are)
     layers: int = 1  # EC layers stacked on the ego (each a fresh query from the updated x_i)
     head_ego: bool = False  # the actor and critic heads read the ego embedding beside the aggregate
     memory: int = 0  # > 0: the graph actor gets a GRU of this width after the encoder (a recurrent actor)
+    squash: bool = True  # the graph actor's mean is tanh(head); False: head itself (the env clips, CleanRL-style)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -227,8 +229,8 @@ class GraphEncoder(nn.Module):
         self.entity = None
         if cfg.entity_mlp:
             w = cfg.entity_mlp
-            self.entity = nn.Sequential(nn.LayerNorm(F_NODE + F_EGO), nn.Linear(F_NODE + F_EGO, w), nn.ReLU(),
-                                        nn.Linear(w, w), nn.ReLU())
+            norm = nn.LayerNorm(F_NODE + F_EGO) if cfg.entity_norm else nn.Identity()
+            self.entity = nn.Sequential(norm, nn.Linear(F_NODE + F_EGO, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU())
             for lin in (self.entity[1], self.entity[3]):
                 nn.init.orthogonal_(lin.weight, math.sqrt(2))
                 nn.init.zeros_(lin.bias)
@@ -274,11 +276,12 @@ class GraphActor(nn.Module):
         self.gru = nn.GRU(self.encoder.out_dim, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
+        self._out = torch.tanh if cfg.squash else nn.Identity()
 
     def mean(self, ego, nodes, edges, mask) -> torch.Tensor:
         if self.recurrent:
             raise RuntimeError("a recurrent actor acts through step(..., h) or unroll(...), not mean()")
-        return torch.tanh(self.head(self.encoder(ego, nodes, edges, mask)))
+        return self._out(self.head(self.encoder(ego, nodes, edges, mask)))
 
     def initial_state(self, *lead: int) -> torch.Tensor:
         return torch.zeros(lead + (self.hidden,))
@@ -288,7 +291,7 @@ class GraphActor(nn.Module):
         lead = x.shape[:-1]
         y, h = self.gru(x.reshape(1, -1, x.shape[-1]), h.reshape(1, -1, self.hidden))
         y = y.reshape(lead + (self.hidden,))
-        return torch.tanh(self.head(torch.cat([x, y], dim=-1))), y
+        return self._out(self.head(torch.cat([x, y], dim=-1))), y
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
@@ -297,12 +300,12 @@ class GraphActor(nn.Module):
         lead = x.shape[:-1]
         y, _ = self.gru(x.reshape(lead[0], -1, x.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (self.hidden,))
-        means = torch.tanh(self.head(torch.cat([x, y], dim=-1)))
+        means = self._out(self.head(torch.cat([x, y], dim=-1)))
         return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""
-        return self.mean(ego, nodes, edges, mask)
+        return self.mean(ego, nodes, edges, mask).clamp(-1.0, 1.0)
 
 
 class GraphCritic(nn.Module):

@@ -221,3 +221,28 @@ def test_the_gru_actor_steps_as_it_unrolls_and_validates_memory():
         ModelConfig(memory=-1)
     with pytest.raises(ValueError, match="memory"):
         ModelConfig(algo="rmappo", memory=8)
+
+
+def test_unsquashed_mean_is_the_head_and_the_deterministic_action_is_clipped():
+    """squash=False: the Gaussian's mean is the head's output itself (CleanRL's continuous PPO), so it
+    can leave [-1, 1]; forward(), the policy the evaluator flies, clips it like the environment does."""
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, heads=4, entity_mlp=16, head_ego=True, squash=False))
+    with torch.no_grad():
+        actor.head[2].weight.mul_(500.0)
+    ego, nodes = 3 * torch.randn(4, 5, 6), torch.randn(4, 5, K, 14)
+    edges, mask = torch.randn(4, 5, K, 7), torch.rand(4, 5, K) > 0.5
+    with torch.no_grad():
+        mean = actor.mean(ego, nodes, edges, mask)
+        raw = actor.head(actor.encoder(ego, nodes, edges, mask))
+        torch.testing.assert_close(mean, raw)
+        assert mean.abs().max() > 1.0
+        torch.testing.assert_close(actor(ego, nodes, edges, mask), mean.clamp(-1, 1))
+
+
+def test_entity_norm_off_feeds_the_scaled_features_to_the_entity_mlp():
+    with_norm = build_actor(ModelConfig(hidden=32, heads=4, entity_mlp=16))
+    without = build_actor(ModelConfig(hidden=32, heads=4, entity_mlp=16, entity_norm=False))
+    assert isinstance(with_norm.encoder.entity[0], torch.nn.LayerNorm)
+    assert isinstance(without.encoder.entity[0], torch.nn.Identity)
+    assert sum(p.numel() for p in without.parameters()) == sum(p.numel() for p in with_norm.parameters()) - 2 * 20

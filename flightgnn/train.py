@@ -66,6 +66,7 @@ class PPOConfig:
     target_kl: float | None = None  # stop an update's epochs once an epoch's mean approx KL exceeds it
     huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
     critic_warmup_updates: int = 0  # the run's first PPO updates train the critic only (fine-tuning a policy)
+    noise_correlation: float = 0.0  # rho of the exploration noise's AR(1) process per UAV and axis (0: white)
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,8 @@ class TrainConfig:
                               "rmappo's flat recurrent actor is not one of them")
         if self.model.get("memory", 0) and self.warm_start is not None:
             raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
+        if not 0.0 <= self.ppo.noise_correlation < 1.0:
+            raise ConfigError(f"ppo.noise_correlation must be in [0, 1), got {self.ppo.noise_correlation!r}")
         for name in ("target_kl", "huber_delta"):
             value = getattr(self.ppo, name)
             if value is not None and not value > 0:
@@ -297,6 +300,7 @@ class Trainer:
         self.env: BatchedEnv | None = None
         self.obs: dict[str, torch.Tensor] | None = None
         self.actor_h = self.critic_h = None
+        self.noise: torch.Tensor | None = None  # the AR(1) exploration noise's state (noise_correlation)
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
 
@@ -332,6 +336,24 @@ class Trainer:
             v = self.critic(*o)
         return self.value_norm.denormalize(v), h
 
+    def _exploration_noise(self, shape: torch.Size, keep: torch.Tensor) -> torch.Tensor:
+        """Standard normal samples [B, N, 3], white or, with rho = noise_correlation, an AR(1) process per
+        UAV and axis: z_t = rho z_{t-1} + sqrt(1 - rho^2) xi_t, fresh at every episode start (keep = 0).
+
+        Its marginal is N(0, 1) at every step, so the Gaussian log-prob of the action stays the policy's
+        (correlated action noise in PPO: Hollenstein et al. 2024); what changes is that a deviation from
+        the mean persists for ~1 / (1 - rho) steps instead of averaging out within one.
+        """
+        xi = torch.randn(shape, generator=self.gen)
+        rho = self.cfg.ppo.noise_correlation
+        if rho == 0.0:
+            return xi
+        if self.noise is None or self.noise.shape != shape:
+            self.noise = xi
+        else:
+            self.noise = keep * (rho * self.noise + math.sqrt(1.0 - rho * rho) * xi) + (1.0 - keep) * xi
+        return self.noise
+
     @torch.no_grad()
     def collect(self) -> Rollout:
         """T steps of all B scenes; all UAVs in one forward per step."""
@@ -360,7 +382,7 @@ class Trainer:
             else:
                 mean = self.actor.mean(*o)
             value, self.critic_h = self._value(obs, self.critic_h)
-            action = mean + std * torch.randn(mean.shape, generator=self.gen)
+            action = mean + std * self._exploration_noise(mean.shape, keep)
             for k in store:
                 store[k][t] = obs[k]
             actions[t], values[t] = action, value

@@ -181,3 +181,32 @@ def test_target_kl_stops_the_epochs_of_an_update(tmp_path, target_kl, adam_steps
     t.learn(t.collect())
     assert {int(s["step"]) for s in t.optimizer.state.values()} == {adam_steps}
     t.close()
+
+
+def test_correlated_exploration_noise_is_unit_normal_with_the_asked_autocorrelation(tmp_path):
+    """noise_correlation rho: per UAV and axis an AR(1) process with N(0, 1) marginals (so the action's
+    log-prob under the policy's Gaussian stays valid), lag-1 autocorrelation rho, fresh at an episode start."""
+    cfg = _cfg(total_steps=200, num_envs=4, scene_pool=4, ppo_noise_correlation=0.9)
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    shape, keep = torch.Size((200, 1, 3)), torch.ones(200, 1, 1)
+    z = torch.stack([trainer._exploration_noise(shape, keep) for _ in range(400)])  # [t, 200, 1, 3]
+    z = z[50:]  # past the first draw
+    assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
+    lag1 = float((z[1:] * z[:-1]).mean() / (z * z).mean())
+    assert abs(lag1 - 0.9) < 0.03
+    prev = trainer.noise.clone()
+    fresh = trainer._exploration_noise(shape, torch.zeros(200, 1, 1))
+    assert abs(float((fresh * prev).mean())) < 0.1  # an episode start forgets the last episode's noise
+    white = Trainer(_cfg(total_steps=200, num_envs=4, scene_pool=4), tmp_path / "w", progress=False,
+                    tensorboard=False, log=lambda s: None)
+    w = torch.stack([white._exploration_noise(shape, keep) for _ in range(100)])
+    assert abs(float((w[1:] * w[:-1]).mean())) < 0.03 and white.noise is None
+    trainer.close(), white.close()
+
+
+@pytest.mark.parametrize("rho", [-0.1, 1.0])
+def test_noise_correlation_outside_0_1_is_a_config_error(rho):
+    from flightgnn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="noise_correlation"):
+        _cfg(ppo_noise_correlation=rho)

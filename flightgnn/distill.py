@@ -18,7 +18,9 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    saturation) by weighted MSE, `epochs` passes over the buffer; weight 1 + near_weight where the nearest
    observed obstacle or UAV is closer than near_m (surface clearance), + escape_weight where the teacher is on
    a committed stall escape (~6 % of the states, where a feed-forward student's error is ~10x the rest's:
-   every UAV it lost on hard had stalled). A recurrent student is unrolled over
+   every UAV it lost on hard had stalled). With `fail_weight`, every step of a flight the student lost (the UAV
+   did not arrive, or collided) counts 1 + fail_weight times: the few flights that fail are where it has
+   the most to learn, and at ~97 % success they are ~1 % of the data. A recurrent student is unrolled over
    whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps); with
    `memory_weight` its GRU is also fitted, through a linear probe, to what the teacher remembers (its
    `memory_features`: a stall under way, an escape and its direction).
@@ -65,6 +67,7 @@ class DistillConfig:
     near_weight: float = 4.0
     near_m: float = 0.5
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
+    fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -79,6 +82,8 @@ class DistillConfig:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):
             raise ValueError(f"distill: every beta must be in [0, 1], got {self.beta}")
+        if self.fail_weight < 0:
+            raise ValueError(f"distill: fail_weight must be >= 0, got {self.fail_weight}")
         if self.memory_weight < 0:
             raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
         if not 0 < self.target_clip < 1:
@@ -215,11 +220,13 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
             student = actor.mean(*_tensors(obs))
         act = np.where(by_teacher[:, None, None], labels[t, ..., :3], student.numpy())
         obs, rewards[t], done, info = env.step(act)
-    weights = (near_weights(store, cfg, env.world.uav.radius_m) + cfg.escape_weight * escaping).astype(np.float32)
-    items = _per_flight if recurrent else _per_uav
-    data = ({k: items(v) for k, v in store.items()}, items(labels), items(weights))
     ep = info.episodes
     mine = ~by_teacher
+    failed = mine[:, None] & (~ep.arrived | (ep.collisions > 0))  # (B, N): the student lost this UAV
+    weights = near_weights(store, cfg, env.world.uav.radius_m) + cfg.escape_weight * escaping
+    weights = (weights * (1.0 + cfg.fail_weight * failed)).astype(np.float32)
+    items = _per_flight if recurrent else _per_uav
+    data = ({k: items(v) for k, v in store.items()}, items(labels), items(weights))
     student_stats = None if not mine.any() else EpisodeStats(ep.returns[mine], ep.collisions[mine],
                                                                ep.arrived[mine], ep.scene_seeds[mine])
     ends = np.zeros((t_len, b), bool)

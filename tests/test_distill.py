@@ -320,3 +320,20 @@ def test_distillation_through_the_arducopter_response_flies_its_scenes_there(tmp
     for bad in ({"vehicle_model": "px4"}, {"vehicle_spread": 0.2}, {"vehicle_model": "arducopter", "vehicle_spread": -1}):
         with pytest.raises(ConfigError, match="vehicle_"):
             load_train_config("ec-informappo", (Stage("easy"),), preset, **bad)
+
+
+def test_the_flights_a_student_lost_weigh_fail_weight_more():
+    """fail_weight multiplies every weight of a UAV's flight that failed in a scene the student flew (the
+    hovering student never arrives: all of its flights); the teacher's scenes are not reweighted."""
+    weights = {}
+    for fail_weight, beta in ((0.0, 0.0), (3.0, 0.0), (3.0, 1.0)):
+        cfg = DistillConfig(rounds=1, fail_weight=fail_weight)
+        with BatchedEnv("easy", num_envs=2, nthread=1) as env:
+            (_, _, w), stats, *_ = fly_round(env, env.reset(seed=0), Hover(), ReactiveController(), beta, cfg,
+                                             np.random.default_rng(0), 0.99)
+        weights[fail_weight, beta] = w
+    np.testing.assert_allclose(weights[3.0, 0.0], 4.0 * weights[0.0, 0.0])
+    teacher_flown = weights[3.0, 1.0].reshape(250, 2, 5)
+    assert teacher_flown.max() <= 1.0 + DistillConfig.near_weight  # it arrived: nothing failed, no x4
+    with pytest.raises(ValueError, match="fail_weight"):
+        DistillConfig(fail_weight=-1.0)

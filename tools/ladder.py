@@ -6,6 +6,7 @@ learning breaks and what each change does (issue: "a learner that works").
 
 Rungs (the world is never changed, only how many UAVs and boxes a scene has):
     tiny          1 UAV, no boxes      (fly across the arena and stop on the target)
+    one-box       1 UAV, 1 box centred on its straight line (the one avoidance flying straight cannot skip)
     one-uav-easy  1 UAV, 15 boxes
     easy          5 UAVs, 15 boxes     (the paper's easy)
     medium        5 UAVs, 30 boxes
@@ -18,6 +19,17 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     both     entropy + encoder
     mappo    both + MAPPO's/InforMARL's optimisation defaults: 15 epochs, 1 minibatch, Huber value loss (10)
     kl       both + target_kl 0.02 (an update stops its epochs once the policy has moved that far)
+    lowstd   encoder, exploration noise std 0.2 instead of 0.6 (log_std_init -1.6)
+    lowstd-ent  lowstd + entropy bonus 0.01
+    linear   encoder with an unbounded mean (no tanh; the env clips the action), CleanRL's continuous PPO
+    linear-vfree  linear without the value clip (the critic may follow the sharp dips before a collision)
+    nonorm   encoder without the entity MLP's LayerNorm: over node || ego it divides an obstacle's features
+             by a spread that the target's distance (up to ~4 in scaled units) dominates
+    ar09, ar095  encoder with temporally correlated exploration noise: AR(1) with rho 0.9 / 0.95 per
+             UAV and axis (a deviation lasts ~10 / 20 steps, 0.5 / 1 s, instead of one)
+    ar095-low  ar095 with the noise std of lowstd (0.2)
+    gamma095 encoder with discount 0.95 instead of 0.99 (a 1 s horizon: the wait bonus's value falls from
+             250 to 50, so a collision's -100 weighs more against arriving sooner, and returns vary less)
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
@@ -40,6 +52,7 @@ from flightgnn.train import Stage, Trainer, load_train_config, parse_steps
 
 RUNGS = {
     "tiny": ("easy", {"num_uavs": 1, "num_obstacles": 0}),
+    "one-box": ("easy", {"num_uavs": 1, "num_obstacles": 1, "boxes_on_path": 1}),
     "one-uav-easy": ("easy", {"num_uavs": 1}),
     "easy": ("easy", {}),
     "medium": ("medium", {}),
@@ -53,6 +66,15 @@ VARIANTS = {
     "both": {"ppo_ent_coef": 0.01, "model": ENCODER},
     "mappo": {"ppo_ent_coef": 0.01, "model": ENCODER, "ppo_epochs": 15, "ppo_minibatches": 1, "ppo_huber_delta": 10.0},
     "kl": {"ppo_ent_coef": 0.01, "model": ENCODER, "ppo_target_kl": 0.02},
+    "lowstd": {"model": {**ENCODER, "log_std_init": -1.6}},
+    "lowstd-ent": {"ppo_ent_coef": 0.01, "model": {**ENCODER, "log_std_init": -1.6}},
+    "linear": {"model": {**ENCODER, "squash": False}},
+    "linear-vfree": {"model": {**ENCODER, "squash": False}, "ppo_value_clip": None},
+    "nonorm": {"model": {**ENCODER, "entity_norm": False}},
+    "ar09": {"model": ENCODER, "ppo_noise_correlation": 0.9},
+    "ar095": {"model": ENCODER, "ppo_noise_correlation": 0.95},
+    "ar095-low": {"model": {**ENCODER, "log_std_init": -1.6}, "ppo_noise_correlation": 0.95},
+    "gamma095": {"model": ENCODER, "ppo_gamma": 0.95},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

@@ -67,6 +67,7 @@ class ModelConfig:
     head_ego: bool = False  # the actor and critic heads read the ego embedding beside the aggregate
     memory: int = 0  # > 0: the graph actor gets a GRU of this width after the encoder (a recurrent actor)
     squash: bool = True  # the graph actor's mean is tanh(head); False: head itself (the env clips, CleanRL-style)
+    std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -83,6 +84,8 @@ class ModelConfig:
             raise ValueError(f"memory adds a GRU to the graph actors; {self.algo}'s actor has its own recurrence")
         if isinstance(self.layers, bool) or not isinstance(self.layers, int) or self.layers < 1:
             raise ValueError(f"layers must be an integer >= 1, got {self.layers!r}")
+        if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
+            raise ValueError("std_head is for the feed-forward graph actors (no memory)")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -276,12 +279,25 @@ class GraphActor(nn.Module):
         self.gru = nn.GRU(self.encoder.out_dim, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
+        self.std_head = nn.Linear(self.encoder.out_dim, ACTION_DIM) if cfg.std_head else None
+        if self.std_head is not None:  # starts state-independent, at log_std_init
+            nn.init.zeros_(self.std_head.weight)
+            nn.init.zeros_(self.std_head.bias)
         self._out = torch.tanh if cfg.squash else nn.Identity()
 
     def mean(self, ego, nodes, edges, mask) -> torch.Tensor:
+        return self.dist(ego, nodes, edges, mask)[0]
+
+    def dist(self, ego, nodes, edges, mask) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log-std) of the Gaussian, (..., N, 3) each (the log-std broadcast from (3,) without std_head;
+        with it, clamped to [-5, 1])."""
         if self.recurrent:
             raise RuntimeError("a recurrent actor acts through step(..., h) or unroll(...), not mean()")
-        return self._out(self.head(self.encoder(ego, nodes, edges, mask)))
+        x = self.encoder(ego, nodes, edges, mask)
+        mean = self._out(self.head(x))
+        if self.std_head is None:
+            return mean, self.log_std.expand_as(mean)
+        return mean, (self.log_std + self.std_head(x)).clamp(-5.0, 1.0)
 
     def initial_state(self, *lead: int) -> torch.Tensor:
         return torch.zeros(lead + (self.hidden,))

@@ -36,11 +36,13 @@ class TorchPolicy:
             if self._hidden is None or self._hidden.shape[:-1] != t[0].shape[:-1]:
                 self._hidden = self.actor.initial_state(*t[0].shape[:-1])
             mean, self._hidden = self.actor.step(*t, self._hidden)
+            log_std = self.actor.log_std
+        elif hasattr(self.actor, "dist"):
+            mean, log_std = self.actor.dist(*t)
         else:
-            mean = self.actor.mean(*t)
+            mean, log_std = self.actor.mean(*t), self.actor.log_std
         if not self.deterministic:
-            std = self.actor.log_std.exp()
-            mean = mean + std * torch.randn(mean.shape, generator=self._gen)
+            mean = mean + log_std.exp() * torch.randn(mean.shape, generator=self._gen)
         return mean.clamp(-1.0, 1.0).numpy()
 
 

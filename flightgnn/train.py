@@ -368,8 +368,7 @@ class Trainer:
             actor_h0 = self.actor_h.clone()
         if self.critic_recurrent:
             critic_h0 = self.critic_h.clone()
-        episodes = []
-        std = self.actor.log_std.exp()
+        episodes, std_sum = [], 0.0
         for t in range(t_len):
             obs = self.obs
             o = [obs[k] for k in OBSERVATION_KEYS]
@@ -379,14 +378,16 @@ class Trainer:
                 self.critic_h = self.critic_h * keep
             if self.recurrent:
                 mean, self.actor_h = self.actor.step(*o, self.actor_h * keep)
+                log_std = self.actor.log_std
             else:
-                mean = self.actor.mean(*o)
+                mean, log_std = self.actor.dist(*o)
             value, self.critic_h = self._value(obs, self.critic_h)
-            action = mean + std * self._exploration_noise(mean.shape, keep)
+            action = mean + log_std.exp() * self._exploration_noise(mean.shape, keep)
             for k in store:
                 store[k][t] = obs[k]
             actions[t], values[t] = action, value
-            log_probs[t] = mappo.gaussian_log_prob(action, mean, self.actor.log_std)
+            log_probs[t] = mappo.gaussian_log_prob(action, mean, log_std)
+            std_sum += float(log_std.exp().mean())
             obs_np, reward, done, info = env.step(action.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
             rewards[t] = torch.from_numpy(reward.astype(np.float32))
@@ -395,6 +396,7 @@ class Trainer:
                 final_value, _ = self._value(to_torch(info.final_observation), self.critic_h)
                 next_values[t] = final_value  # used only where ends[t]; see below
                 episodes.append(info.episodes)
+        self.rollout_std = std_sum / t_len  # the mean action std it sampled with (logged as action_std)
         boot, _ = self._value(self.obs, self.critic_h)
         following = torch.cat([values[1:], boot[None]])
         next_values = torch.where(ends[..., None], next_values, following)
@@ -408,7 +410,7 @@ class Trainer:
         log_std = self.actor.log_std
         if not self.recurrent:
             o = [obs[k][idx] for k in OBSERVATION_KEYS]
-            mean, v = self.actor.mean(*o), self.critic(*o)
+            (mean, log_std), v = self.actor.dist(*o), self.critic(*o)
             a = actions[idx]
         else:  # whole sequences from the rollout's first state, reset where an episode starts
             ha = ro.actor_h0[idx]
@@ -475,7 +477,7 @@ class Trainer:
                 break  # the policy moved far enough for this rollout (after CleanRL's target_kl, per epoch mean)
         out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
-        out["action_std"] = self.actor.log_std.exp().mean().item()
+        out["action_std"] = self.rollout_std
         return out
 
     # ------------------------------------------------------------------ checkpoints

@@ -246,3 +246,23 @@ def test_entity_norm_off_feeds_the_scaled_features_to_the_entity_mlp():
     assert isinstance(with_norm.encoder.entity[0], torch.nn.LayerNorm)
     assert isinstance(without.encoder.entity[0], torch.nn.Identity)
     assert sum(p.numel() for p in without.parameters()) == sum(p.numel() for p in with_norm.parameters()) - 2 * 20
+
+
+def test_std_head_starts_state_independent_then_varies_with_the_state():
+    """std_head: log-std = the parameter + a zero-initialised linear map of the encoding, so a fresh actor
+    samples exactly as one without it; once trained, its noise depends on the state (clamped to [-5, 1])."""
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, heads=4, entity_mlp=16, head_ego=True, std_head=True))
+    ego, nodes = torch.randn(4, 5, 6), torch.randn(4, 5, K, 14)
+    edges, mask = torch.randn(4, 5, K, 7), torch.rand(4, 5, K) > 0.5
+    mean, log_std = actor.dist(ego, nodes, edges, mask)
+    assert log_std.shape == mean.shape == (4, 5, 3)
+    torch.testing.assert_close(log_std, actor.log_std.expand(4, 5, 3))
+    with torch.no_grad():
+        actor.std_head.weight.normal_(0.0, 10.0)
+    _, log_std = actor.dist(ego, nodes, edges, mask)
+    assert log_std.std() > 0.5 and log_std.min() >= -5.0 and log_std.max() <= 1.0
+    plain = build_actor(ModelConfig(hidden=32, heads=4))
+    torch.testing.assert_close(plain.dist(ego, nodes, edges, mask)[1], plain.log_std.expand(4, 5, 3))
+    with pytest.raises(ValueError, match="std_head"):
+        ModelConfig(memory=8, std_head=True)

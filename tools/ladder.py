@@ -30,6 +30,8 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     ar095-low  ar095 with the noise std of lowstd (0.2)
     gamma095 encoder with discount 0.95 instead of 0.99 (a 1 s horizon: the wait bonus's value falls from
              250 to 50, so a collision's -100 weighs more against arriving sooner, and returns vary less)
+    stdhead  encoder with a state-dependent exploration std (a linear head on the encoding, zero at the
+             start): noise can grow where a detour pays and shrink on the target
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
@@ -75,6 +77,7 @@ VARIANTS = {
     "ar095": {"model": ENCODER, "ppo_noise_correlation": 0.95},
     "ar095-low": {"model": {**ENCODER, "log_std_init": -1.6}, "ppo_noise_correlation": 0.95},
     "gamma095": {"model": ENCODER, "ppo_gamma": 0.95},
+    "stdhead": {"model": {**ENCODER, "std_head": True}},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

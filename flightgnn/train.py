@@ -301,6 +301,7 @@ class Trainer:
         self.obs: dict[str, torch.Tensor] | None = None
         self.actor_h = self.critic_h = None
         self.noise: torch.Tensor | None = None  # the AR(1) exploration noise's state (noise_correlation)
+        self.rollout_std = float("nan")  # the mean action std the last rollout sampled with
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
 

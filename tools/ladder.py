@@ -3,6 +3,7 @@ learning breaks and what each change does (issue: "a learner that works").
 
     python tools/ladder.py --rungs tiny one-uav-easy --variants paper entropy encoder --steps 200k
     python tools/ladder.py --summary                 # the table of everything under results/ladder/
+    python tools/ladder.py --references --rungs one-box one-uav-easy   # greedy and reactive on the rungs
 
 Rungs (the world is never changed, only how many UAVs and boxes a scene has):
     tiny          1 UAV, no boxes      (fly across the arena and stop on the target)
@@ -47,6 +48,9 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
+from flightgnn.controllers import get_controller
 from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
 from flightgnn.metrics import write_json
 from flightgnn.policy import load_policy
@@ -82,9 +86,10 @@ VARIANTS = {
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 
 
-def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo") -> str:
+def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo", seed: int = 0) -> str:
     prefix = "" if algo == "ec-informappo" else f"{algo}__"
-    return f"{prefix}{rung}__{variant}__{steps // 1000}k"
+    suffix = f"__seed{seed}" if seed else ""
+    return f"{prefix}{rung}__{variant}__{steps // 1000}k{suffix}"
 
 
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
@@ -96,7 +101,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         over.pop("model", None)  # the encoder options are the graph networks'
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                             scenario_overrides=overrides, checkpoint_every_steps=10**12, **over)
-    out = runs_dir / result_name(rung, variant, steps, algo)
+    out = runs_dir / result_name(rung, variant, steps, algo, seed)
     t0 = time.perf_counter()
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     try:
@@ -117,18 +122,66 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
             "variant_overrides": VARIANTS[variant]}
 
 
+class Noisy:
+    """A controller with PPO's exploration noise on its actions: N(0, std) per axis, then the env's clip."""
+
+    def __init__(self, controller, std: float, seed: int = 0):
+        self.controller, self.std = controller, std
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, num_envs: int) -> None:
+        if hasattr(self.controller, "reset"):
+            self.controller.reset(num_envs)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        u = self.controller(obs)
+        return np.clip(u + self.std * self.rng.standard_normal(u.shape), -1.0, 1.0)
+
+
+def references(rungs: list[str], episodes: int, noise_std: float = 0.6) -> list[dict]:
+    """The greedy and reactive controllers on each rung's evaluation seeds, as they are and with the
+    exploration noise of a fresh PPO policy (std 0.6): what the reward pays for avoidance, and how often
+    that noise alone changes whether a flight collides."""
+    rows = []
+    for rung in rungs:
+        scenario, overrides = RUNGS[rung]
+        for name in ("greedy", "reactive"):
+            for std in (0.0, noise_std):
+                policy = get_controller(name) if std == 0 else Noisy(get_controller(name), std)
+                m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
+                rows.append({"rung": rung, "controller": name, "noise_std": std, **{k: m[k] for k in (
+                    "success_rate", "collision_rate", "arrival_rate", "avg_reward", "avg_collision_count", "episodes")}})
+                print(f"{rung} {name} noise {std}: success {m['success_rate']:.3f}, collisions {m['collision_rate']:.3f},"
+                      f" reward {m['avg_reward']:.1f}", flush=True)
+    return rows
+
+
+def references_table(rows: list[dict]) -> str:
+    lines = ["| rung | controller | action noise std | success | collisions | arrival | avg reward |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['rung']} | {r['controller']} | {r['noise_std']:.1f} | {100 * r['success_rate']:.1f} % | "
+                     f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {r['avg_reward']:.1f} |")
+    return "\n".join(lines)
+
+
 def summary(folder: Path = OUT) -> str:
     """A Markdown table of every result under `folder`, rungs in ladder order."""
     results = [json.loads(p.read_text()) for p in sorted(folder.glob("*__*.json"))]
     order = {r: i for i, r in enumerate(RUNGS)}
-    results.sort(key=lambda r: (r.get("algo", "ec-informappo"), order.get(r["rung"], 99), r["variant"], r["steps"]))
-    lines = ["| algorithm | rung | variant | steps | success | collisions | arrival | final action std | train time |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    results.sort(key=lambda r: (r.get("algo", "ec-informappo"), order.get(r["rung"], 99), r["variant"], r["steps"],
+                                r["seed"]))
+    lines = ["| algorithm | rung | variant | steps | seed | success | collisions | arrival | final action std | train time |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         std = r["training_curve"]["action_std"][-1] if r["training_curve"]["action_std"] else float("nan")
-        lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {r['variant']} | {r['steps']:,} | {100 * r['success_rate']:.1f} % | "
+        lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {r['variant']} | {r['steps']:,} | {r['seed']} | "
+                     f"{100 * r['success_rate']:.1f} % | "
                      f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {std:.2f} | "
                      f"{r['train_s'] / 60:.1f} min |")
+    ref = folder / "references.json"
+    if ref.exists():
+        lines += ["", references_table(json.loads(ref.read_text()))]
     return "\n".join(lines)
 
 
@@ -144,12 +197,21 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, default=Path("runs/ladder"), help="run folders (default: %(default)s)")
     ap.add_argument("--force", action="store_true", help="rerun results that exist")
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
+    ap.add_argument("--references", action="store_true",
+                    help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
     args = ap.parse_args()
-    if not args.summary:
+    if args.references:
+        rows = references(args.rungs, args.episodes)
+        ref = OUT / "references.json"
+        old = [r for r in json.loads(ref.read_text()) if r["rung"] not in args.rungs] if ref.exists() else []
+        order = {r: i for i, r in enumerate(RUNGS)}
+        rows = sorted(old + rows, key=lambda r: order[r["rung"]])
+        ref.write_text(json.dumps(rows, indent=1) + "\n")
+    elif not args.summary:
         steps = parse_steps(args.steps)
         for rung in args.rungs:
             for variant in args.variants:
-                path = OUT / f"{result_name(rung, variant, steps, args.algo)}.json"
+                path = OUT / f"{result_name(rung, variant, steps, args.algo, args.seed)}.json"
                 if path.exists() and not args.force:
                     print(f"{path.name}: exists (--force reruns)")
                     continue

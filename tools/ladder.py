@@ -33,6 +33,12 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              250 to 50, so a collision's -100 weighs more against arriving sooner, and returns vary less)
     stdhead  encoder with a state-dependent exploration std (a linear head on the encoding, zero at the
              start): noise can grow where a detour pays and shrink on the target
+    dagger   not from scratch: 10 DAgger rounds from the reactive controller (their flights count in
+             --steps), then PPO (5 critic-only updates first) with std 0.2 — does PPO keep avoidance once it
+             has it? The result holds the distilled policy's figures beside the final ones
+    from-distilled  the same question from a policy that does avoid: the shipped feed-forward student
+             (models/policies/ec_informappo_distilled_ff.pt, 900k steps, counted), 2 DAgger rounds on the
+             rung, then PPO; --steps must exceed 940k; from-distilled-lr3e-5 with a tenth of the paper's lr
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
@@ -51,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from flightgnn.controllers import get_controller
+from flightgnn.distill import DistillConfig
 from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
 from flightgnn.metrics import write_json
 from flightgnn.policy import load_policy
@@ -82,6 +89,13 @@ VARIANTS = {
     "ar095-low": {"model": {**ENCODER, "log_std_init": -1.6}, "ppo_noise_correlation": 0.95},
     "gamma095": {"model": ENCODER, "ppo_gamma": 0.95},
     "stdhead": {"model": {**ENCODER, "std_head": True}},
+    "dagger": {"model": ENCODER, "distill": {"rounds": 10}, "ppo_critic_warmup_updates": 5},
+    "from-distilled": {"model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
+                       "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
+                       "ppo_critic_warmup_updates": 5},
+    "from-distilled-lr3e-5": {"model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
+                              "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
+                              "ppo_critic_warmup_updates": 5, "ppo_lr": 3e-5},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 
@@ -97,6 +111,8 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     """Train one (rung, variant) from scratch and evaluate it; returns the result dict."""
     scenario, overrides = RUNGS[rung]
     over = dict(VARIANTS[variant])
+    if "distill" in over:
+        over["distill"] = DistillConfig(**over["distill"])
     if algo == "rmappo":
         over.pop("model", None)  # the encoder options are the graph networks'
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
@@ -113,7 +129,12 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         rows = list(csv.DictReader(f))
     m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
                  num_envs=min(100, episodes), **overrides)
-    return {"algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
+    extra = {}
+    if (out / "distilled.pt").exists():  # the policy PPO started from
+        d = evaluate(load_policy(out / "distilled.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
+                     num_envs=min(100, episodes), **overrides)
+        extra["distilled"] = {k: d[k] for k in ("success_rate", "collision_rate", "arrival_rate", "avg_reward")}
+    return {**extra, "algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
             "success_rate": m["success_rate"], "success_rate_ci95": m["success_rate_ci95"],
             "collision_rate": m["collision_rate"], "collision_rate_ci95": m["collision_rate_ci95"],
             "arrival_rate": m["arrival_rate"], "avg_reward": m["avg_reward"], "episodes": m["episodes"],

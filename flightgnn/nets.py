@@ -23,9 +23,10 @@ V_ij = W_V x_j + W_E d_ij with one shared edge matrix on the distance alone — 
 `TransformerConv(edge_dim=1)`. `RMAPPO` is an MLP + GRU on the flat padded observation.
 
 Actors are Gaussian over the 3 acceleration ratios: mean = tanh(head(.)) (or head(.) itself with
-`squash = False`), a state-independent log standard deviation; samples are clipped to [-1, 1] by the
-environment, the deterministic action is the mean, clipped likewise. Critics are centralised: V_i(S) = MLP(mean_n x'_n || x'_i) — the mean-pooled team embedding of
-DESIGN §6, plus the UAV's own embedding because rewards (and so values) are per UAV.
+`squash = False`), a state-independent log standard deviation (or a state-dependent one with `std_head`);
+samples are clipped to [-1, 1] by the environment, the deterministic action is the mean, clipped likewise.
+Critics are centralised: V_i(S) = MLP(mean_n x'_n || x'_i) — the mean-pooled team embedding of DESIGN §6,
+plus the UAV's own embedding because rewards (and so values) are per UAV.
 """
 
 from __future__ import annotations

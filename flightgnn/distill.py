@@ -136,23 +136,25 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     The source's network must be the student's (algorithm, encoder, widths; the log-std's start may differ),
     except that a student with memory may start from the same network without it: its GRU keeps its fresh
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
-    as the loaded actor and learns what memory adds from there.
+    as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` may
+    start from the same GRU actor without them (the weights on the progress input start at zero).
     """
     from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    if source_cfg not in (want, dataclasses.replace(want, memory=0)):
+    if source_cfg not in (want, dataclasses.replace(want, progress_steps=0),
+                          dataclasses.replace(want, memory=0, progress_steps=0)):
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
-                              f"(apart from the GRU: memory)")
+                              f"(apart from the GRU: memory, progress_steps)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
         for k, v in source.state_dict().items():
             if mine[k].shape == v.shape:
                 mine[k].copy_(v)
-            else:  # the configs match, so only head.0.weight differs: (hidden, d + memory) against (hidden, d)
+            else:  # only input widths differ (head.0, and gru.weight_ih with progress): new columns start at 0
                 mine[k].zero_()
                 mine[k][:, :v.shape[1]].copy_(v)
     return int(meta["step"])
@@ -323,7 +325,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
             raise ValueError(f"distill: memory_weight needs a recurrent student (model memory > 0) and a teacher "
                              f"with memory_features (the reactive controllers); got teacher {cfg.teacher!r}, "
                              f"recurrent student {getattr(actor, 'recurrent', False)}")
-        probe = nn.Linear(actor.hidden, MEMORY_FEATURES)  # trained beside the actor, not kept
+        probe = nn.Linear(actor.gru.hidden_size, MEMORY_FEATURES)  # trained beside the actor, not kept
     params = list(actor.parameters()) + (list(probe.parameters()) if probe is not None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     history = []

@@ -69,6 +69,8 @@ class ModelConfig:
     memory: int = 0  # > 0: the graph actor gets a GRU of this width after the encoder (a recurrent actor)
     squash: bool = True  # the graph actor's mean is tanh(head); False: head itself (the env clips, CleanRL-style)
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
+    progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
+    # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -85,6 +87,10 @@ class ModelConfig:
             raise ValueError(f"memory adds a GRU to the graph actors; {self.algo}'s actor has its own recurrence")
         if isinstance(self.layers, bool) or not isinstance(self.layers, int) or self.layers < 1:
             raise ValueError(f"layers must be an integer >= 1, got {self.layers!r}")
+        if isinstance(self.progress_steps, bool) or not isinstance(self.progress_steps, int) or self.progress_steps < 0:
+            raise ValueError(f"progress_steps must be an integer >= 0, got {self.progress_steps!r}")
+        if self.progress_steps and not self.memory:
+            raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
         if self.hidden % self.heads:
@@ -275,10 +281,12 @@ class GraphActor(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.hidden = cfg.memory  # the recurrent state's width, as RecurrentActor.hidden
+        self.progress_steps, self.inv_pos_scale = cfg.progress_steps, 1.0 / cfg.pos_scale_m
+        self.hidden = cfg.memory + cfg.progress_steps  # the recurrent state's width, as RecurrentActor.hidden
         self.recurrent = cfg.memory > 0
-        self.gru = nn.GRU(self.encoder.out_dim, cfg.memory) if self.recurrent else None
-        self.head = _mlp(self.encoder.out_dim + cfg.memory, cfg.hidden, ACTION_DIM, out_gain=0.01)
+        extra = 1 if cfg.progress_steps else 0  # the progress input
+        self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
+        self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
         self.std_head = nn.Linear(self.encoder.out_dim, ACTION_DIM) if cfg.std_head else None
         if self.std_head is not None:  # starts state-independent, at log_std_init
@@ -304,20 +312,37 @@ class GraphActor(nn.Module):
         return torch.zeros(lead + (self.hidden,))
 
     def step(self, ego, nodes, edges, mask, h) -> tuple[torch.Tensor, torch.Tensor]:
+        """h (..., N, memory + progress_steps): the GRU's state, then the last k target distances (oldest first;
+        all zero in a fresh state, which fills them with the present distance)."""
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
-        lead = x.shape[:-1]
-        y, h = self.gru(x.reshape(1, -1, x.shape[-1]), h.reshape(1, -1, self.hidden))
-        y = y.reshape(lead + (self.hidden,))
-        return self._out(self.head(torch.cat([x, y], dim=-1))), y
+        lead, m = x.shape[:-1], self.gru.hidden_size
+        h_gru, history = h[..., :m], h[..., m:]
+        extra = []
+        if self.progress_steps:
+            d = ego[..., :3].norm(dim=-1, keepdim=True)
+            history = torch.where(history == 0, d, history)
+            extra = [(history[..., :1] - d) * self.inv_pos_scale]  # d(t-k) - d(t), scaled
+            history = torch.cat([history[..., 1:], d], dim=-1)
+        x_in = torch.cat([x] + extra, dim=-1)
+        y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
+        y = y.reshape(lead + (m,))
+        mean = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
+        return mean, torch.cat([y, history], dim=-1) if self.progress_steps else y
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
         (means, the GRU's outputs (T, ..., N, memory))."""
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
-        lead = x.shape[:-1]
-        y, _ = self.gru(x.reshape(lead[0], -1, x.shape[-1]))  # (T, M', memory)
-        y = y.reshape(lead + (self.hidden,))
-        means = self._out(self.head(torch.cat([x, y], dim=-1)))
+        lead, m = x.shape[:-1], self.gru.hidden_size
+        extra = []
+        if self.progress_steps:  # as step(): d(max(t - k, 0)) - d(t)
+            d = ego[..., :3].norm(dim=-1, keepdim=True)  # (T, ..., N, 1)
+            before = torch.clamp(torch.arange(d.shape[0]) - self.progress_steps, min=0)
+            extra = [(d[before] - d) * self.inv_pos_scale]
+        x_in = torch.cat([x] + extra, dim=-1)
+        y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
+        y = y.reshape(lead + (m,))
+        means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
         return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:

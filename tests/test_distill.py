@@ -227,6 +227,29 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
             init_student(build_actor(other), other, path)
 
 
+def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialised_from(tmp_path):
+    """init_from a GRU actor into the same actor with progress_steps: the weights on the progress input start
+    at zero, so over a flight the student acts exactly as the loaded actor."""
+    from flightgnn.checkpoint import save_checkpoint
+    from flightgnn.distill import init_student
+
+    torch.manual_seed(0)
+    gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
+    gru = build_actor(gru_cfg)
+    torch.nn.init.normal_(gru.head[2].weight, std=1.0)
+    path = save_checkpoint(tmp_path / "gru.pt", {"algo": "ec-informappo", "model": gru_cfg.to_dict(),
+                                                 "actor": gru.state_dict(), "step": 555})
+    student_cfg = dataclasses.replace(gru_cfg, progress_steps=10)
+    student = build_actor(student_cfg)
+    assert init_student(student, student_cfg, path) == 555
+    t, b, n, k = 12, 3, 5, 13
+    obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
+    with torch.no_grad():
+        want = gru.unroll(*obs)
+        assert want.abs().max() > 0.3
+        torch.testing.assert_close(student.unroll(*obs), want, atol=1e-6, rtol=0)
+
+
 def test_states_on_the_teachers_stall_escape_weigh_more():
     """escape_weight is added where the teacher reports `escaping` (the reactive controller's committed
     detours), on top of the near-obstacle weight."""

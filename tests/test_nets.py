@@ -1,5 +1,6 @@
 """The EC attention layer and the networks (flightgnn.nets) against torch_geometric and a plain loop."""
 
+import copy
 import math
 
 import pytest
@@ -266,3 +267,36 @@ def test_std_head_starts_state_independent_then_varies_with_the_state():
     torch.testing.assert_close(plain.dist(ego, nodes, edges, mask)[1], plain.log_std.expand(4, 5, 3))
     with pytest.raises(ValueError, match="std_head"):
         ModelConfig(memory=8, std_head=True)
+
+
+def test_progress_memory_steps_as_it_unrolls_and_feeds_the_stall_test():
+    """progress_steps k: the state carries the last k target distances after the GRU's, so step() and
+    unroll() agree over a sequence longer than k, and the input is d(t-k) - d(t): zero while the UAV
+    stays put, positive when it closes in."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, progress_steps=3)
+    actor = build_actor(cfg)
+    assert actor.hidden == 19 and actor.initial_state(2, 5).shape == (2, 5, 19)
+    with torch.no_grad():  # make the progress input matter
+        actor.head[0].weight[:, -1].fill_(3.0)
+    t, b, n, k = 8, 2, 5, 13
+    ego, nodes, edges = torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7)
+    mask = torch.rand(t, b, n, k) < 0.6
+    h, means = actor.initial_state(b, n), []
+    for i in range(t):
+        m, h = actor.step(ego[i], nodes[i], edges[i], mask[i], h)
+        means.append(m)
+    torch.testing.assert_close(torch.stack(means), actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
+    d = ego[..., :3].norm(dim=-1)
+    torch.testing.assert_close(h[..., 16:], d[-3:].permute(1, 2, 0))  # the last three distances, oldest first
+    blind = copy.deepcopy(actor)  # the same actor with its progress weights at zero
+    with torch.no_grad():
+        blind.head[0].weight[:, -1] = 0.0
+        blind.gru.weight_ih_l0[:, -1] = 0.0
+    still = ego[:1].expand(t, b, n, 6).contiguous()  # the same distance every step: progress 0
+    torch.testing.assert_close(actor.unroll(still, nodes, edges, mask), blind.unroll(still, nodes, edges, mask))
+    closing = still.clone()
+    closing[..., :3] *= torch.linspace(1.0, 0.5, t)[:, None, None, None]
+    assert (actor.unroll(closing, nodes, edges, mask) - blind.unroll(closing, nodes, edges, mask)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="progress_steps"):
+        ModelConfig(progress_steps=3)

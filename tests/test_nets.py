@@ -202,19 +202,30 @@ def test_entity_encoder_reads_every_slot_in_the_egos_frame():
     assert not torch.allclose(out[0, 0], out[0, 1])
 
 
+def _random_sequence(t: int, b: int, n: int):
+    """(ego, nodes, edges, mask) of a random (T, B, N, ...) observation sequence."""
+    return (torch.randn(t, b, n, 6), torch.randn(t, b, n, K, 14), torch.randn(t, b, n, K, 7),
+            torch.rand(t, b, n, K) < 0.6)
+
+
+def _step_through(actor, ego, nodes, edges, mask):
+    """A recurrent actor's means (T, B, N, 3) stepped from a zero state, and its last state."""
+    h, means = actor.initial_state(*ego.shape[1:3]), []
+    for i in range(ego.shape[0]):
+        m, h = actor.step(ego[i], nodes[i], edges[i], mask[i], h)
+        means.append(m)
+    return torch.stack(means), h
+
+
 def test_the_gru_actor_steps_as_it_unrolls_and_validates_memory():
     """GraphActor with memory: step-by-step from a zero state equals unroll over the sequence; mean() is
     refused (it would fly the zero-state step); memory is a width >= 0 for the graph actors only."""
     torch.manual_seed(0)
     actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16))
-    t, b, n, k = 6, 2, 5, 13
-    ego, nodes, edges = torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7)
-    mask = torch.rand(t, b, n, k) < 0.6
-    h, means = actor.initial_state(b, n), []
-    for i in range(t):
-        m, h = actor.step(ego[i], nodes[i], edges[i], mask[i], h)
-        means.append(m)
-    torch.testing.assert_close(torch.stack(means), actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
+    b, n = 2, 5
+    ego, nodes, edges, mask = _random_sequence(6, b, n)
+    means, _ = _step_through(actor, ego, nodes, edges, mask)
+    torch.testing.assert_close(means, actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
     assert (means[-1] - actor.step(ego[-1], nodes[-1], edges[-1], mask[-1], actor.initial_state(b, n))[0]).abs().max() > 1e-4
     with pytest.raises(RuntimeError, match="recurrent"):
         actor.mean(ego[0], nodes[0], edges[0], mask[0])
@@ -279,14 +290,10 @@ def test_progress_memory_steps_as_it_unrolls_and_feeds_the_stall_test():
     assert actor.hidden == 19 and actor.initial_state(2, 5).shape == (2, 5, 19)
     with torch.no_grad():  # make the progress input matter
         actor.head[0].weight[:, -1].fill_(3.0)
-    t, b, n, k = 8, 2, 5, 13
-    ego, nodes, edges = torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7)
-    mask = torch.rand(t, b, n, k) < 0.6
-    h, means = actor.initial_state(b, n), []
-    for i in range(t):
-        m, h = actor.step(ego[i], nodes[i], edges[i], mask[i], h)
-        means.append(m)
-    torch.testing.assert_close(torch.stack(means), actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
+    t, b, n = 8, 2, 5
+    ego, nodes, edges, mask = _random_sequence(t, b, n)
+    means, h = _step_through(actor, ego, nodes, edges, mask)
+    torch.testing.assert_close(means, actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
     d = ego[..., :3].norm(dim=-1)
     torch.testing.assert_close(h[..., 16:], d[-3:].permute(1, 2, 0))  # the last three distances, oldest first
     blind = copy.deepcopy(actor)  # the same actor with its progress weights at zero

@@ -72,6 +72,11 @@ RUNGS = {
     "hard": ("hard", {}),
 }
 ENCODER = {"hidden": 64, "heads": 4, "log_std_init": -0.5, "entity_mlp": 64, "head_ego": True}
+FROM_DISTILLED = {  # the shipped feed-forward student's network, 2 DAgger rounds on the rung, then PPO
+    "model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
+    "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
+    "ppo_critic_warmup_updates": 5,
+}
 VARIANTS = {
     "paper": {},
     "entropy": {"ppo_ent_coef": 0.01},
@@ -90,12 +95,8 @@ VARIANTS = {
     "gamma095": {"model": ENCODER, "ppo_gamma": 0.95},
     "stdhead": {"model": {**ENCODER, "std_head": True}},
     "dagger": {"model": ENCODER, "distill": {"rounds": 10}, "ppo_critic_warmup_updates": 5},
-    "from-distilled": {"model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
-                       "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
-                       "ppo_critic_warmup_updates": 5},
-    "from-distilled-lr3e-5": {"model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
-                              "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
-                              "ppo_critic_warmup_updates": 5, "ppo_lr": 3e-5},
+    "from-distilled": FROM_DISTILLED,
+    "from-distilled-lr3e-5": {**FROM_DISTILLED, "ppo_lr": 3e-5},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

@@ -67,6 +67,7 @@ class PPOConfig:
     huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
     critic_warmup_updates: int = 0  # the run's first PPO updates train the critic only (fine-tuning a policy)
     noise_correlation: float = 0.0  # rho of the exploration noise's AR(1) process per UAV and axis (0: white)
+    collision_terminal: bool = False  # a UAV's collision event ends its return (no bootstrap across it)
 
 
 @dataclass(frozen=True)
@@ -265,7 +266,7 @@ class Rollout:
     values: torch.Tensor  # [T, B, N] V(s_t), raw units
     next_values: torch.Tensor  # [T, B, N] V(s_{t+1}) (final observation at episode ends), raw units
     rewards: torch.Tensor  # [T, B, N]
-    ends: torch.Tensor  # [T, B] episode ended after step t
+    ends: torch.Tensor  # [T, B] episode ended after step t, or [T, B, N] where collision_terminal cut returns
     starts: torch.Tensor  # [T, B] episode started at step t (recurrent state reset before it)
     actor_h0: torch.Tensor | None  # [B, N, d] recurrent state at t = 0
     critic_h0: torch.Tensor | None
@@ -364,6 +365,7 @@ class Trainer:
         actions = torch.empty(t_len, b, n, 3)
         log_probs, values, next_values, rewards = (torch.empty(t_len, b, n) for _ in range(4))
         ends, starts = torch.empty(t_len, b, dtype=torch.bool), torch.empty(t_len, b, dtype=torch.bool)
+        crashed = torch.empty(t_len, b, n, dtype=torch.bool)
         actor_h0 = critic_h0 = None
         if self.recurrent:  # the state before step 0; masked by starts[0] like every other step
             actor_h0 = self.actor_h.clone()
@@ -393,6 +395,7 @@ class Trainer:
             self.obs = to_torch(obs_np)
             rewards[t] = torch.from_numpy(reward.astype(np.float32))
             ends[t] = self.prev_done = torch.from_numpy(done)
+            crashed[t] = torch.from_numpy(info.collision_events > 0)
             if done.any():
                 final_value, _ = self._value(to_torch(info.final_observation), self.critic_h)
                 next_values[t] = final_value  # used only where ends[t]; see below
@@ -401,6 +404,9 @@ class Trainer:
         boot, _ = self._value(self.obs, self.critic_h)
         following = torch.cat([values[1:], boot[None]])
         next_values = torch.where(ends[..., None], next_values, following)
+        if cfg.ppo.collision_terminal:  # the learner's return stops at a crash; the flight itself goes on
+            next_values = torch.where(crashed, torch.zeros_like(next_values), next_values)
+            ends = ends[..., None] | crashed
         return Rollout(store, actions, log_probs, values, next_values, rewards, ends, starts,
                        actor_h0, critic_h0, episodes)
 

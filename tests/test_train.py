@@ -210,3 +210,25 @@ def test_noise_correlation_outside_0_1_is_a_config_error(rho):
 
     with pytest.raises(ConfigError, match="noise_correlation"):
         _cfg(ppo_noise_correlation=rho)
+
+
+def test_collision_terminal_cuts_a_uavs_return_at_its_crash_and_nothing_else(tmp_path):
+    """[ppo] collision_terminal: the same rollout, but a UAV's collision event ends its return there (the
+    step's next value is 0 and no advantage flows back across it); other UAVs and steps are untouched."""
+    kw = dict(total_steps=1000, num_envs=4, scene_pool=4, scenario_overrides={})
+    rollouts = []
+    for flag in (False, True):
+        cfg = load_train_config("ec-informappo", (Stage("hard"),), rollout_steps=250, checkpoint_every_steps=10**9,
+                                seed=3, pool_refresh=0.0, ppo_collision_terminal=flag, **kw)
+        t = Trainer(cfg, tmp_path / str(flag), progress=False, tensorboard=False, log=lambda s: None)
+        t._open_env(0)
+        rollouts.append(t.collect())
+        t.close()
+    plain, cut = rollouts
+    assert torch.equal(plain.actions, cut.actions) and torch.equal(plain.rewards, cut.rewards)
+    assert plain.ends.shape == (250, 4) and cut.ends.shape == (250, 4, 5)
+    crashed = cut.ends & ~plain.ends[..., None]
+    assert crashed.sum() >= 3, "the hard scenes under exploration noise should see some crashes"
+    assert (plain.rewards[crashed] <= -100 + 20).all()  # each cut step carries a collision's -100
+    assert torch.all(cut.next_values[crashed] == 0)
+    assert torch.equal(cut.next_values[~crashed], plain.next_values[~crashed])

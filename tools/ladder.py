@@ -39,6 +39,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     from-distilled  the same question from a policy that does avoid: the shipped feed-forward student
              (models/policies/ec_informappo_distilled_ff.pt, 900k steps, counted), 2 DAgger rounds on the
              rung, then PPO; --steps must exceed 940k; from-distilled-lr3e-5 with a tenth of the paper's lr
+    crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
+             there; the flight goes on): a crash then costs -100 and everything the flight would still have
+             earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
@@ -97,6 +100,9 @@ VARIANTS = {
     "dagger": {"model": ENCODER, "distill": {"rounds": 10}, "ppo_critic_warmup_updates": 5},
     "from-distilled": FROM_DISTILLED,
     "from-distilled-lr3e-5": {**FROM_DISTILLED, "ppo_lr": 3e-5},
+    "crash-end": {"model": ENCODER, "ppo_collision_terminal": True},
+    "from-distilled-crash-end": {**FROM_DISTILLED, "ppo_collision_terminal": True},
+    "from-distilled-lr3e-5-crash-end": {**FROM_DISTILLED, "ppo_lr": 3e-5, "ppo_collision_terminal": True},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

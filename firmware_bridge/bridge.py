@@ -46,6 +46,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,7 +58,7 @@ from firmware_bridge.frames import VehicleFrame
 from firmware_bridge.link import LinkError, MavLink, mavlink_dialect, read_signing_key
 from firmware_bridge.setpoints import (TYPE_MASK_ACCEL, TYPE_MASK_POSITION, TYPE_MASK_REFERENCE,  # noqa: F401
                                        TYPE_MASK_VEL_ACCEL, TYPE_MASK_VELOCITY, Setpoint, SetpointBuilder,
-                                       position_hold, velocity_hold)
+                                       fence_stop, position_hold, velocity_hold)
 from firmware_bridge.timebase import ScaledClock, clock_for
 from flightgnn.config import WorldConfig, load_world
 from flightgnn.geometry import NUM_WALLS
@@ -73,6 +74,9 @@ PX4_MODES = {"BRAKE": (4, 3), "LOITER": (4, 3), "LAND": (4, 6)}  # (main, sub): 
 PX4_OFFBOARD_MAIN = 6
 _MSG_LOCAL_POSITION_NED = 32
 _OUT_OF_ORDER_MS = 10_000  # a sample this much older than the last one means the autopilot rebooted
+_BRAKE_RELEASE_M_S = 0.1  # the fence brake lets an axis go once it moves outward slower than this
+_ACCEL_WINDOW_MS = 100  # the vehicle's acceleration: its velocity change over at least this long ...
+_ACCEL_STALE_MS = 500  # ... from a sample no older than this (else it is taken as 0)
 
 
 class BridgeError(RuntimeError):
@@ -130,6 +134,9 @@ class VehicleState:
     last_statustext: str = ""
     in_control: bool = False  # in the control mode (and armed, when arming is ours) at the last step
     braking: bool = False  # the fence brake was on at the last step
+    brake_axes: np.ndarray = field(default_factory=lambda: np.zeros(3, bool))  # ... on these axes
+    accel_enu_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))  # from the telemetry's velocities
+    velocity_history: deque = field(default_factory=deque)  # (time_boot_ms, ENU velocity) of the last samples
     watch: safety.HoldWatch | None = None
     escalated_to: str | None = None
     escalation_sent_s: float = -math.inf
@@ -183,6 +190,7 @@ class Bridge:
         c = config
         self.safety = safety.SafetyConfig(
             stop_delay_s=c.fence_stop_delay_s, stop_decel_m_s2=c.fence_stop_decel_m_s2,
+            stop_lag_s=c.fence_stop_lag_s, brake_margin_m=c.fence_brake_margin_m,
             recover_margin_m=c.fence_recover_margin_m, resume_margin_m=c.fence_resume_margin_m,
             speed_margin_m_s=c.speed_margin_m_s, escalate_after_s=c.hold_escalate_s, slow_m_s=c.hold_slow_m_s,
             final_mode=c.escalate_mode)
@@ -389,6 +397,7 @@ class Bridge:
         v.pos_enu_m = v.frame.position_to_sim(v.pos_ned_m)
         v.vel_enu_m_s = v.frame.vector_to_sim(np.array(values[3:]))
         v.sample_rx_s, v.sample_rx_wall, v.fresh = now, time.perf_counter(), True
+        v.accel_enu_m_s2 = _measured_accel(v.velocity_history, t, v.vel_enu_m_s)
 
     def _ack(self, v: VehicleState, ack, now: float) -> None:
         if ack.target_system not in (0, v.cfg.source_system) or \
@@ -639,6 +648,8 @@ class Bridge:
             reasons[i] = reasons[i] or policy_error or (None if np.all(np.isfinite(accel[i])) else "policy_nan")
             if reasons[i] is None:
                 accel[i] = self._fence_brake(v, pos[i], vel[i], accel[i])
+            else:
+                v.braking, v.brake_axes = False, np.zeros(3, bool)
         active = np.array([r is None for r in reasons])
         for i, v in enumerate(self.vehicles):
             was_held = v.hold_reason is not None
@@ -650,7 +661,10 @@ class Bridge:
         latencies: list = []
         for i, v in enumerate(self.vehicles):
             reason = reasons[i]
-            if reason is None:
+            if reason is None and v.braking:
+                self._send(v, fence_stop(control[i], vel[i], v.brake_axes))
+                self.setpoints.invalidate(i)  # the reference restarts from the vehicle once it is free
+            elif reason is None:
                 self._send(v, control[i])
             elif reason != "not_in_control_mode":
                 self._send(v, self._hold_setpoint(v, reason))
@@ -678,7 +692,8 @@ class Bridge:
         """Brake where the measured stopping distance would carry the vehicle, or the reference it is
         tracking (reference mode: the vehicle lags it and will get there), through the fence."""
         a_max = self.world.uav.accel_max_m_s2
-        braked, axes = safety.fence_brake(pos, vel, accel, self.fence_lo, self.fence_hi, a_max, self.safety)
+        braked, axes = safety.fence_brake(pos, vel, accel, self.fence_lo, self.fence_hi, a_max, self.safety,
+                                          measured_accel=v.accel_enu_m_s2)
         i = self.vehicles.index(v)
         ref = self.setpoints.reference
         if self.config.setpoint_mode == "reference" and ref.valid[i]:
@@ -686,11 +701,16 @@ class Bridge:
                                                       self.fence_hi, a_max, self.safety)
             braked = np.where(axes_ref & ~axes, braked_ref, braked)
             axes = axes | axes_ref
+        # a braked axis stays braked while the vehicle still moves towards its nearer fence (no chatter)
+        outward = np.where(pos > 0.5 * (self.fence_lo + self.fence_hi), vel, -vel)
+        latched = v.brake_axes & ~axes & (outward > _BRAKE_RELEASE_M_S)
+        braked = np.where(latched, np.where(outward == vel, -a_max, a_max), braked)
+        axes = axes | latched
         if axes.any() and not v.braking:
             v.counters["fence_brakes"] += 1
             self._emit("fence_brake", vehicle=v.cfg.name, axes="".join(a for a, on in zip("xyz", axes) if on),
                        pos_enu_m=pos.round(3).tolist(), vel_enu_m_s=vel.round(3).tolist())
-        v.braking = bool(axes.any())
+        v.braking, v.brake_axes = bool(axes.any()), axes
         return braked
 
     def _hold_setpoint(self, v: VehicleState, reason: str) -> Setpoint:
@@ -848,6 +868,22 @@ class Bridge:
         log.log(level, "%s %s", event, " ".join(f"{k}={v}" for k, v in fields.items()))
         if self._flight_log is not None:
             self._flight_log.write("event", event=event, t_s=round(self.clock.now(), 4), **fields)
+
+
+def _measured_accel(history: deque, t_ms: int, vel: np.ndarray) -> np.ndarray:
+    """ENU acceleration from the velocity change since the newest sample at least _ACCEL_WINDOW_MS older
+    (a longer baseline than one telemetry period, so the EKF's small steps do not dominate); `history`
+    keeps the samples it still needs."""
+    history.append((t_ms, vel))
+    while len(history) > 2 and t_ms - history[1][0] >= _ACCEL_WINDOW_MS:
+        history.popleft()
+    t0, v0 = history[0]
+    if not _ACCEL_WINDOW_MS <= t_ms - t0 <= _ACCEL_STALE_MS:
+        if t_ms - t0 > _ACCEL_STALE_MS:
+            history.clear()
+            history.append((t_ms, vel))
+        return np.zeros(3)
+    return (vel - v0) / ((t_ms - t0) * 1e-3)
 
 
 def run_bridge(config: BridgeConfig, install_signal_handlers: bool = True) -> BridgeReport:

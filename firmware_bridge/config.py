@@ -73,6 +73,8 @@ class BridgeConfig:
     reference_max_velocity_error_m_s: float = 1.0
     fence_stop_delay_s: float = 0.485  # stopping distance v·delay + v²/(2·decel) (SITL zero-velocity holds)
     fence_stop_decel_m_s2: float = 3.03
+    fence_brake_margin_m: float = 0.1  # brake where the stopping point comes this close to the fence
+    fence_stop_lag_s: float = 0.26  # ... plus a·lag·delay for a vehicle still accelerating outward at a
     fence_recover_margin_m: float = 1.0  # geofence recovery target this far inside the fence
     fence_resume_margin_m: float = 0.1  # the policy resumes once this far inside
     speed_margin_m_s: float = 0.5  # speed clamp: terminal speed a_max/k + this, per axis
@@ -144,6 +146,8 @@ _BRIDGE_FIELDS = {  # name -> (kind, rule, check)
     "reference_max_velocity_error_m_s": ("number", "a number > 0", lambda v: v > 0),
     "fence_stop_delay_s": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_stop_decel_m_s2": ("number", "a number > 0", lambda v: v > 0),
+    "fence_stop_lag_s": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_brake_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_recover_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_resume_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "speed_margin_m_s": ("number", "a number >= 0", lambda v: v >= 0),

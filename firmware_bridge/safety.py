@@ -5,8 +5,17 @@ All in the simulation ENU frame, per vehicle, pure functions and one small state
 - **Fence braking** from the stopping distance: a vehicle moving outward at v (per axis) needs
   d(v) = v·t_stop + v²/(2·a_stop) to stop (t_stop, a_stop fitted to the zero-velocity holds measured on
   ArduCopter SITL: 0.68 m from 1 m/s, 1.60 m from 2, 2.95 m from 3 → t_stop 0.485 s, a_stop 3.03 m/s²);
-  where p + d(v) would cross the fence the policy's outward acceleration on that axis becomes full
-  braking (a_max inward).
+  those holds began at a steady speed; a vehicle still accelerating outward at a > 0 goes on doing so
+  through its response lag τ (0.26 s, the response model's fit), which adds a·τ·t_stop: within 0.1 m of
+  what the fitted ArduCopter model does from 0.3–1.5 m/s and 0.5–3 m/s² (tests/test_bridge_safety.py). A
+  measured deceleration is not trusted to last. The brake starts where p + d comes within `brake_margin`
+  (0.1 m) of the fence: a hold's last centimetres are slow (the square-root law), and the brake is
+  decided at 20 Hz. Vertically (no SITL holds) the same law with the fitted
+  model's own zero-velocity holds: t_stop 0.62 s, a_stop 3.2 m/s², τ 0.24 s. Where p + d would cross the fence the policy's outward
+  acceleration on that axis becomes full braking (a_max inward), and the bridge sends that axis a
+  zero-velocity target (`setpoints.fence_stop`) — the hold those distances were measured with, which
+  re-initialises ArduCopter's controller from the measured state; braking through an acceleration
+  setpoint instead turns the controller's outward acceleration at its jerk limit, ~0.5 s more outward.
 - **Geofence recovery**: outside the fence the vehicle is sent a position target at the nearest point
   inside by `recover_margin`; the policy takes over again once the vehicle is inside by `resume_margin`.
 - **Speed clamp**: the model's terminal speed a_max/k per axis plus a margin. Setpoint velocities are
@@ -28,6 +37,11 @@ import numpy as np
 class SafetyConfig:
     stop_delay_s: float = 0.485  # stopping distance d(v) = v·stop_delay + v²/(2·stop_decel)
     stop_decel_m_s2: float = 3.03
+    stop_lag_s: float = 0.26  # how long the vehicle's own acceleration lasts on (response model's lag_xy)
+    brake_margin_m: float = 0.1  # brake where the stopping point comes this close to the fence
+    stop_delay_z_s: float = 0.62  # vertically (no SITL holds): the fitted response model's zero-velocity holds
+    stop_decel_z_m_s2: float = 3.2
+    stop_lag_z_s: float = 0.24
     recover_margin_m: float = 1.0  # recovery target this far inside the fence
     resume_margin_m: float = 0.1  # the policy resumes once this far inside
     speed_margin_m_s: float = 0.5  # speed clamp = terminal speed a_max/k + this, per axis
@@ -39,10 +53,17 @@ class SafetyConfig:
 ESCALATION_MODES = ("LAND", "LOITER")
 
 
-def stopping_distance_m(speed_m_s: np.ndarray, cfg: SafetyConfig) -> np.ndarray:
-    """Distance to stop from `speed_m_s` (>= 0) under a hold, as measured on ArduCopter SITL."""
+def stopping_distance_m(speed_m_s: np.ndarray, cfg: SafetyConfig, accel_m_s2: np.ndarray | float = 0.0,
+                        vertical: np.ndarray | bool = False) -> np.ndarray:
+    """Distance to stop from `speed_m_s` (>= 0) under a hold, as measured on ArduCopter SITL, for a vehicle
+    accelerating at `accel_m_s2` along its motion (only > 0 counts) until the hold takes effect;
+    `vertical` (per element) uses the vertical parameters."""
     v = np.maximum(np.asarray(speed_m_s, np.float64), 0.0)
-    return v * cfg.stop_delay_s + v * v / (2.0 * cfg.stop_decel_m_s2)
+    a = np.maximum(np.asarray(accel_m_s2, np.float64), 0.0)
+    t = np.where(vertical, cfg.stop_delay_z_s, cfg.stop_delay_s)
+    decel = np.where(vertical, cfg.stop_decel_z_m_s2, cfg.stop_decel_m_s2)
+    lag = np.where(vertical, cfg.stop_lag_z_s, cfg.stop_lag_s)
+    return v * t + v * v / (2.0 * decel) + a * lag * t
 
 
 def outside_m(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -60,11 +81,16 @@ def recovery_point(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: floa
 
 
 def fence_brake(pos: np.ndarray, vel: np.ndarray, accel: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                accel_max: float, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(3,) accel with full braking on the axes whose stopping point lies beyond the fence; and those axes."""
-    stop = stopping_distance_m(np.abs(vel), cfg)
-    out_high = (vel > 0) & (pos + stop > hi)
-    out_low = (vel < 0) & (pos - stop < lo)
+                accel_max: float, cfg: SafetyConfig, measured_accel: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) accel with full braking on the axes whose stopping point lies beyond the fence; and those axes.
+
+    `measured_accel` (3,): the vehicle's own acceleration, which carries it further where it points along
+    the motion (None: a steady speed)."""
+    along = np.zeros(3) if measured_accel is None else measured_accel * np.sign(vel)
+    stop = stopping_distance_m(np.abs(vel), cfg, along, vertical=np.array([False, False, True]))
+    out_high = (vel > 0) & (pos + stop + cfg.brake_margin_m > hi)
+    out_low = (vel < 0) & (pos - stop - cfg.brake_margin_m < lo)
     accel = np.where(out_high, -accel_max, accel)
     accel = np.where(out_low, accel_max, accel)
     return accel, out_high | out_low

@@ -12,6 +12,7 @@ far past the model's terminal speed. Each mode therefore sends what the model it
 | velaccel | 0x0C07 | velocity, acceleration | VelAccel |
 | hold: velocity | 0x0DC7 | velocity (zero) | VelAccel |
 | hold: position, geofence recovery | 0x0DF8 | position | Pos |
+| fence brake | 0x0C07 | velocity, acceleration (zero on the braked axes) | VelAccel |
 
 (type_mask bits set = field ignored: 0x007 position, 0x038 velocity, 0x1C0 acceleration, 0x200 force,
 0x400 yaw, 0x800 yaw rate; yaw and yaw rate are always ignored, the force bit never set.)
@@ -63,6 +64,17 @@ def velocity_hold() -> Setpoint:
 
 def position_hold(pos_enu_m: np.ndarray) -> Setpoint:
     return Setpoint(TYPE_MASK_POSITION, pos_enu_m=np.asarray(pos_enu_m, np.float64))
+
+
+def fence_stop(control: Setpoint, vel_enu_m_s: np.ndarray, axes: np.ndarray) -> Setpoint:
+    """The fence brake's setpoint: VelAccel (0x0C07) with zero velocity and acceleration on the braked
+    `axes` — per axis the zero-velocity hold whose stopping distances the brake uses — and on the others
+    the control setpoint's velocity (the measured one where it has none) and acceleration."""
+    vel = np.array(vel_enu_m_s if control.vel_enu_m_s is None else control.vel_enu_m_s, np.float64)
+    acc = np.zeros(3) if control.accel_enu_m_s2 is None else np.array(control.accel_enu_m_s2, np.float64)
+    axes = np.asarray(axes, bool)
+    vel[axes], acc[axes] = 0.0, 0.0
+    return Setpoint(TYPE_MASK_VEL_ACCEL, vel_enu_m_s=vel, accel_enu_m_s2=acc)
 
 
 class SetpointBuilder:

@@ -102,24 +102,102 @@ def test_reference_velocity_is_clamped_to_the_speed_limit(world):
 
 
 def test_fence_brakes_at_the_measured_stopping_distance():
-    """At 2 m/s towards the fence the brake starts 1.63 m out (SITL: 1.60 m to stop), not one step ahead."""
+    """At 2 m/s towards the fence the brake starts 1.63 m (+ the 0.1 m margin) out (SITL: 1.60 m to stop),
+    not one step ahead; further out where the vehicle is still accelerating outward."""
     cfg = safety.SafetyConfig()
     lo, hi = np.full(3, -3.85), np.full(3, 3.85)
     d2 = float(safety.stopping_distance_m(2.0, cfg))
     assert d2 == pytest.approx(1.60, abs=0.05)
     vel, accel = np.array([2.0, -0.5, 0.0]), np.array([3.0, 1.0, 0.0])
-    far = np.array([hi[0] - d2 - 0.02, 0.0, 2.0])
-    near = np.array([hi[0] - d2 + 0.02, 0.0, 2.0])
+    edge = hi[0] - d2 - cfg.brake_margin_m
+    far, near = np.array([edge - 0.02, 0.0, 2.0]), np.array([edge + 0.02, 0.0, 2.0])
     a_far, axes_far = safety.fence_brake(far, vel, accel, lo, hi, 3.0, cfg)
     a_near, axes_near = safety.fence_brake(near, vel, accel, lo, hi, 3.0, cfg)
     np.testing.assert_array_equal(a_far, accel)
     assert not axes_far.any()
     np.testing.assert_array_equal(a_near, [-3.0, 1.0, 0.0])  # full braking on x only
     assert axes_near.tolist() == [True, False, False]
+    speeding_up = safety.fence_brake(far, vel, accel, lo, hi, 3.0, cfg, measured_accel=np.array([2.0, 0.0, 0.0]))
+    assert speeding_up[1].tolist() == [True, False, False]  # 2 m/s² outward: ~0.25 m more to stop
+    slowing = safety.fence_brake(far, vel, accel, lo, hi, 3.0, cfg, measured_accel=np.array([-2.0, 0.0, 0.0]))
+    assert not slowing[1].any()  # a deceleration is not counted on
     low = np.array([0.0, lo[1] + 0.05, 2.0])  # moving towards the low fence at 0.5 m/s: 0.28 m to stop
     assert safety.fence_brake(low, vel, accel, lo, hi, 3.0, cfg)[0][1] == 3.0
     np.testing.assert_allclose(safety.recovery_point(np.array([4.2, 0.0, -3.9]), lo, hi, 0.3), [3.55, 0.0, -3.55])
     assert safety.outside_m(np.array([4.2, 0.0, 1.0]), lo, hi) == pytest.approx(0.35)
+
+
+def _model_hold_distance(axis: int, speed: float, accel: float) -> tuple[float, float, float]:
+    """Fly the fitted ArduCopter response along `axis` at `speed` (still accelerating at `accel`, or
+    cruising when 0), then a zero-velocity VelAccel target: (speed, its acceleration, distance to stop)."""
+    from flightgnn.vehicle_model import ACCEL, VELACCEL, ArduCopterResponse
+
+    dt, e = 0.0025, np.eye(3)[axis][None]
+    r, w = ArduCopterResponse((1,), dt), np.array([True])
+    pos, vel = np.zeros((1, 3)), np.zeros((1, 3))
+
+    def fly(seconds, until=None):
+        nonlocal pos, vel
+        for _ in range(int(seconds / dt)):
+            acc = r.step(pos, vel)
+            pos, vel = pos + vel * dt + 0.5 * acc * dt * dt, vel + acc * dt
+            if until is not None and until(vel[0, axis]):
+                return
+
+    r.reset(w, pos, vel)
+    r.command(w, ACCEL, pos, vel, a_cmd=e * (accel or 1.0))
+    fly(10.0, until=lambda v: v >= speed)
+    if accel == 0.0:
+        r.command(w, VELACCEL, pos, vel, v_cmd=e * speed)
+        fly(3.0)
+    v0, a0, x0 = float(vel[0, axis]), float(r.accel[0, axis]), float(pos[0, axis])
+    r.command(w, VELACCEL, pos, vel, v_cmd=np.zeros((1, 3)))
+    fly(6.0, until=lambda v: v <= 0.0)
+    return v0, a0, float(pos[0, axis]) - x0
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_stopping_distance_matches_the_fitted_response_model(axis):
+    """The brake's stopping law against the ArduCopter response fitted to the SITL traces: a zero-velocity
+    hold from cruise and from still accelerating outward, horizontally and vertically — never short by
+    more than 5 cm (the 0.1 m brake margin covers that; the SITL holds themselves are 0.68 / 1.60 m from
+    1 / 2 m/s against the law's 0.65 / 1.63), never more than 0.2 m long."""
+    cfg = safety.SafetyConfig()
+    for speed, accel in [(0.5, 0.0), (1.0, 0.0), (2.0, 0.0), (0.3, 0.6), (0.8, 1.5), (1.5, 2.5)]:
+        v, a, d = _model_hold_distance(axis, speed, accel)
+        law = float(safety.stopping_distance_m(v, cfg, a, vertical=axis == 2))
+        assert d - 0.05 <= law <= d + 0.2, (axis, v, a, d, law)
+
+
+def test_the_fence_stop_zeroes_the_braked_axes_of_the_control_setpoint():
+    from firmware_bridge.setpoints import TYPE_MASK_REFERENCE, TYPE_MASK_VEL_ACCEL, Setpoint, fence_stop
+
+    ref = Setpoint(TYPE_MASK_REFERENCE, np.ones(3), np.array([0.5, -1.2, 0.3]), np.array([1.0, 2.0, -0.5]))
+    sp = fence_stop(ref, np.zeros(3), np.array([False, True, False]))
+    assert sp.type_mask == TYPE_MASK_VEL_ACCEL and sp.pos_enu_m is None
+    assert _used(sp.type_mask) == {"position": False, "velocity": True, "accel": True}
+    np.testing.assert_array_equal(sp.vel_enu_m_s, [0.5, 0.0, 0.3])
+    np.testing.assert_array_equal(sp.accel_enu_m_s2, [1.0, 0.0, -0.5])
+    accel_only = fence_stop(Setpoint(0x0C3F, accel_enu_m_s2=np.array([1.0, 1.0, 1.0])), np.array([0.2, 0.9, 0.0]),
+                            np.array([True, False, False]))  # accel mode: the measured velocity elsewhere
+    np.testing.assert_array_equal(accel_only.vel_enu_m_s, [0.0, 0.9, 0.0])
+    np.testing.assert_array_equal(accel_only.accel_enu_m_s2, [0.0, 1.0, 1.0])
+
+
+def test_measured_acceleration_uses_a_baseline_of_at_least_100_ms():
+    from collections import deque
+
+    from firmware_bridge.bridge import _measured_accel
+
+    history = deque()
+    rng = np.random.default_rng(0)
+    for k in range(40):  # 20 Hz telemetry at 1.5 m/s² along x, with EKF-sized noise
+        t_ms = 50 * k
+        a = _measured_accel(history, t_ms, np.array([1.5 * t_ms / 1000, 0.0, 0.0]) + rng.normal(0, 0.005, 3))
+        if k == 0:
+            np.testing.assert_array_equal(a, 0.0)  # no baseline yet
+    assert abs(a[0] - 1.5) < 0.2 and np.all(np.abs(a[1:]) < 0.2) and len(history) <= 4
+    np.testing.assert_array_equal(_measured_accel(history, 50 * 40 + 2000, np.zeros(3)), 0.0)  # a gap: stale
 
 
 def test_a_hold_without_progress_escalates_brake_then_the_final_mode():

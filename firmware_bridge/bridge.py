@@ -510,8 +510,9 @@ class Bridge:
         elif v.phase is Phase.TAKEOFF:
             self._set_phase(v, Phase.CLIMB, now)
         elif v.phase is Phase.CLIMB:
-            if v.cfg.takeoff_alt_m is None or -v.pos_ned_m[2] >= v.cfg.takeoff_alt_m - cfg.takeoff_tolerance_m:
-                self._set_phase(v, Phase.READY, now)
+            if v.cfg.takeoff_alt_m is None or (abs(-v.pos_ned_m[2] - v.cfg.takeoff_alt_m) <= cfg.takeoff_tolerance_m
+                                               and np.linalg.norm(v.vel_enu_m_s) <= cfg.takeoff_settle_speed_m_s):
+                self._set_phase(v, Phase.READY, now)  # at the altitude and at rest: where the policy was trained to start
 
     def _request_mode(self, v: VehicleState, now: float) -> None:
         m = self._m

@@ -67,6 +67,7 @@ class BridgeConfig:
     arm: bool = True
     takeoff: bool = True
     takeoff_tolerance_m: float = 0.15
+    takeoff_settle_speed_m_s: float = 0.1  # ... and moving slower than this: the policy starts from rest
     hold: str = "velocity"
     geofence_margin_m: float = 0.05
     reference_max_position_error_m: float = 0.5  # reference mode: re-anchor beyond these
@@ -140,6 +141,7 @@ _BRIDGE_FIELDS = {  # name -> (kind, rule, check)
     "arm": ("bool", "true or false", None),
     "takeoff": ("bool", "true or false", None),
     "takeoff_tolerance_m": ("number", "a number > 0", lambda v: v > 0),
+    "takeoff_settle_speed_m_s": ("number", "a number > 0", lambda v: v > 0),
     "hold": ("string", f"one of {list(HOLD_MODES)}", lambda v: v in HOLD_MODES),
     "geofence_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "reference_max_position_error_m": ("number", "a number > 0", lambda v: v > 0),

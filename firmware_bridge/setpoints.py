@@ -12,7 +12,7 @@ far past the model's terminal speed. Each mode therefore sends what the model it
 | velaccel | 0x0C07 | velocity, acceleration | VelAccel |
 | hold: velocity | 0x0DC7 | velocity (zero) | VelAccel |
 | hold: position, geofence recovery | 0x0DF8 | position | Pos |
-| fence brake | 0x0C07 | velocity, acceleration (zero on the braked axes) | VelAccel |
+| fence brake | 0x0C07 | velocity, acceleration (zero on the braked axes; see `fence_stop`) | VelAccel |
 
 (type_mask bits set = field ignored: 0x007 position, 0x038 velocity, 0x1C0 acceleration, 0x200 force,
 0x400 yaw, 0x800 yaw rate; yaw and yaw rate are always ignored, the force bit never set.)
@@ -45,6 +45,7 @@ TYPE_MASK_ACCEL = 0x0C3F  # ignore position, velocity, yaw, yaw rate: accelerati
 TYPE_MASK_VEL_ACCEL = 0x0C07  # ignore position, yaw, yaw rate
 TYPE_MASK_VELOCITY = 0x0DC7  # ignore position, acceleration, yaw, yaw rate (the velocity hold)
 TYPE_MASK_POSITION = 0x0DF8  # ignore velocity, acceleration, yaw, yaw rate (the position hold, recovery)
+LATERAL_ACCEL_WHILE_BRAKING = 1.0  # m/s²: what the fence brake leaves the other horizontal axis
 MODE_TYPE_MASKS = {"reference": TYPE_MASK_REFERENCE, "accel": TYPE_MASK_ACCEL, "velaccel": TYPE_MASK_VEL_ACCEL}
 
 
@@ -69,10 +70,18 @@ def position_hold(pos_enu_m: np.ndarray) -> Setpoint:
 def fence_stop(control: Setpoint, vel_enu_m_s: np.ndarray, axes: np.ndarray) -> Setpoint:
     """The fence brake's setpoint: VelAccel (0x0C07) with zero velocity and acceleration on the braked
     `axes` — per axis the zero-velocity hold whose stopping distances the brake uses — and on the others
-    the control setpoint's velocity (the measured one where it has none) and acceleration."""
-    vel = np.array(vel_enu_m_s if control.vel_enu_m_s is None else control.vel_enu_m_s, np.float64)
+    the control setpoint's velocity (the measured one where it has none) and acceleration. Where a
+    horizontal axis brakes, the other horizontal axis's acceleration is clipped to
+    LATERAL_ACCEL_WHILE_BRAKING: ArduCopter limits the horizontal acceleration as a vector, so a full
+    command there would take most of the brake's share (a greedy policy at ±3 m/s² sideways reached the
+    wall through the brake), while none at all stops the sliding along a wall that the policy flies
+    (3 points of success over 20 hard scenes, README)."""
+    measured = np.asarray(vel_enu_m_s, np.float64)
+    vel = np.array(measured if control.vel_enu_m_s is None else control.vel_enu_m_s, np.float64)
     acc = np.zeros(3) if control.accel_enu_m_s2 is None else np.array(control.accel_enu_m_s2, np.float64)
     axes = np.asarray(axes, bool)
+    if axes[:2].any():
+        acc[:2] = np.clip(acc[:2], -LATERAL_ACCEL_WHILE_BRAKING, LATERAL_ACCEL_WHILE_BRAKING)
     vel[axes], acc[axes] = 0.0, 0.0
     return Setpoint(TYPE_MASK_VEL_ACCEL, vel_enu_m_s=vel, accel_enu_m_s2=acc)
 

@@ -170,18 +170,29 @@ def test_stopping_distance_matches_the_fitted_response_model(axis):
 
 
 def test_the_fence_stop_zeroes_the_braked_axes_of_the_control_setpoint():
-    from firmware_bridge.setpoints import TYPE_MASK_REFERENCE, TYPE_MASK_VEL_ACCEL, Setpoint, fence_stop
+    """Braked axes: zero velocity and acceleration (VelAccel). The other horizontal axis keeps the control
+    setpoint's velocity, its acceleration clipped (ArduCopter limits horizontal acceleration as a vector);
+    the vertical axis keeps both unless it brakes itself."""
+    from firmware_bridge.setpoints import (LATERAL_ACCEL_WHILE_BRAKING, TYPE_MASK_REFERENCE, TYPE_MASK_VEL_ACCEL,
+                                           Setpoint, fence_stop)
 
     ref = Setpoint(TYPE_MASK_REFERENCE, np.ones(3), np.array([0.5, -1.2, 0.3]), np.array([1.0, 2.0, -0.5]))
-    sp = fence_stop(ref, np.zeros(3), np.array([False, True, False]))
+    measured = np.array([0.4, -1.1, 0.2])
+    sp = fence_stop(ref, measured, np.array([False, True, False]))
     assert sp.type_mask == TYPE_MASK_VEL_ACCEL and sp.pos_enu_m is None
     assert _used(sp.type_mask) == {"position": False, "velocity": True, "accel": True}
     np.testing.assert_array_equal(sp.vel_enu_m_s, [0.5, 0.0, 0.3])
-    np.testing.assert_array_equal(sp.accel_enu_m_s2, [1.0, 0.0, -0.5])
-    accel_only = fence_stop(Setpoint(0x0C3F, accel_enu_m_s2=np.array([1.0, 1.0, 1.0])), np.array([0.2, 0.9, 0.0]),
-                            np.array([True, False, False]))  # accel mode: the measured velocity elsewhere
-    np.testing.assert_array_equal(accel_only.vel_enu_m_s, [0.0, 0.9, 0.0])
-    np.testing.assert_array_equal(accel_only.accel_enu_m_s2, [0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(sp.accel_enu_m_s2, [min(1.0, LATERAL_ACCEL_WHILE_BRAKING), 0.0, -0.5])
+    hard_sideways = Setpoint(TYPE_MASK_REFERENCE, np.ones(3), np.zeros(3), np.array([-3.0, 0.0, 0.0]))
+    assert fence_stop(hard_sideways, measured, np.array([False, True, False])).accel_enu_m_s2[0] == \
+        -LATERAL_ACCEL_WHILE_BRAKING < 3.0
+    up = fence_stop(ref, measured, np.array([False, False, True]))  # only the vertical axis brakes
+    np.testing.assert_array_equal(up.vel_enu_m_s, [0.5, -1.2, 0.0])
+    np.testing.assert_array_equal(up.accel_enu_m_s2, [1.0, 2.0, 0.0])
+    accel_only = fence_stop(Setpoint(0x0C3F, accel_enu_m_s2=np.array([1.0, 1.0, 1.0])), np.array([0.2, 0.9, 0.1]),
+                            np.array([True, False, False]))  # accel mode: the measured velocity where it has none
+    np.testing.assert_array_equal(accel_only.vel_enu_m_s, [0.0, 0.9, 0.1])
+    np.testing.assert_array_equal(accel_only.accel_enu_m_s2, [0.0, min(1.0, LATERAL_ACCEL_WHILE_BRAKING), 1.0])
 
 
 def test_measured_acceleration_uses_a_baseline_of_at_least_100_ms():
@@ -319,10 +330,9 @@ def test_policy_state_resets_at_control_start_and_for_a_new_flight(tmp_path, fli
 
 def test_flights_through_the_arducopter_endpoint_stay_inside(tmp_path, flight, clock):
     """The fitted ArduCopter response in the endpoint (takeoff, GUIDED reference setpoints, holds): a
-    greedy flight of 3 vehicles loses nobody and every excursion past the fence is recovered within 3 s
-    (a regression bound, not the target: issue 13 asks for 1 s, not met under this response; 0.8-2.04 s seen
-    in this test, up to 2.23 s over 20 hard scenes, README). Usually nothing
-    escalates; on a starved machine a hold can, and then the vehicle is in BRAKE with the event logged."""
+    greedy flight of 3 vehicles starts from rest at its start altitude (the takeoff settles first), loses
+    nobody and no vehicle is outside the fence for 1 s (issue 13's bound). Usually nothing escalates; on a
+    starved machine a hold can, and then the vehicle is in BRAKE with the event logged."""
     scene, scene_path, policy_path = flight
     ep = start_endpoint(scene, 3, clock=clock, boot_delay_s=0.5, motion=MotionConfig(vehicle_model="arducopter"))
     cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path, max_steps=160)
@@ -335,7 +345,10 @@ def test_flights_through_the_arducopter_endpoint_stay_inside(tmp_path, flight, c
     finally:
         ep.stop()
     assert report.exit_reason == "max_steps (160) reached" and report.policy_errors == 0
-    assert snap["max_outside_fence_s"].max() < 3.0
+    assert snap["max_outside_fence_s"].max() < 1.0
+    first = next(r for r in read_flight_log(tmp_path / "flight.jsonl") if r["type"] == "step")
+    assert np.linalg.norm(first["vel_enu_m_s"], axis=1).max() <= 0.15, first["vel_enu_m_s"]
+    np.testing.assert_allclose(np.array(first["pos_enu_m"])[:, 2], scene.starts_m[:3, 2], atol=cfg.takeoff_tolerance_m + 0.02)
     escalated = {e["vehicle"] for e in events(tmp_path / "flight.jsonl", "escalate")}
     assert snap["armed"].all() and not snap["landed"].any()
     for name, mode in zip(["uav0", "uav1", "uav2"], snap["mode"]):

@@ -74,7 +74,6 @@ PX4_MODES = {"BRAKE": (4, 3), "LOITER": (4, 3), "LAND": (4, 6)}  # (main, sub): 
 PX4_OFFBOARD_MAIN = 6
 _MSG_LOCAL_POSITION_NED = 32
 _OUT_OF_ORDER_MS = 10_000  # a sample this much older than the last one means the autopilot rebooted
-_BRAKE_RELEASE_M_S = 0.1  # the fence brake lets an axis go once it moves outward slower than this
 _ACCEL_WINDOW_MS = 100  # the vehicle's acceleration: its velocity change over at least this long ...
 _ACCEL_STALE_MS = 500  # ... from a sample no older than this (else it is taken as 0)
 
@@ -131,6 +130,7 @@ class VehicleState:
     hold_since_s: float = 0.0
     prestream_since_s: float | None = None
     takeoff_sent: bool = False
+    settle_since_s: float | None = None  # first reached the takeoff altitude band
     last_statustext: str = ""
     in_control: bool = False  # in the control mode (and armed, when arming is ours) at the last step
     braking: bool = False  # the fence brake was on at the last step
@@ -191,6 +191,8 @@ class Bridge:
         self.safety = safety.SafetyConfig(
             stop_delay_s=c.fence_stop_delay_s, stop_decel_m_s2=c.fence_stop_decel_m_s2,
             stop_lag_s=c.fence_stop_lag_s, brake_margin_m=c.fence_brake_margin_m,
+            brake_release_m_s=c.fence_brake_release_m_s, stop_delay_z_s=c.fence_stop_delay_z_s,
+            stop_decel_z_m_s2=c.fence_stop_decel_z_m_s2, stop_lag_z_s=c.fence_stop_lag_z_s,
             recover_margin_m=c.fence_recover_margin_m, resume_margin_m=c.fence_resume_margin_m,
             speed_margin_m_s=c.speed_margin_m_s, escalate_after_s=c.hold_escalate_s, slow_m_s=c.hold_slow_m_s,
             final_mode=c.escalate_mode)
@@ -510,9 +512,22 @@ class Bridge:
         elif v.phase is Phase.TAKEOFF:
             self._set_phase(v, Phase.CLIMB, now)
         elif v.phase is Phase.CLIMB:
-            if v.cfg.takeoff_alt_m is None or (abs(-v.pos_ned_m[2] - v.cfg.takeoff_alt_m) <= cfg.takeoff_tolerance_m
-                                               and np.linalg.norm(v.vel_enu_m_s) <= cfg.takeoff_settle_speed_m_s):
-                self._set_phase(v, Phase.READY, now)  # at the altitude and at rest: where the policy was trained to start
+            if v.cfg.takeoff_alt_m is None:
+                self._set_phase(v, Phase.READY, now)
+                return
+            at_altitude = abs(-v.pos_ned_m[2] - v.cfg.takeoff_alt_m) <= cfg.takeoff_tolerance_m
+            if not at_altitude:
+                v.settle_since_s = None
+                return
+            if v.settle_since_s is None:
+                v.settle_since_s = now
+            speed = float(np.linalg.norm(v.vel_enu_m_s))
+            if speed <= cfg.takeoff_settle_speed_m_s:  # at the altitude and at rest: where the policy starts in training
+                self._set_phase(v, Phase.READY, now)
+            elif now - v.settle_since_s > cfg.takeoff_settle_timeout_s:  # wind, a real airframe: go on, say so
+                self._emit("settle_timeout", logging.WARNING, vehicle=v.cfg.name, speed_m_s=round(speed, 3),
+                           after_s=round(now - v.settle_since_s, 3))
+                self._set_phase(v, Phase.READY, now)
 
     def _request_mode(self, v: VehicleState, now: float) -> None:
         m = self._m
@@ -663,7 +678,9 @@ class Bridge:
         for i, v in enumerate(self.vehicles):
             reason = reasons[i]
             if reason is None and v.braking:
-                self._send(v, fence_stop(control[i], vel[i], v.brake_axes))
+                stop = fence_stop(control[i], vel[i], v.brake_axes, self.config.control_period_s)
+                self._send(v, stop)
+                accel[i] = stop.accel_enu_m_s2  # the flight log shows what was sent
                 self.setpoints.invalidate(i)  # the reference restarts from the vehicle once it is free
             elif reason is None:
                 self._send(v, control[i])
@@ -702,11 +719,8 @@ class Bridge:
                                                       self.fence_hi, a_max, self.safety)
             braked = np.where(axes_ref & ~axes, braked_ref, braked)
             axes = axes | axes_ref
-        # a braked axis stays braked while the vehicle still moves towards its nearer fence (no chatter)
-        outward = np.where(pos > 0.5 * (self.fence_lo + self.fence_hi), vel, -vel)
-        latched = v.brake_axes & ~axes & (outward > _BRAKE_RELEASE_M_S)
-        braked = np.where(latched, np.where(outward == vel, -a_max, a_max), braked)
-        axes = axes | latched
+        braked, axes = safety.hold_brake(braked, axes, v.brake_axes, pos, vel, self.fence_lo, self.fence_hi, a_max,
+                                         self.safety)
         if axes.any() and not v.braking:
             v.counters["fence_brakes"] += 1
             self._emit("fence_brake", vehicle=v.cfg.name, axes="".join(a for a, on in zip("xyz", axes) if on),
@@ -880,7 +894,7 @@ def _measured_accel(history: deque, t_ms: int, vel: np.ndarray) -> np.ndarray:
         history.popleft()
     t0, v0 = history[0]
     if not _ACCEL_WINDOW_MS <= t_ms - t0 <= _ACCEL_STALE_MS:
-        if t_ms - t0 > _ACCEL_STALE_MS:
+        if not 0 <= t_ms - t0 <= _ACCEL_STALE_MS:  # a gap, or the clock went back (a reboot): start again
             history.clear()
             history.append((t_ms, vel))
         return np.zeros(3)

@@ -68,6 +68,7 @@ class BridgeConfig:
     takeoff: bool = True
     takeoff_tolerance_m: float = 0.15
     takeoff_settle_speed_m_s: float = 0.1  # ... and moving slower than this: the policy starts from rest
+    takeoff_settle_timeout_s: float = 5.0  # ... or this long in the altitude band (a warning event)
     hold: str = "velocity"
     geofence_margin_m: float = 0.05
     reference_max_position_error_m: float = 0.5  # reference mode: re-anchor beyond these
@@ -75,6 +76,10 @@ class BridgeConfig:
     fence_stop_delay_s: float = 0.485  # stopping distance v·delay + v²/(2·decel) (SITL zero-velocity holds)
     fence_stop_decel_m_s2: float = 3.03
     fence_brake_margin_m: float = 0.1  # brake where the stopping point comes this close to the fence
+    fence_brake_release_m_s: float = 0.1  # a braked axis is let go once it moves outward slower than this
+    fence_stop_delay_z_s: float = 0.62  # vertically (no SITL holds): the fitted response model's own holds
+    fence_stop_decel_z_m_s2: float = 3.2
+    fence_stop_lag_z_s: float = 0.24
     fence_stop_lag_s: float = 0.26  # ... plus a·lag·delay for a vehicle still accelerating outward at a
     fence_recover_margin_m: float = 1.0  # geofence recovery target this far inside the fence
     fence_resume_margin_m: float = 0.1  # the policy resumes once this far inside
@@ -142,6 +147,7 @@ _BRIDGE_FIELDS = {  # name -> (kind, rule, check)
     "takeoff": ("bool", "true or false", None),
     "takeoff_tolerance_m": ("number", "a number > 0", lambda v: v > 0),
     "takeoff_settle_speed_m_s": ("number", "a number > 0", lambda v: v > 0),
+    "takeoff_settle_timeout_s": ("number", "a number > 0", lambda v: v > 0),
     "hold": ("string", f"one of {list(HOLD_MODES)}", lambda v: v in HOLD_MODES),
     "geofence_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "reference_max_position_error_m": ("number", "a number > 0", lambda v: v > 0),
@@ -150,6 +156,10 @@ _BRIDGE_FIELDS = {  # name -> (kind, rule, check)
     "fence_stop_decel_m_s2": ("number", "a number > 0", lambda v: v > 0),
     "fence_stop_lag_s": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_brake_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_brake_release_m_s": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_stop_delay_z_s": ("number", "a number >= 0", lambda v: v >= 0),
+    "fence_stop_decel_z_m_s2": ("number", "a number > 0", lambda v: v > 0),
+    "fence_stop_lag_z_s": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_recover_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "fence_resume_margin_m": ("number", "a number >= 0", lambda v: v >= 0),
     "speed_margin_m_s": ("number", "a number >= 0", lambda v: v >= 0),

@@ -39,6 +39,7 @@ class SafetyConfig:
     stop_decel_m_s2: float = 3.03
     stop_lag_s: float = 0.26  # how long the vehicle's own acceleration lasts on (response model's lag_xy)
     brake_margin_m: float = 0.1  # brake where the stopping point comes this close to the fence
+    brake_release_m_s: float = 0.1  # a braked axis is let go once it moves outward slower than this
     stop_delay_z_s: float = 0.62  # vertically (no SITL holds): the fitted response model's zero-velocity holds
     stop_decel_z_m_s2: float = 3.2
     stop_lag_z_s: float = 0.24
@@ -94,6 +95,16 @@ def fence_brake(pos: np.ndarray, vel: np.ndarray, accel: np.ndarray, lo: np.ndar
     accel = np.where(out_high, -accel_max, accel)
     accel = np.where(out_low, accel_max, accel)
     return accel, out_high | out_low
+
+
+def hold_brake(accel: np.ndarray, axes: np.ndarray, braked_before: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+               lo: np.ndarray, hi: np.ndarray, accel_max: float, cfg: SafetyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Keep braking the axes braked at the last step while the vehicle still moves towards that axis's
+    nearer fence faster than `brake_release_m_s` (no chatter between brake and policy): (accel, axes)."""
+    upper = pos > 0.5 * (lo + hi)
+    outward = np.where(upper, vel, -vel)
+    held = np.asarray(braked_before, bool) & ~axes & (outward > cfg.brake_release_m_s)
+    return np.where(held, np.where(upper, -accel_max, accel_max), accel), axes | held
 
 
 def overspeed(vel: np.ndarray, speed_limit_m_s: float) -> bool:

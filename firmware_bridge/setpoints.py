@@ -67,18 +67,19 @@ def position_hold(pos_enu_m: np.ndarray) -> Setpoint:
     return Setpoint(TYPE_MASK_POSITION, pos_enu_m=np.asarray(pos_enu_m, np.float64))
 
 
-def fence_stop(control: Setpoint, vel_enu_m_s: np.ndarray, axes: np.ndarray) -> Setpoint:
+def fence_stop(control: Setpoint, vel_enu_m_s: np.ndarray, axes: np.ndarray, dt_s: float) -> Setpoint:
     """The fence brake's setpoint: VelAccel (0x0C07) with zero velocity and acceleration on the braked
     `axes` — per axis the zero-velocity hold whose stopping distances the brake uses — and on the others
-    the control setpoint's velocity (the measured one where it has none) and acceleration. Where a
+    the control setpoint's velocity and acceleration (where it has no velocity, as in accel mode, the
+    measured one carried on by its acceleration over the control period `dt_s`). Where a
     horizontal axis brakes, the other horizontal axis's acceleration is clipped to
     LATERAL_ACCEL_WHILE_BRAKING: ArduCopter limits the horizontal acceleration as a vector, so a full
     command there would take most of the brake's share (a greedy policy at ±3 m/s² sideways reached the
     wall through the brake), while none at all stops the sliding along a wall that the policy flies
     (3 points of success over 20 hard scenes, README)."""
-    measured = np.asarray(vel_enu_m_s, np.float64)
-    vel = np.array(measured if control.vel_enu_m_s is None else control.vel_enu_m_s, np.float64)
     acc = np.zeros(3) if control.accel_enu_m_s2 is None else np.array(control.accel_enu_m_s2, np.float64)
+    vel = np.array(np.asarray(vel_enu_m_s, np.float64) + acc * dt_s if control.vel_enu_m_s is None
+                   else control.vel_enu_m_s, np.float64)
     axes = np.asarray(axes, bool)
     if axes[:2].any():
         acc[:2] = np.clip(acc[:2], -LATERAL_ACCEL_WHILE_BRAKING, LATERAL_ACCEL_WHILE_BRAKING)

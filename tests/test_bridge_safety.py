@@ -178,20 +178,20 @@ def test_the_fence_stop_zeroes_the_braked_axes_of_the_control_setpoint():
 
     ref = Setpoint(TYPE_MASK_REFERENCE, np.ones(3), np.array([0.5, -1.2, 0.3]), np.array([1.0, 2.0, -0.5]))
     measured = np.array([0.4, -1.1, 0.2])
-    sp = fence_stop(ref, measured, np.array([False, True, False]))
+    sp = fence_stop(ref, measured, np.array([False, True, False]), 0.05)
     assert sp.type_mask == TYPE_MASK_VEL_ACCEL and sp.pos_enu_m is None
     assert _used(sp.type_mask) == {"position": False, "velocity": True, "accel": True}
     np.testing.assert_array_equal(sp.vel_enu_m_s, [0.5, 0.0, 0.3])
     np.testing.assert_array_equal(sp.accel_enu_m_s2, [min(1.0, LATERAL_ACCEL_WHILE_BRAKING), 0.0, -0.5])
     hard_sideways = Setpoint(TYPE_MASK_REFERENCE, np.ones(3), np.zeros(3), np.array([-3.0, 0.0, 0.0]))
-    assert fence_stop(hard_sideways, measured, np.array([False, True, False])).accel_enu_m_s2[0] == \
+    assert fence_stop(hard_sideways, measured, np.array([False, True, False]), 0.05).accel_enu_m_s2[0] == \
         -LATERAL_ACCEL_WHILE_BRAKING < 3.0
-    up = fence_stop(ref, measured, np.array([False, False, True]))  # only the vertical axis brakes
+    up = fence_stop(ref, measured, np.array([False, False, True]), 0.05)  # only the vertical axis brakes
     np.testing.assert_array_equal(up.vel_enu_m_s, [0.5, -1.2, 0.0])
     np.testing.assert_array_equal(up.accel_enu_m_s2, [1.0, 2.0, 0.0])
     accel_only = fence_stop(Setpoint(0x0C3F, accel_enu_m_s2=np.array([1.0, 1.0, 1.0])), np.array([0.2, 0.9, 0.1]),
-                            np.array([True, False, False]))  # accel mode: the measured velocity where it has none
-    np.testing.assert_array_equal(accel_only.vel_enu_m_s, [0.0, 0.9, 0.1])
+                            np.array([True, False, False]), 0.05)  # accel mode: measured velocity + a·dt
+    np.testing.assert_allclose(accel_only.vel_enu_m_s, [0.0, 0.95, 0.15])
     np.testing.assert_array_equal(accel_only.accel_enu_m_s2, [0.0, min(1.0, LATERAL_ACCEL_WHILE_BRAKING), 1.0])
 
 
@@ -208,7 +208,30 @@ def test_measured_acceleration_uses_a_baseline_of_at_least_100_ms():
         if k == 0:
             np.testing.assert_array_equal(a, 0.0)  # no baseline yet
     assert abs(a[0] - 1.5) < 0.2 and np.all(np.abs(a[1:]) < 0.2) and len(history) <= 4
-    np.testing.assert_array_equal(_measured_accel(history, 50 * 40 + 2000, np.zeros(3)), 0.0)  # a gap: stale
+    for k in range(10):  # the autopilot rebooted (no gap first): its clock starts again, and so does the history
+        t_ms = 50 * k
+        a = _measured_accel(history, t_ms, np.array([1.5 * t_ms / 1000, 0.0, 0.0]))
+    assert len(history) <= 4 and a[0] == pytest.approx(1.5)
+    np.testing.assert_array_equal(_measured_accel(history, 50 * 10 + 2000, np.zeros(3)), 0.0)  # a gap: stale
+
+
+def test_a_braked_axis_stays_braked_until_the_vehicle_no_longer_moves_outward():
+    """safety.hold_brake: braked at the last step and still moving towards that axis's nearer fence faster
+    than brake_release_m_s -> full braking inward (-a_max near the high fence, +a_max near the low one)."""
+    cfg = safety.SafetyConfig()
+    lo, hi = np.full(3, -3.85), np.full(3, 3.85)
+    policy = np.array([0.5, -0.5, 1.0])
+    pos = np.array([3.0, -3.0, 2.0])  # near +x and -y
+    before = np.array([True, True, False])
+    a, axes = safety.hold_brake(policy, np.zeros(3, bool), before, pos, np.array([0.3, -0.3, 0.5]), lo, hi, 3.0, cfg)
+    np.testing.assert_array_equal(a, [-3.0, 3.0, 1.0])
+    assert axes.tolist() == [True, True, False]
+    a, axes = safety.hold_brake(policy, np.zeros(3, bool), before, pos, np.array([0.05, 0.3, 0.5]), lo, hi, 3.0, cfg)
+    np.testing.assert_array_equal(a, policy)  # slower than the release speed, or already going back in
+    assert not axes.any()
+    a, axes = safety.hold_brake(policy, np.zeros(3, bool), np.zeros(3, bool), pos, np.array([0.3, -0.3, 0.5]), lo,
+                                hi, 3.0, cfg)
+    np.testing.assert_array_equal(a, policy)  # nothing was braked: nothing to hold
 
 
 def test_a_hold_without_progress_escalates_brake_then_the_final_mode():
@@ -361,3 +384,21 @@ def test_endpoint_config_refuses_an_unknown_vehicle_model():
     with pytest.raises(ValueError, match="vehicle_model"):
         EndpointConfig(motion=MotionConfig(vehicle_model="sitl"))
     assert load_world().uav.accel_max_m_s2 / load_world().uav.drag_1_s == 2.0  # the clamp's terminal speed
+
+
+def test_a_vehicle_that_never_settles_after_takeoff_starts_after_the_settle_timeout(tmp_path, flight, clock):
+    """The fleet waits for every vehicle to settle at its takeoff altitude; one that never gets slow enough
+    (wind, a real airframe: here an unreachable settle speed) starts after takeoff_settle_timeout_s, with a
+    settle_timeout warning in the flight log."""
+    scene, scene_path, policy_path = flight
+    ep = start_endpoint(scene, 2, clock=clock, boot_delay_s=0.5)
+    cfg = bridge_config(scene_path, policy_path, ep.vehicle_specs(), tmp_path, max_steps=5,
+                        takeoff_settle_speed_m_s=1e-9, takeoff_settle_timeout_s=0.5)
+    try:
+        report = BridgeThread(cfg, clock=clock).start().join(40.0)
+    finally:
+        ep.stop()
+    assert report.exit_reason == "max_steps (5) reached"
+    timeouts = events(tmp_path / "flight.jsonl", "settle_timeout")
+    assert sorted(e["vehicle"] for e in timeouts) == ["uav0", "uav1"]
+    assert all(e["after_s"] >= 0.5 for e in timeouts)

@@ -34,20 +34,25 @@ def hover(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.zeros(obs["ego"].shape[:-1] + (3,))
 
 
-def get_controller(name: str) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
-    """The controller called `name` (a new object for the stateful ones)."""
+def get_controller(name: str, **params: float) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
+    """The controller called `name` (a new object for the stateful ones). `params` change fields of the
+    reactive controllers' `ReactiveConfig` (e.g. velocity_gain_1_s=4.0); other controllers take none."""
+    if params and name not in ("reactive", "reactive-arducopter"):
+        raise ValueError(f"controller {name!r} takes no parameters, got {sorted(params)}")
+    if name in ("reactive", "reactive-arducopter"):
+        import dataclasses
+
+        from flightgnn.reactive import ARDUCOPTER, ReactiveConfig, ReactiveController
+
+        unknown = sorted(set(params) - {f.name for f in dataclasses.fields(ReactiveConfig)})
+        if unknown:
+            raise ValueError(f"{unknown[0]!r} is not a ReactiveConfig field (flightgnn/reactive.py)")
+        base = ARDUCOPTER if name == "reactive-arducopter" else ReactiveConfig()
+        return ReactiveController(dataclasses.replace(base, **params))
     if name == "greedy":
         return greedy
     if name == "hover":
         return hover
-    if name == "reactive":
-        from flightgnn.reactive import ReactiveController
-
-        return ReactiveController()
-    if name == "reactive-arducopter":
-        from flightgnn.reactive import ARDUCOPTER, ReactiveController
-
-        return ReactiveController(ARDUCOPTER)
     if name == "planner":
         from flightgnn.planner import PlannerController
 

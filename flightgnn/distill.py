@@ -57,6 +57,7 @@ MEMORY_FEATURES = 5  # the width of a teacher's `memory_features` (reactive.Reac
 @dataclass(frozen=True)
 class DistillConfig:
     teacher: str = "reactive"  # flightgnn.controllers name: reactive (same observation) or planner (privileged)
+    teacher_params: dict = field(default_factory=dict)  # ReactiveConfig fields the teacher changes (reactive ones)
     rounds: int = 20  # DAgger rounds, one episode on every training scene each
     beta: tuple[float, ...] = (1.0, 0.5, 0.25)  # P(the teacher flies a scene) in round r; 0 after the list
     buffer_size: int = 1_000_000  # UAV-steps kept (FIFO)
@@ -78,6 +79,7 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.teacher not in controllers.CONTROLLERS or self.teacher in ("greedy", "hover"):
             raise ValueError(f"distill: teacher must be 'reactive' or 'planner', got {self.teacher!r}")
+        controllers.get_controller(self.teacher, **self.teacher_params)  # names a bad teacher_params entry
         if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.buffer_size < 1 or self.lr <= 0:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):
@@ -314,7 +316,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
     and checkpoints there: the scenes have just been reset). A run resumed at `start_round` starts with
     an empty buffer and a fresh optimiser. Returns the observation after the last auto-reset and the
     per-round log rows."""
-    teacher = controllers.get_controller(cfg.teacher)
+    teacher = controllers.get_controller(cfg.teacher, **cfg.teacher_params)
     rng = np.random.default_rng([seed, start_round])
     gen = torch.Generator().manual_seed(seed * 1000 + start_round)
     steps_per_item = env.world.time.episode_steps if getattr(actor, "recurrent", False) else 1

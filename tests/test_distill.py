@@ -77,6 +77,25 @@ def test_distill_config_errors_name_the_field():
         DistillConfig(beta=(1.5,))
 
 
+def test_the_teacher_takes_reactive_config_changes_and_bad_ones_are_named(tmp_path):
+    """[distill] teacher_params: fields of the reactive teacher's ReactiveConfig, checked when the config
+    is made (a preset with a typo fails before any flight), applied to the teacher that labels."""
+    from flightgnn.controllers import get_controller
+
+    assert get_controller("reactive", velocity_gain_1_s=4.0).cfg.velocity_gain_1_s == 4.0
+    assert get_controller("reactive-arducopter", margin_m=0.2).cfg.velocity_gain_1_s == 0.6  # its own base
+    with pytest.raises(ValueError, match="velocity_gain"):
+        DistillConfig(teacher_params={"velocity_gain": 4.0})
+    with pytest.raises(ValueError, match="takes no parameters"):
+        DistillConfig(teacher="planner", teacher_params={"margin_m": 0.2})
+    preset = tmp_path / "typo.toml"
+    preset.write_text((PRESET_DIR / "train_distill.toml").read_text() + "\n[distill.teacher_params]\nvelocity_gain = 1\n")
+    with pytest.raises(ConfigError, match=r"\[distill\].*velocity_gain"):
+        load_train_config("ec-informappo", (Stage("easy"),), preset)
+    preset.write_text((PRESET_DIR / "train_distill.toml").read_text() + "\n[distill.teacher_params]\nvelocity_gain_1_s = 4.0\n")
+    assert load_train_config("ec-informappo", (Stage("easy"),), preset).distill.teacher_params == {"velocity_gain_1_s": 4.0}
+
+
 def test_train_with_distill_counts_the_flights_and_ends_on_final(tmp_path):
     preset = PRESET_DIR / "train_distill.toml"
     cfg = load_train_config("ec-informappo", (Stage("easy"),), preset, total_steps=1_100, num_envs=4, scene_pool=8,

@@ -20,7 +20,7 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     both     entropy + encoder
     mappo    both + MAPPO's/InforMARL's optimisation defaults: 15 epochs, 1 minibatch, Huber value loss (10)
     kl       both + target_kl 0.02 (an update stops its epochs once the policy has moved that far)
-    lowstd   encoder, exploration noise std 0.2 instead of 0.6 (log_std_init -1.6)
+    lowstd   encoder, exploration noise std 0.2 instead of 0.6 (log_std_init -1.6); highstd: std 1.0 (0.0)
     lowstd-ent  lowstd + entropy bonus 0.01
     linear   encoder with an unbounded mean (no tanh; the env clips the action), CleanRL's continuous PPO
     linear-vfree  linear without the value clip (the critic may follow the sharp dips before a collision)
@@ -101,6 +101,7 @@ VARIANTS = {
     "from-distilled": FROM_DISTILLED,
     "from-distilled-lr3e-5": {**FROM_DISTILLED, "ppo_lr": 3e-5},
     "crash-end": {"model": ENCODER, "ppo_collision_terminal": True},
+    "highstd": {"model": {**ENCODER, "log_std_init": 0.0}},
     "from-distilled-crash-end": {**FROM_DISTILLED, "ppo_collision_terminal": True},
     "from-distilled-lr3e-5-crash-end": {**FROM_DISTILLED, "ppo_lr": 3e-5, "ppo_collision_terminal": True},
 }

@@ -133,8 +133,7 @@ class VehicleState:
     settle_since_s: float | None = None  # first reached the takeoff altitude band
     last_statustext: str = ""
     in_control: bool = False  # in the control mode (and armed, when arming is ours) at the last step
-    braking: bool = False  # the fence brake was on at the last step
-    brake_axes: np.ndarray = field(default_factory=lambda: np.zeros(3, bool))  # ... on these axes
+    brake_axes: np.ndarray = field(default_factory=lambda: np.zeros(3, bool))  # the fence brake's at the last step
     accel_enu_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))  # from the telemetry's velocities
     velocity_history: deque = field(default_factory=deque)  # (time_boot_ms, ENU velocity) of the last samples
     watch: safety.HoldWatch | None = None
@@ -143,6 +142,10 @@ class VehicleState:
     counters: dict[str, int] = field(default_factory=lambda: {
         "foreign": 0, "out_of_order": 0, "invalid_sample": 0, "skipped_samples": 0, "setpoints": 0, "holds": 0,
         "fence_brakes": 0, "escalations": 0, "flights": 0})
+
+    @property
+    def braking(self) -> bool:
+        return bool(self.brake_axes.any())
 
 
 @dataclass
@@ -665,7 +668,7 @@ class Bridge:
             if reasons[i] is None:
                 accel[i] = self._fence_brake(v, pos[i], vel[i], accel[i])
             else:
-                v.braking, v.brake_axes = False, np.zeros(3, bool)
+                v.brake_axes = np.zeros(3, bool)
         active = np.array([r is None for r in reasons])
         for i, v in enumerate(self.vehicles):
             was_held = v.hold_reason is not None
@@ -725,7 +728,7 @@ class Bridge:
             v.counters["fence_brakes"] += 1
             self._emit("fence_brake", vehicle=v.cfg.name, axes="".join(a for a, on in zip("xyz", axes) if on),
                        pos_enu_m=pos.round(3).tolist(), vel_enu_m_s=vel.round(3).tolist())
-        v.braking, v.brake_axes = bool(axes.any()), axes
+        v.brake_axes = axes
         return braked
 
     def _hold_setpoint(self, v: VehicleState, reason: str) -> Setpoint:

@@ -52,6 +52,7 @@ class SafetyConfig:
 
 
 ESCALATION_MODES = ("LAND", "LOITER")
+_VERTICAL = np.array([False, False, True])  # ENU: z is up
 
 
 def stopping_distance_m(speed_m_s: np.ndarray, cfg: SafetyConfig, accel_m_s2: np.ndarray | float = 0.0,
@@ -89,7 +90,7 @@ def fence_brake(pos: np.ndarray, vel: np.ndarray, accel: np.ndarray, lo: np.ndar
     `measured_accel` (3,): the vehicle's own acceleration, which carries it further where it points along
     the motion (None: a steady speed)."""
     along = np.zeros(3) if measured_accel is None else measured_accel * np.sign(vel)
-    stop = stopping_distance_m(np.abs(vel), cfg, along, vertical=np.array([False, False, True]))
+    stop = stopping_distance_m(np.abs(vel), cfg, along, vertical=_VERTICAL)
     out_high = (vel > 0) & (pos + stop + cfg.brake_margin_m > hi)
     out_low = (vel < 0) & (pos - stop - cfg.brake_margin_m < lo)
     accel = np.where(out_high, -accel_max, accel)

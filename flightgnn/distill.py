@@ -79,7 +79,8 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.teacher not in controllers.CONTROLLERS or self.teacher in ("greedy", "hover"):
             raise ValueError(f"distill: teacher must be 'reactive' or 'planner', got {self.teacher!r}")
-        controllers.get_controller(self.teacher, **self.teacher_params)  # names a bad teacher_params entry
+        if self.teacher_params:  # names a bad entry before any flight
+            controllers.get_controller(self.teacher, **self.teacher_params)
         if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.buffer_size < 1 or self.lr <= 0:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):

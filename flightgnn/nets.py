@@ -71,6 +71,8 @@ class ModelConfig:
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
     progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
+    critic_cost_to_go: bool = False  # the graph critic also reads each UAV's cost-to-go through the scene
+    # (privileged, training only: flightgnn.cost_to_go); the actor is unchanged
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -93,6 +95,8 @@ class ModelConfig:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
+        if self.critic_cost_to_go and self.algo not in ("ec-informappo", "informappo"):
+            raise ValueError("critic_cost_to_go is an input of the graph critics (ec-informappo, informappo)")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -351,19 +355,28 @@ class GraphActor(nn.Module):
 
 
 class GraphCritic(nn.Module):
-    """V_i(S) = MLP(mean_n x'_n || x'_i): (ego, nodes, edges, mask) with (..., N, ...) -> (..., N)."""
+    """V_i(S) = MLP(mean_n x'_n || x'_i): (ego, nodes, edges, mask) with (..., N, ...) -> (..., N).
+
+    With `critic_cost_to_go` the head also reads c_i / R, UAV i's cost-to-go through the scene (metres,
+    `flightgnn.cost_to_go`) over the sensing radius: forward(..., cost_to_go (..., N))."""
 
     recurrent = False
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
-        self.head = _mlp(2 * self.encoder.out_dim, cfg.hidden, 1)
+        self.uses_cost_to_go, self.inv_pos_scale = cfg.critic_cost_to_go, 1.0 / cfg.pos_scale_m
+        self.head = _mlp(2 * self.encoder.out_dim + int(cfg.critic_cost_to_go), cfg.hidden, 1)
 
-    def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
+    def forward(self, ego, nodes, edges, mask, cost_to_go: torch.Tensor | None = None) -> torch.Tensor:
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
         pooled = x.mean(dim=-2, keepdim=True).expand_as(x)
-        return self.head(torch.cat([pooled, x], dim=-1)).squeeze(-1)
+        parts = [pooled, x]
+        if self.uses_cost_to_go:
+            if cost_to_go is None:
+                raise ValueError("this critic reads the cost-to-go (critic_cost_to_go): pass cost_to_go (..., N)")
+            parts.append(cost_to_go.unsqueeze(-1) * self.inv_pos_scale)
+        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
 
 
 # ---------------------------------------------------------------------------------------------- RMAPPO

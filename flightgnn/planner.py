@@ -127,7 +127,7 @@ class ClearanceField:
 _OFFSETS = np.array([o for o in np.ndindex(3, 3, 3) if o > (1, 1, 1)]) - 1  # 13 half-neighbourhood offsets
 
 
-def _lattice_graph(field: ClearanceField, stride: int, min_clearance: float, cfg: PlannerConfig):
+def lattice_graph(field: ClearanceField, stride: int, min_clearance: float, cfg: PlannerConfig):
     """Free nodes of the stride-`stride` lattice and their 26-connected edges.
 
     Returns node voxel indices (V, 3), edge endpoints (E,), (E,) as node numbers, and edge costs (E,)
@@ -162,7 +162,7 @@ def _lattice_graph(field: ClearanceField, stride: int, min_clearance: float, cfg
 def _search(field: ClearanceField, starts: np.ndarray, targets: np.ndarray, stride: int, min_clearance: float,
             cfg: PlannerConfig) -> list[np.ndarray | None]:
     """Node paths (start, lattice nodes..., target) per UAV on one lattice; None where not connected."""
-    nodes, rows, cols, cost = _lattice_graph(field, stride, min_clearance, cfg)
+    nodes, rows, cols, cost = lattice_graph(field, stride, min_clearance, cfg)
     if len(nodes) == 0:
         return [None] * len(starts)
     xyz = field.point_of(nodes)

@@ -37,6 +37,7 @@ import torch
 from flightgnn import mappo
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
+from flightgnn.cost_to_go import CostToGoCache, lookup
 from flightgnn.distill import DistillConfig, distill, init_student, resolve_init
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
@@ -67,6 +68,7 @@ class PPOConfig:
     huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
     critic_warmup_updates: int = 0  # the run's first PPO updates train the critic only (fine-tuning a policy)
     noise_correlation: float = 0.0  # rho of the exploration noise's AR(1) process per UAV and axis (0: white)
+    noise_correlated_share: float = 1.0  # ... the share of the noise's variance that is AR(1); the rest is white
     collision_terminal: bool = False  # a UAV's collision event ends its return (no bootstrap across it)
 
 
@@ -118,12 +120,17 @@ class TrainConfig:
             raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
         if not 0.0 <= self.ppo.noise_correlation < 1.0:
             raise ConfigError(f"ppo.noise_correlation must be in [0, 1), got {self.ppo.noise_correlation!r}")
+        if not 0.0 <= self.ppo.noise_correlated_share <= 1.0:
+            raise ConfigError(f"ppo.noise_correlated_share must be in [0, 1], got {self.ppo.noise_correlated_share!r}")
         for name in ("target_kl", "huber_delta"):
             value = getattr(self.ppo, name)
             if value is not None and not value > 0:
                 raise ConfigError(f"ppo.{name} must be > 0 (or absent), got {value!r}")
         if self.distill is not None and self.warm_start is not None:
             raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
+        if self.model.get("critic_cost_to_go") and (self.distill is not None or self.warm_start is not None):
+            raise ConfigError("[model] critic_cost_to_go is for PPO from scratch: [distill] and [warm_start] fit "
+                              "the critic without it")
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")
@@ -225,7 +232,7 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
 
 # ---------------------------------------------------------------------------------------------- helpers
 def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in OBSERVATION_KEYS}
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
 
 
 def _scene_source_state(env: BatchedEnv) -> dict:
@@ -305,6 +312,8 @@ class Trainer:
         self.rollout_std = float("nan")  # the mean action std the last rollout sampled with
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
+        # the critic's privileged input (critic_cost_to_go): obs["cost_to_go"] (B, N) beside the observation
+        self.cost_to_go = CostToGoCache(self.world) if self.model_cfg.critic_cost_to_go else None
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -320,6 +329,9 @@ class Trainer:
                               vehicle_spread=self.cfg.vehicle_spread, **self.cfg.scenario_overrides)
         obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=self._stage_seed(stage_idx))
         self.obs = to_torch(obs)
+        if self.cost_to_go is not None:
+            self.cost_to_go = CostToGoCache(self.world)  # scene seeds are the stage's
+            self.obs["cost_to_go"] = torch.from_numpy(lookup(self.cost_to_go.fields(self.env), self.env.pos))
         b, n = self.cfg.num_envs, self.env.num_uavs
         self.prev_done = torch.ones(b, dtype=torch.bool)
         if self.recurrent:
@@ -331,12 +343,16 @@ class Trainer:
     @torch.no_grad()
     def _value(self, obs: dict, h: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Raw-unit value of obs (and the critic's next recurrent state)."""
-        o = [obs[k] for k in OBSERVATION_KEYS]
         if self.critic_recurrent:
-            v, h = self.critic.step(*o, h)
+            v, h = self.critic.step(*[obs[k] for k in OBSERVATION_KEYS], h)
         else:
-            v = self.critic(*o)
+            v = self._critic(obs)
         return self.value_norm.denormalize(v), h
+
+    def _critic(self, obs: dict, idx=slice(None)) -> torch.Tensor:
+        """The feed-forward critic on obs[k][idx], with the cost-to-go where it reads it."""
+        extra = {"cost_to_go": obs["cost_to_go"][idx]} if self.cost_to_go is not None else {}
+        return self.critic(*[obs[k][idx] for k in OBSERVATION_KEYS], **extra)
 
     def _exploration_noise(self, shape: torch.Size, keep: torch.Tensor) -> torch.Tensor:
         """Standard normal samples [B, N, 3], white or, with rho = noise_correlation, an AR(1) process per
@@ -344,17 +360,22 @@ class Trainer:
 
         Its marginal is N(0, 1) at every step, so the Gaussian log-prob of the action stays the policy's
         (correlated action noise in PPO: Hollenstein et al. 2024); what changes is that a deviation from
-        the mean persists for ~1 / (1 - rho) steps instead of averaging out within one.
+        the mean persists for ~1 / (1 - rho) steps instead of averaging out within one. With
+        noise_correlated_share s < 1 the sample is sqrt(s) z_t + sqrt(1 - s) xi'_t (xi' white), still N(0, 1):
+        a slow drift that can carry a flight past a box, beside the white noise that arrival's precision needs.
         """
         xi = torch.randn(shape, generator=self.gen)
-        rho = self.cfg.ppo.noise_correlation
+        rho, share = self.cfg.ppo.noise_correlation, self.cfg.ppo.noise_correlated_share
         if rho == 0.0:
             return xi
         if self.noise is None or self.noise.shape != shape:
             self.noise = xi
         else:
             self.noise = keep * (rho * self.noise + math.sqrt(1.0 - rho * rho) * xi) + (1.0 - keep) * xi
-        return self.noise
+        if share == 1.0:
+            return self.noise
+        white = torch.randn(shape, generator=self.gen)
+        return math.sqrt(share) * self.noise + math.sqrt(1.0 - share) * white
 
     @torch.no_grad()
     def collect(self) -> Rollout:
@@ -386,6 +407,7 @@ class Trainer:
                 mean, log_std = self.actor.dist(*o)
             value, self.critic_h = self._value(obs, self.critic_h)
             action = mean + log_std.exp() * self._exploration_noise(mean.shape, keep)
+            fields = self.cost_to_go.fields(env) if self.cost_to_go is not None else None  # before any reset
             for k in store:
                 store[k][t] = obs[k]
             actions[t], values[t] = action, value
@@ -393,6 +415,10 @@ class Trainer:
             std_sum += float(log_std.exp().mean())
             obs_np, reward, done, info = env.step(action.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
+            if fields is not None:
+                self.obs["cost_to_go"] = torch.from_numpy(lookup(self.cost_to_go.fields(env), env.pos))
+                if done.any():
+                    info.final_observation["cost_to_go"] = lookup(fields, info.positions_m)
             rewards[t] = torch.from_numpy(reward.astype(np.float32))
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)
@@ -417,7 +443,7 @@ class Trainer:
         log_std = self.actor.log_std
         if not self.recurrent:
             o = [obs[k][idx] for k in OBSERVATION_KEYS]
-            (mean, log_std), v = self.actor.dist(*o), self.critic(*o)
+            (mean, log_std), v = self.actor.dist(*o), self._critic(obs, idx)
             a = actions[idx]
         else:  # whole sequences from the rollout's first state, reset where an episode starts
             ha = ro.actor_h0[idx]
@@ -435,7 +461,7 @@ class Trainer:
             if self.critic_recurrent:
                 v = torch.stack(vs)
             else:  # a feed-forward critic on all T steps at once
-                v = self.critic(*[ro.obs[k][:, idx] for k in OBSERVATION_KEYS])
+                v = self._critic(ro.obs, (slice(None), idx))
             a = ro.actions[:, idx]
         return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v
 

@@ -204,6 +204,23 @@ def test_correlated_exploration_noise_is_unit_normal_with_the_asked_autocorrelat
     trainer.close(), white.close()
 
 
+def test_a_correlated_share_mixes_white_and_ar1_noise_and_keeps_unit_variance(tmp_path):
+    """noise_correlated_share s: sqrt(s) AR(1) + sqrt(1 - s) white, so N(0, 1) marginals and lag-1
+    autocorrelation s * rho (the white part forgets at once)."""
+    cfg = _cfg(total_steps=200, num_envs=4, scene_pool=4, ppo_noise_correlation=0.95, ppo_noise_correlated_share=0.3)
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    shape, keep = torch.Size((400, 1, 3)), torch.ones(400, 1, 1)
+    z = torch.stack([trainer._exploration_noise(shape, keep) for _ in range(300)])[50:]
+    assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
+    lag1 = float((z[1:] * z[:-1]).mean() / (z * z).mean())
+    assert abs(lag1 - 0.3 * 0.95) < 0.03
+    trainer.close()
+    from flightgnn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="noise_correlated_share"):
+        _cfg(ppo_noise_correlated_share=1.5)
+
+
 @pytest.mark.parametrize("rho", [-0.1, 1.0])
 def test_noise_correlation_outside_0_1_is_a_config_error(rho):
     from flightgnn.config import ConfigError

@@ -29,6 +29,13 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     ar09, ar095  encoder with temporally correlated exploration noise: AR(1) with rho 0.9 / 0.95 per
              UAV and axis (a deviation lasts ~10 / 20 steps, 0.5 / 1 s, instead of one)
     ar095-low  ar095 with the noise std of lowstd (0.2)
+    ctg      encoder, and the critic also reads each UAV's cost-to-go through the scene (privileged, training
+             only, flightgnn.cost_to_go): V can rank the states beside a box that the local graph cannot;
+             ctg-both: with the entropy bonus too
+    batch4x  encoder with 4x the paper's batch (320 scenes per update): a diagnostic, not a candidate (the batch
+             is the paper's) — does the plateau lift when each update's gradient averages four times the flights?
+    mix25, mix50  encoder with a quarter / half of the noise's variance AR(1) (rho 0.95), the rest white:
+             a slow drift (std 0.3 / 0.42) that can carry a flight past a box, beside the white noise
     gamma095 encoder with discount 0.95 instead of 0.99 (a 1 s horizon: the wait bonus's value falls from
              250 to 50, so a collision's -100 weighs more against arriving sooner, and returns vary less)
     stdhead  encoder with a state-dependent exploration std (a linear head on the encoding, zero at the
@@ -104,6 +111,11 @@ VARIANTS = {
     "highstd": {"model": {**ENCODER, "log_std_init": 0.0}},
     "from-distilled-crash-end": {**FROM_DISTILLED, "ppo_collision_terminal": True},
     "from-distilled-lr3e-5-crash-end": {**FROM_DISTILLED, "ppo_lr": 3e-5, "ppo_collision_terminal": True},
+    "mix25": {"model": ENCODER, "ppo_noise_correlation": 0.95, "ppo_noise_correlated_share": 0.25},
+    "mix50": {"model": ENCODER, "ppo_noise_correlation": 0.95, "ppo_noise_correlated_share": 0.5},
+    "ctg": {"model": {**ENCODER, "critic_cost_to_go": True}},
+    "ctg-both": {"ppo_ent_coef": 0.01, "model": {**ENCODER, "critic_cost_to_go": True}},
+    "batch4x": {"model": ENCODER, "num_envs": 320},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

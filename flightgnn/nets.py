@@ -71,6 +71,8 @@ class ModelConfig:
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
     progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
+    sde: bool = False  # feed-forward graph actor: generalised state-dependent exploration (gSDE, Raffin et al.
+    # 2022): noise = z(s) @ E, z the head's hidden features, E ~ N(0, sigma^2) held for a while (train.py)
     critic_cost_to_go: bool = False  # the graph critic also reads each UAV's cost-to-go through the scene
     # (privileged, training only: flightgnn.cost_to_go); the actor is unchanged
 
@@ -95,6 +97,8 @@ class ModelConfig:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
+        if self.sde and (self.memory or self.std_head or self.algo not in ("ec-informappo", "informappo")):
+            raise ValueError("sde is for the feed-forward graph actors (no memory, no std_head)")
         if self.critic_cost_to_go and self.algo not in ("ec-informappo", "informappo"):
             raise ValueError("critic_cost_to_go is an input of the graph critics (ec-informappo, informappo)")
         if self.hidden % self.heads:
@@ -291,7 +295,12 @@ class GraphActor(nn.Module):
         extra = 1 if cfg.progress_steps else 0  # the progress input
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
-        self.log_std = nn.Parameter(torch.full((ACTION_DIM,), cfg.log_std_init))
+        self.sde = cfg.sde
+        # gSDE: one log-sigma per (feature, axis), set so that the action std starts near exp(log_std_init)
+        # for features of mean square ~1/4 (tanh units)
+        shape = (cfg.hidden, ACTION_DIM) if cfg.sde else (ACTION_DIM,)
+        start = cfg.log_std_init - 0.5 * math.log(cfg.hidden / 4.0) if cfg.sde else cfg.log_std_init
+        self.log_std = nn.Parameter(torch.full(shape, start))
         self.std_head = nn.Linear(self.encoder.out_dim, ACTION_DIM) if cfg.std_head else None
         if self.std_head is not None:  # starts state-independent, at log_std_init
             nn.init.zeros_(self.std_head.weight)
@@ -306,11 +315,25 @@ class GraphActor(nn.Module):
         with it, clamped to [-5, 1])."""
         if self.recurrent:
             raise RuntimeError("a recurrent actor acts through step(..., h) or unroll(...), not mean()")
+        if self.sde:
+            mean, log_std, _ = self.sde_dist(ego, nodes, edges, mask)
+            return mean, log_std
         x = self.encoder(ego, nodes, edges, mask)
         mean = self._out(self.head(x))
         if self.std_head is None:
             return mean, self.log_std.expand_as(mean)
         return mean, (self.log_std + self.std_head(x)).clamp(-5.0, 1.0)
+
+    def sde_dist(self, ego, nodes, edges, mask) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """gSDE: (mean, log-std, features z (..., N, hidden)). The noise z @ E with E_jk ~ N(0, sigma_jk^2)
+        has, given the state, the std sqrt(sum_j z_j^2 sigma_jk^2) per axis; z is detached (the noise does
+        not train the features)."""
+        x = self.encoder(ego, nodes, edges, mask)
+        z = torch.tanh(self.head[0](x))
+        mean = self._out(self.head[2](z))
+        z = z.detach()
+        var = z.pow(2) @ torch.exp(2.0 * self.log_std)  # (..., N, 3)
+        return mean, 0.5 * torch.log(var + 1e-8), z
 
     def initial_state(self, *lead: int) -> torch.Tensor:
         return torch.zeros(lead + (self.hidden,))

@@ -70,6 +70,7 @@ class PPOConfig:
     noise_correlation: float = 0.0  # rho of the exploration noise's AR(1) process per UAV and axis (0: white)
     noise_correlated_share: float = 1.0  # ... the share of the noise's variance that is AR(1); the rest is white
     collision_terminal: bool = False  # a UAV's collision event ends its return (no bootstrap across it)
+    sde_sample_every: int = 0  # [model] sde: redraw the exploration matrices every k steps (0: once an episode)
 
 
 @dataclass(frozen=True)
@@ -309,6 +310,8 @@ class Trainer:
         self.obs: dict[str, torch.Tensor] | None = None
         self.actor_h = self.critic_h = None
         self.noise: torch.Tensor | None = None  # the AR(1) exploration noise's state (noise_correlation)
+        self.sde_draw: torch.Tensor | None = None  # gSDE's unit-normal matrices (B, N, hidden, 3) ([model] sde)
+        self.sde_steps = 0
         self.rollout_std = float("nan")  # the mean action std the last rollout sampled with
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
@@ -377,6 +380,20 @@ class Trainer:
         white = torch.randn(shape, generator=self.gen)
         return math.sqrt(share) * self.noise + math.sqrt(1.0 - share) * white
 
+    def _sde_noise(self, z: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """gSDE noise z @ (sigma * W) (B, N, 3): W unit normal per UAV, redrawn where an episode starts and
+        every sde_sample_every steps, so a deviation follows the state for a while instead of one step."""
+        shape = z.shape + (3,)
+        every = self.cfg.ppo.sde_sample_every
+        if self.sde_draw is None or self.sde_draw.shape != shape:
+            self.sde_draw = torch.randn(shape, generator=self.gen)
+        fresh = 1.0 - keep[..., None]  # (B, 1, 1, 1)
+        if every and self.sde_steps % every == 0:
+            fresh = torch.ones_like(fresh)
+        self.sde_steps += 1
+        self.sde_draw = fresh * torch.randn(shape, generator=self.gen) + (1.0 - fresh) * self.sde_draw
+        return torch.einsum("bnj,bnjk->bnk", z, self.actor.log_std.exp() * self.sde_draw)
+
     @torch.no_grad()
     def collect(self) -> Rollout:
         """T steps of all B scenes; all UAVs in one forward per step."""
@@ -403,10 +420,15 @@ class Trainer:
             if self.recurrent:
                 mean, self.actor_h = self.actor.step(*o, self.actor_h * keep)
                 log_std = self.actor.log_std
+            elif self.model_cfg.sde:
+                mean, log_std, z = self.actor.sde_dist(*o)
             else:
                 mean, log_std = self.actor.dist(*o)
             value, self.critic_h = self._value(obs, self.critic_h)
-            action = mean + log_std.exp() * self._exploration_noise(mean.shape, keep)
+            if self.model_cfg.sde:
+                action = mean + self._sde_noise(z, keep)
+            else:
+                action = mean + log_std.exp() * self._exploration_noise(mean.shape, keep)
             fields = self.cost_to_go.fields(env) if self.cost_to_go is not None else None  # before any reset
             for k in store:
                 store[k][t] = obs[k]

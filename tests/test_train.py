@@ -221,6 +221,40 @@ def test_a_correlated_share_mixes_white_and_ar1_noise_and_keeps_unit_variance(tm
         _cfg(ppo_noise_correlated_share=1.5)
 
 
+def test_gsde_noise_has_the_std_its_log_prob_uses_and_holds_its_matrices_between_draws(tmp_path):
+    """[model] sde: action - mean = z(s) @ (sigma * W); standardised by the state's std it is unit normal (so
+    PPO's ratio is the policy's); W stays for sde_sample_every steps and is redrawn where an episode starts."""
+    from flightgnn import mappo
+
+    model = {"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "sde": True}
+    cfg = _cfg(total_steps=200, num_envs=8, scene_pool=8, ppo_sde_sample_every=10,
+               scenario_overrides={"num_uavs": 2}, model=model)
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    trainer._open_env(0)
+    ro = trainer.collect()
+    o = [ro.obs[k] for k in ("ego", "nodes", "edges", "mask")]
+    with torch.no_grad():
+        mean, log_std = trainer.actor.dist(*o)
+    torch.testing.assert_close(mappo.gaussian_log_prob(ro.actions, mean, log_std), ro.log_probs, atol=1e-4, rtol=1e-4)
+    unit = (ro.actions - mean) * torch.exp(-log_std)
+    assert abs(float(unit.std()) - 1.0) < 0.1
+    z = trainer.actor.sde_dist(*o)[2]
+    draw = trainer.sde_draw.clone()  # drawn at step 40 of the 50, kept since
+    sigma = trainer.actor.log_std.exp()
+    for t in range(40, 50):
+        noise = torch.einsum("bnj,bnjk->bnk", z[t], sigma * draw)
+        torch.testing.assert_close(ro.actions[t] - mean[t], noise, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        trainer.sde_steps = 1  # not a redraw step: only the slots whose episode starts get fresh matrices
+        trainer._sde_noise(z[0], torch.tensor([0.0] + [1.0] * 7)[:, None, None])
+    assert not torch.equal(trainer.sde_draw[0], draw[0]) and torch.equal(trainer.sde_draw[1:], draw[1:])
+    trainer.close()
+    with pytest.raises(ValueError, match="sde"):
+        from flightgnn.nets import ModelConfig
+
+        ModelConfig(sde=True, memory=16)
+
+
 @pytest.mark.parametrize("rho", [-0.1, 1.0])
 def test_noise_correlation_outside_0_1_is_a_config_error(rho):
     from flightgnn.config import ConfigError

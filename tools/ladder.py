@@ -34,6 +34,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              ctg-both: with the entropy bonus too
     batch4x  encoder with 4x the paper's batch (320 scenes per update): a diagnostic, not a candidate (the batch
              is the paper's) — does the plateau lift when each update's gradient averages four times the flights?
+    sde, sde10  encoder with generalised state-dependent exploration (gSDE): noise z(s) @ E, z the head's
+             features, E ~ N(0, sigma^2) drawn once an episode / every 10 steps: a deviation that follows the
+             state, consistent over a box's approach, and a sigma per feature that can shrink on the target
     mix25, mix50  encoder with a quarter / half of the noise's variance AR(1) (rho 0.95), the rest white:
              a slow drift (std 0.3 / 0.42) that can carry a flight past a box, beside the white noise
     gamma095 encoder with discount 0.95 instead of 0.99 (a 1 s horizon: the wait bonus's value falls from
@@ -116,6 +119,8 @@ VARIANTS = {
     "ctg": {"model": {**ENCODER, "critic_cost_to_go": True}},
     "ctg-both": {"ppo_ent_coef": 0.01, "model": {**ENCODER, "critic_cost_to_go": True}},
     "batch4x": {"model": ENCODER, "num_envs": 320},
+    "sde": {"model": {**ENCODER, "sde": True}},
+    "sde10": {"model": {**ENCODER, "sde": True}, "ppo_sde_sample_every": 10},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 

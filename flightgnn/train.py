@@ -104,6 +104,8 @@ class TrainConfig:
     distill: DistillConfig | None = None  # DAgger from a scripted teacher first (flightgnn.distill)
     vehicle_model: str = "ideal"  # "arducopter": train through the autopilot's response (flightgnn.vehicle_model)
     vehicle_spread: float = 0.0  # ... each vehicle's response redrawn around the fit per episode (BatchedEnv)
+    action_repeat: int = 1  # the policy decides every k control steps and holds its action (frame skip):
+    # rollout_steps counts decisions, a decision's reward is sum_i gamma^i r_(t+i), GAE discounts by gamma^k
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -119,6 +121,10 @@ class TrainConfig:
                               "rmappo's flat recurrent actor is not one of them")
         if self.model.get("memory", 0) and self.warm_start is not None:
             raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
+        if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) or self.action_repeat < 1:
+            raise ConfigError(f"action_repeat must be an integer >= 1, got {self.action_repeat!r}")
+        if self.action_repeat > 1 and (self.distill is not None or self.warm_start is not None):
+            raise ConfigError("action_repeat > 1 is for PPO from scratch: [distill] and [warm_start] label every step")
         if not 0.0 <= self.ppo.noise_correlation < 1.0:
             raise ConfigError(f"ppo.noise_correlation must be in [0, 1), got {self.ppo.noise_correlation!r}")
         if not 0.0 <= self.ppo.noise_correlated_share <= 1.0:
@@ -138,7 +144,7 @@ class TrainConfig:
 
     @property
     def steps_per_update(self) -> int:
-        return self.num_envs * self.rollout_steps
+        return self.num_envs * self.rollout_steps * self.action_repeat
 
     def model_config(self, world) -> ModelConfig:
         return ModelConfig(algo=self.algo, num_slots=world.sensing.num_slots, pos_scale_m=world.sensing.radius_m,
@@ -290,9 +296,9 @@ class Trainer:
         self.cfg, self.out = cfg, Path(out_dir)
         self.log, self.progress, self.use_tb = log, progress, tensorboard
         self.world = load_world()
-        if self.world.time.episode_steps % cfg.rollout_steps:
-            raise ConfigError(f"rollout_steps ({cfg.rollout_steps}) must divide episode_steps "
-                              f"({self.world.time.episode_steps}) so that checkpoints fall on episode ends")
+        if self.world.time.episode_steps % (cfg.rollout_steps * cfg.action_repeat):
+            raise ConfigError(f"rollout_steps x action_repeat ({cfg.rollout_steps} x {cfg.action_repeat}) must divide "
+                              f"episode_steps ({self.world.time.episode_steps}) so that checkpoints fall on episode ends")
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.model_cfg = cfg.model_config(self.world)
@@ -380,6 +386,24 @@ class Trainer:
         white = torch.randn(shape, generator=self.gen)
         return math.sqrt(share) * self.noise + math.sqrt(1.0 - share) * white
 
+    def _env_step(self, action: np.ndarray):
+        """One decision: action_repeat control steps with the same action. Returns the last step's obs, done
+        and info (its collision events summed over the steps) and the discounted sum of the rewards. Episodes
+        are whole numbers of decisions (checked in __init__), so a done can only come at the last step."""
+        k, gamma = self.cfg.action_repeat, self.cfg.ppo.gamma
+        obs, reward, done, info = self.env.step(action)
+        if k == 1:
+            return obs, reward, done, info
+        events = info.collision_events.copy()
+        for i in range(1, k):
+            if done.any():
+                raise RuntimeError("an episode ended inside a decision; episodes must start together (action_repeat)")
+            obs, r, done, info = self.env.step(action)
+            reward = reward + gamma ** i * r
+            events += info.collision_events
+        info.collision_events = events
+        return obs, reward, done, info
+
     def _sde_noise(self, z: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
         """gSDE noise z @ (sigma * W) (B, N, 3): W unit normal per UAV, redrawn where an episode starts and
         every sde_sample_every steps, so a deviation follows the state for a while instead of one step."""
@@ -435,7 +459,7 @@ class Trainer:
             actions[t], values[t] = action, value
             log_probs[t] = mappo.gaussian_log_prob(action, mean, log_std)
             std_sum += float(log_std.exp().mean())
-            obs_np, reward, done, info = env.step(action.clamp(-1.0, 1.0).numpy())
+            obs_np, reward, done, info = self._env_step(action.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
             if fields is not None:
                 self.obs["cost_to_go"] = torch.from_numpy(lookup(self.cost_to_go.fields(env), env.pos))
@@ -490,7 +514,8 @@ class Trainer:
     def learn(self, ro: Rollout) -> dict[str, float]:
         """PPO epochs on one rollout. Returns mean diagnostics."""
         p = self.cfg.ppo
-        adv, returns = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma, p.gae_lambda)
+        adv, returns = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma ** self.cfg.action_repeat,
+                                 p.gae_lambda)
         self.value_norm.update(returns)
         ret_n, old_v_n = self.value_norm.normalize(returns), self.value_norm.normalize(ro.values)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)

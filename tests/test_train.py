@@ -255,6 +255,37 @@ def test_gsde_noise_has_the_std_its_log_prob_uses_and_holds_its_matrices_between
         ModelConfig(sde=True, memory=16)
 
 
+def test_action_repeat_holds_a_decision_for_k_steps_with_the_discounted_reward_and_counts_every_step(tmp_path):
+    import numpy as np
+
+    from flightgnn.config import ConfigError
+    from flightgnn.env import BatchedEnv
+
+    cfg = _cfg(total_steps=500, num_envs=2, scene_pool=4, rollout_steps=10, action_repeat=5,
+               scenario_overrides={"num_uavs": 2, "num_obstacles": 5})
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    trainer._open_env(0)
+    twin = BatchedEnv("easy", num_envs=2, nthread=1, scene_pool=4, pool_refresh=cfg.pool_refresh, num_uavs=2,
+                      num_obstacles=5)
+    twin.reset(seed=trainer._stage_seed(0))
+    action = np.tile(np.array([0.8, -0.3, 0.2]), (2, 2, 1))
+    _, reward, done, info = trainer._env_step(action)
+    expected, events = 0.0, 0
+    for i in range(5):
+        _, r, _, tinfo = twin.step(action)
+        expected, events = expected + 0.99 ** i * r, events + tinfo.collision_events
+    np.testing.assert_allclose(reward, expected, rtol=1e-6)
+    np.testing.assert_array_equal(info.collision_events, events)
+    np.testing.assert_allclose(trainer.env.pos, twin.pos)
+    assert trainer.env.t[0] == 5 and not done.any()
+    twin.close(), trainer.close()
+    assert cfg.steps_per_update == 2 * 10 * 5
+    with pytest.raises(ConfigError, match="must divide"):
+        Trainer(_cfg(rollout_steps=50, action_repeat=3), tmp_path / "x", progress=False, tensorboard=False)
+    with pytest.raises(ConfigError, match="action_repeat"):
+        _cfg(action_repeat=0)
+
+
 @pytest.mark.parametrize("rho", [-0.1, 1.0])
 def test_noise_correlation_outside_0_1_is_a_config_error(rho):
     from flightgnn.config import ConfigError

@@ -37,6 +37,10 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     sde, sde10  encoder with generalised state-dependent exploration (gSDE): noise z(s) @ E, z the head's
              features, E ~ N(0, sigma^2) drawn once an episode / every 10 steps: a deviation that follows the
              state, consistent over a box's approach, and a sigma per feature that can shrink on the target
+    repeat5  encoder, the policy deciding every 5 control steps and holding its action (frame skip: 4 decisions
+             a second; a decision's noise moves a flight ~0.3 m over a second, and its effect is credited to it
+             alone); rollouts of 50 decisions, so an update sees 80 x 250 control steps (repeat5-16: 16 scenes,
+             the paper's 4000 control steps an update); evaluated holding its actions the same way
     mix25, mix50  encoder with a quarter / half of the noise's variance AR(1) (rho 0.95), the rest white:
              a slow drift (std 0.3 / 0.42) that can carry a flight past a box, beside the white noise
     gamma095 encoder with discount 0.95 instead of 0.99 (a 1 s horizon: the wait bonus's value falls from
@@ -121,6 +125,8 @@ VARIANTS = {
     "batch4x": {"model": ENCODER, "num_envs": 320},
     "sde": {"model": {**ENCODER, "sde": True}},
     "sde10": {"model": {**ENCODER, "sde": True}, "ppo_sde_sample_every": 10},
+    "repeat5": {"model": ENCODER, "action_repeat": 5},
+    "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 
@@ -152,8 +158,10 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     train_s = time.perf_counter() - t0
     with (out / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
-    m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
-                 num_envs=min(100, episodes), **overrides)
+    policy = load_policy(out / "final.pt")
+    if cfg.action_repeat > 1:
+        policy = Hold(policy, cfg.action_repeat)
+    m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
     extra = {}
     if (out / "distilled.pt").exists():  # the policy PPO started from
         d = evaluate(load_policy(out / "distilled.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
@@ -166,6 +174,24 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
             "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate",
                                                                         "entropy", "action_std")},
             "variant_overrides": VARIANTS[variant]}
+
+
+class Hold:
+    """A policy that decides every k steps and holds its action in between (what action_repeat trains)."""
+
+    def __init__(self, policy, k: int):
+        self.policy, self.k, self.t, self.u = policy, k, 0, None
+
+    def reset(self, num_envs: int) -> None:
+        self.t = 0
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(num_envs)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        if self.t % self.k == 0:
+            self.u = self.policy(obs)
+        self.t += 1
+        return self.u
 
 
 class Noisy:

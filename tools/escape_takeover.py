@@ -26,10 +26,13 @@ from flightgnn.reactive import ReactiveController
 
 
 class EscapeTakeover:
-    """The student's action, except where the teacher is on a committed stall escape: the teacher's."""
+    """The student's action, except where the teacher is on a committed stall escape: the teacher's (with
+    `first_steps` = k, only in the escape's first k steps: does the student fail to start an escape, or to
+    keep it going?)."""
 
-    def __init__(self, student, teacher: ReactiveController | None = None):
+    def __init__(self, student, teacher: ReactiveController | None = None, first_steps: int | None = None):
         self.student, self.teacher = student, teacher or ReactiveController()
+        self.first_steps = first_steps
 
     def reset(self, num_envs: int) -> None:
         self.student.reset(num_envs)
@@ -37,7 +40,11 @@ class EscapeTakeover:
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         student, teacher = self.student(obs), self.teacher(obs)
-        return np.where(self.teacher.escaping[..., None], teacher, student)
+        take = self.teacher.escaping
+        if self.first_steps is not None:  # escape_left counts down from escape_steps, already past this step
+            step_in = self.teacher.cfg.escape_steps - 1 - self.teacher.escape_left
+            take = take & (step_in < self.first_steps)
+        return np.where(take[..., None], teacher, student)
 
 
 def main() -> None:
@@ -46,10 +53,14 @@ def main() -> None:
     ap.add_argument("--scenario", default="hard")
     ap.add_argument("--episodes", type=int, default=600)
     ap.add_argument("--seed", type=int, default=5000, help="first scene seed (default: the training range)")
+    ap.add_argument("--first-steps", type=int, nargs="*", default=[],
+                    help="also fly takeovers of only the first K steps of each escape, for each K")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     flyers = {"teacher": ReactiveController(), "student": load_policy(args.checkpoint),
               "student + teacher's escapes": EscapeTakeover(load_policy(args.checkpoint))}
+    for k in args.first_steps:
+        flyers[f"student + first {k} escape steps"] = EscapeTakeover(load_policy(args.checkpoint), first_steps=k)
     out = {}
     for name, policy in flyers.items():
         stats, _ = run_episodes(policy, args.scenario, args.episodes, seed=args.seed, num_envs=50)

@@ -58,6 +58,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
+`--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml (variant "paper" only):
+a learner whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
+`--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
 over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
 results/ladder/<rung>__<variant>__<steps>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
@@ -68,6 +71,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -129,6 +133,7 @@ VARIANTS = {
     "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
+OFFPOLICY = ("rmaddpg", "rmatd3")
 
 
 def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo", seed: int = 0) -> str:
@@ -137,10 +142,23 @@ def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo"
     return f"{prefix}{rung}__{variant}__{steps // 1000}k{suffix}"
 
 
+def _start(out: Path, extend: Path | None) -> bool:
+    """Copy the run folder `extend` (a shorter run of the same rung and variant) to `out`; True: resume it."""
+    if extend is None:
+        return False
+    if not (extend / "last.pt").exists():
+        raise SystemExit(f"--extend {extend}: no last.pt there")
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(extend, out)
+    return True
+
+
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
-             threads: int = 2, algo: str = "ec-informappo") -> dict:
-    """Train one (rung, variant) from scratch and evaluate it; returns the result dict."""
+             threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None) -> dict:
+    """Train one (rung, variant) from scratch (or on from the shorter run `extend`) and evaluate it."""
     scenario, overrides = RUNGS[rung]
+    if algo in OFFPOLICY:
+        return _run_offpolicy(rung, variant, steps, episodes, runs_dir, seed, threads, algo, extend)
     over = dict(VARIANTS[variant])
     if "distill" in over:
         over["distill"] = DistillConfig(**over["distill"])
@@ -149,10 +167,11 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                             scenario_overrides=overrides, checkpoint_every_steps=10**12, **over)
     out = runs_dir / result_name(rung, variant, steps, algo, seed)
+    resume = _start(out, extend)
     t0 = time.perf_counter()
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     try:
-        trainer.run()
+        trainer.run(resume=resume)
     finally:
         trainer.close()
     train_s = time.perf_counter() - t0
@@ -174,6 +193,39 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
             "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate",
                                                                         "entropy", "action_std")},
             "variant_overrides": VARIANTS[variant]}
+
+
+def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int, threads: int,
+                   algo: str, extend: Path | None = None) -> dict:
+    """RMADDPG / RMATD3 from presets/offpolicy.toml on a rung (variant "paper" only: the MAPPO variants'
+    options are not theirs)."""
+    from flightgnn.offpolicy import OffPolicyTrainer, load_offpolicy_config
+
+    if variant != "paper":
+        raise SystemExit(f"--algo {algo} runs the variant 'paper' only (the preset), not {variant!r}")
+    scenario, overrides = RUNGS[rung]
+    cfg = load_offpolicy_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
+                                scenario_overrides=overrides, checkpoint_every_steps=10**12, save_replay=False)
+    out = runs_dir / result_name(rung, variant, steps, algo, seed)
+    resume = _start(out, extend)  # without its replay buffer (not saved here): refilled before updates resume
+    t0 = time.perf_counter()
+    trainer = OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        trainer.run(resume=resume)
+    finally:
+        trainer.close()
+    train_s = time.perf_counter() - t0
+    with (out / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
+                 num_envs=min(100, episodes), **overrides)
+    return {"algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed,
+            "train_s": round(train_s, 1), "success_rate": m["success_rate"],
+            "success_rate_ci95": m["success_rate_ci95"], "collision_rate": m["collision_rate"],
+            "collision_rate_ci95": m["collision_rate_ci95"], "arrival_rate": m["arrival_rate"],
+            "avg_reward": m["avg_reward"], "episodes": m["episodes"],
+            "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate")},
+            "variant_overrides": {}}
 
 
 class Hold:
@@ -246,7 +298,8 @@ def summary(folder: Path = OUT) -> str:
     lines = ["| algorithm | rung | variant | steps | seed | success | collisions | arrival | final action std | train time |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        std = r["training_curve"]["action_std"][-1] if r["training_curve"]["action_std"] else float("nan")
+        std_curve = r["training_curve"].get("action_std") or [float("nan")]  # off-policy: fixed noise, not logged
+        std = std_curve[-1]
         lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {r['variant']} | {r['steps']:,} | {r['seed']} | "
                      f"{100 * r['success_rate']:.1f} % | "
                      f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {std:.2f} | "
@@ -259,7 +312,7 @@ def summary(folder: Path = OUT) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--algo", default="ec-informappo", choices=["ec-informappo", "informappo", "rmappo"])
+    ap.add_argument("--algo", default="ec-informappo", choices=["ec-informappo", "informappo", "rmappo", *OFFPOLICY])
     ap.add_argument("--rungs", nargs="+", default=list(RUNGS), choices=list(RUNGS))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--steps", default="200k", help="environment steps per run (default: %(default)s)")
@@ -268,6 +321,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     ap.add_argument("--runs", type=Path, default=Path("runs/ladder"), help="run folders (default: %(default)s)")
     ap.add_argument("--force", action="store_true", help="rerun results that exist")
+    ap.add_argument("--extend", type=Path, help="train on from this shorter run's folder (one rung and variant); "
+                    "train_s is then the extension's time")
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
     ap.add_argument("--references", action="store_true",
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
@@ -287,7 +342,8 @@ def main() -> None:
                 if path.exists() and not args.force:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
-                result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo)
+                result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo,
+                                  args.extend)
                 write_json(path, result)
                 print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)

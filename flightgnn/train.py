@@ -297,8 +297,10 @@ class Trainer:
         self.log, self.progress, self.use_tb = log, progress, tensorboard
         self.world = load_world()
         if self.world.time.episode_steps % (cfg.rollout_steps * cfg.action_repeat):
-            raise ConfigError(f"rollout_steps x action_repeat ({cfg.rollout_steps} x {cfg.action_repeat}) must divide "
-                              f"episode_steps ({self.world.time.episode_steps}) so that checkpoints fall on episode ends")
+            what = (f"rollout_steps ({cfg.rollout_steps})" if cfg.action_repeat == 1 else
+                    f"rollout_steps x action_repeat ({cfg.rollout_steps} x {cfg.action_repeat})")
+            raise ConfigError(f"{what} must divide episode_steps ({self.world.time.episode_steps}) so that "
+                              f"checkpoints fall on episode ends")
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.model_cfg = cfg.model_config(self.world)

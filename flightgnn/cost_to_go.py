@@ -63,9 +63,7 @@ def cost_to_go(obstacle_center_m: np.ndarray, obstacle_half_m: np.ndarray, targe
         d_target = norm3(xyz[None] - targets[:, None])  # (N, V)
         sources = np.argmin(d_target, axis=1)
         dist = dijkstra(graph, indices=sources) + d_target[np.arange(len(targets)), sources][:, None]
-        lattice = tuple((nodes // stride).T)
-        for i in range(len(targets)):
-            values[i][lattice] = dist[i]
+        values[(slice(None),) + tuple((nodes // stride).T)] = dist
     steepest = spacing * (1.0 + cfg.clearance_weight)
     for v in values:  # blocked or unreached: the nearest reached node's value plus the way to it
         reached = np.isfinite(v)

@@ -463,10 +463,11 @@ class Trainer:
             std_sum += float(log_std.exp().mean())
             obs_np, reward, done, info = self._env_step(action.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
-            if fields is not None:
-                self.obs["cost_to_go"] = torch.from_numpy(lookup(self.cost_to_go.fields(env), env.pos))
+            if fields is not None:  # slots that reset fly a new scene; the others keep theirs
                 if done.any():
                     info.final_observation["cost_to_go"] = lookup(fields, info.positions_m)
+                    fields = self.cost_to_go.fields(env)
+                self.obs["cost_to_go"] = torch.from_numpy(lookup(fields, env.pos))
             rewards[t] = torch.from_numpy(reward.astype(np.float32))
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)

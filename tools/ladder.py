@@ -157,8 +157,9 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
              threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None) -> dict:
     """Train one (rung, variant) from scratch (or on from the shorter run `extend`) and evaluate it."""
     scenario, overrides = RUNGS[rung]
+    out = runs_dir / result_name(rung, variant, steps, algo, seed)
     if algo in OFFPOLICY:
-        return _run_offpolicy(rung, variant, steps, episodes, runs_dir, seed, threads, algo, extend)
+        return _run_offpolicy(rung, variant, steps, episodes, out, seed, threads, algo, extend)
     over = dict(VARIANTS[variant])
     if "distill" in over:
         over["distill"] = DistillConfig(**over["distill"])
@@ -166,36 +167,20 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         over.pop("model", None)  # the encoder options are the graph networks'
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                             scenario_overrides=overrides, checkpoint_every_steps=10**12, **over)
-    out = runs_dir / result_name(rung, variant, steps, algo, seed)
     resume = _start(out, extend)
-    t0 = time.perf_counter()
-    trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
-    try:
-        trainer.run(resume=resume)
-    finally:
-        trainer.close()
-    train_s = time.perf_counter() - t0
-    with (out / "progress.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    policy = load_policy(out / "final.pt")
-    if cfg.action_repeat > 1:
-        policy = Hold(policy, cfg.action_repeat)
-    m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
+    result = _train_and_score(Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
+                              resume, out, rung, episodes, cfg.action_repeat,
+                              ("step", "success_rate", "collision_rate", "entropy", "action_std"))
     extra = {}
     if (out / "distilled.pt").exists():  # the policy PPO started from
         d = evaluate(load_policy(out / "distilled.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
                      num_envs=min(100, episodes), **overrides)
         extra["distilled"] = {k: d[k] for k in ("success_rate", "collision_rate", "arrival_rate", "avg_reward")}
-    return {**extra, "algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed, "train_s": round(train_s, 1),
-            "success_rate": m["success_rate"], "success_rate_ci95": m["success_rate_ci95"],
-            "collision_rate": m["collision_rate"], "collision_rate_ci95": m["collision_rate_ci95"],
-            "arrival_rate": m["arrival_rate"], "avg_reward": m["avg_reward"], "episodes": m["episodes"],
-            "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate",
-                                                                        "entropy", "action_std")},
+    return {**extra, "algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
             "variant_overrides": VARIANTS[variant]}
 
 
-def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int, threads: int,
+def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
                    algo: str, extend: Path | None = None) -> dict:
     """RMADDPG / RMATD3 from presets/offpolicy.toml on a rung (variant "paper" only: the MAPPO variants'
     options are not theirs)."""
@@ -206,10 +191,18 @@ def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, runs_dir:
     scenario, overrides = RUNGS[rung]
     cfg = load_offpolicy_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                                 scenario_overrides=overrides, checkpoint_every_steps=10**12, save_replay=False)
-    out = runs_dir / result_name(rung, variant, steps, algo, seed)
     resume = _start(out, extend)  # without its replay buffer (not saved here): refilled before updates resume
+    result = _train_and_score(OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
+                              resume, out, rung, episodes, 1, ("step", "success_rate", "collision_rate"))
+    return {"algo": algo, "rung": rung, "variant": variant, "seed": seed, **result, "variant_overrides": {}}
+
+
+def _train_and_score(trainer, resume: bool, out: Path, rung: str, episodes: int, hold: int,
+                     curve: tuple[str, ...]) -> dict:
+    """Run a trainer to its end, then fly its final policy (holding each action `hold` steps) on the rung's
+    evaluation seeds: steps, train time, metrics and the training curve's `curve` columns."""
+    scenario, overrides = RUNGS[rung]
     t0 = time.perf_counter()
-    trainer = OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     try:
         trainer.run(resume=resume)
     finally:
@@ -217,15 +210,15 @@ def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, runs_dir:
     train_s = time.perf_counter() - t0
     with (out / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
-    m = evaluate(load_policy(out / "final.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
-                 num_envs=min(100, episodes), **overrides)
-    return {"algo": algo, "rung": rung, "variant": variant, "steps": trainer.step, "seed": seed,
-            "train_s": round(train_s, 1), "success_rate": m["success_rate"],
-            "success_rate_ci95": m["success_rate_ci95"], "collision_rate": m["collision_rate"],
-            "collision_rate_ci95": m["collision_rate_ci95"], "arrival_rate": m["arrival_rate"],
-            "avg_reward": m["avg_reward"], "episodes": m["episodes"],
-            "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate")},
-            "variant_overrides": {}}
+    policy = load_policy(out / "final.pt")
+    if hold > 1:
+        policy = Hold(policy, hold)
+    m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
+    return {"steps": trainer.step, "train_s": round(train_s, 1),
+            "success_rate": m["success_rate"], "success_rate_ci95": m["success_rate_ci95"],
+            "collision_rate": m["collision_rate"], "collision_rate_ci95": m["collision_rate_ci95"],
+            "arrival_rate": m["arrival_rate"], "avg_reward": m["avg_reward"], "episodes": m["episodes"],
+            "training_curve": {k: [float(r[k]) for r in rows] for k in curve}}
 
 
 class Hold:

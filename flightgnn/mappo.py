@@ -106,20 +106,24 @@ def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages:
 class ValueNorm(nn.Module):
     """Running mean/std of value targets (MAPPO's ValueNorm): the critic predicts normalised returns.
 
-    Debiased exponential moving averages of E[x] and E[x^2] with decay `beta` per `update` call.
+    Debiased exponential moving averages of E[x] and E[x^2] with decay `beta` per `update` call. With
+    `heads = G` it keeps G independent statistics, one per last-axis entry of x (..., G): a critic with one
+    value head per reward group (train.py's ppo.value_split), each on its own scale.
     """
 
-    def __init__(self, beta: float = 0.995, eps: float = 1e-5):
+    def __init__(self, beta: float = 0.995, eps: float = 1e-5, heads: int = 0):
         super().__init__()
         self.beta, self.eps = beta, eps
-        self.register_buffer("mean", torch.zeros(()))
-        self.register_buffer("mean_sq", torch.zeros(()))
+        shape = (heads,) if heads else ()
+        self.register_buffer("mean", torch.zeros(shape))
+        self.register_buffer("mean_sq", torch.zeros(shape))
         self.register_buffer("debias", torch.zeros(()))
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        self.mean.mul_(self.beta).add_((1 - self.beta) * x.mean())
-        self.mean_sq.mul_(self.beta).add_((1 - self.beta) * x.pow(2).mean())
+        dims = tuple(range(x.dim() - self.mean.dim()))
+        self.mean.mul_(self.beta).add_((1 - self.beta) * x.mean(dim=dims))
+        self.mean_sq.mul_(self.beta).add_((1 - self.beta) * x.pow(2).mean(dim=dims))
         self.debias.mul_(self.beta).add_(1 - self.beta)
 
     def _stats(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from flightgnn import mappo
+from flightgnn import reward as reward_fn
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
 from flightgnn.cost_to_go import CostToGoCache, lookup
@@ -71,6 +72,8 @@ class PPOConfig:
     noise_correlated_share: float = 1.0  # ... the share of the noise's variance that is AR(1); the rest is white
     collision_terminal: bool = False  # a UAV's collision event ends its return (no bootstrap across it)
     sde_sample_every: int = 0  # [model] sde: redraw the exploration matrices every k steps (0: once an episode)
+    value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
+    # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
 
 @dataclass(frozen=True)
@@ -141,14 +144,23 @@ class TrainConfig:
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")
+        split = tuple(self.ppo.value_split)
+        unknown = [t for t in split if t not in reward_fn.TERMS]
+        if unknown or len(set(split)) != len(split):
+            raise ConfigError(f"ppo.value_split must name distinct reward terms of {list(reward_fn.TERMS)}, got {list(split)}")
+        if split and (self.algo == "rmappo" or self.distill is not None or self.warm_start is not None
+                      or self.action_repeat > 1 or self.ppo.collision_terminal):
+            raise ConfigError("ppo.value_split is for the graph critics trained by PPO from scratch (not rmappo, "
+                              "[distill], [warm_start], action_repeat > 1 or collision_terminal)")
 
     @property
     def steps_per_update(self) -> int:
         return self.num_envs * self.rollout_steps * self.action_repeat
 
     def model_config(self, world) -> ModelConfig:
+        heads = {"value_heads": len(self.ppo.value_split) + 1} if self.ppo.value_split else {}
         return ModelConfig(algo=self.algo, num_slots=world.sensing.num_slots, pos_scale_m=world.sensing.radius_m,
-                           vel_scale_m_s=world.uav.accel_max_m_s2 / world.uav.drag_1_s, **self.model)
+                           vel_scale_m_s=world.uav.accel_max_m_s2 / world.uav.drag_1_s, **self.model, **heads)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -277,9 +289,9 @@ class Rollout:
     obs: dict[str, torch.Tensor]
     actions: torch.Tensor  # [T, B, N, 3] unclipped Gaussian samples
     log_probs: torch.Tensor  # [T, B, N]
-    values: torch.Tensor  # [T, B, N] V(s_t), raw units
-    next_values: torch.Tensor  # [T, B, N] V(s_{t+1}) (final observation at episode ends), raw units
-    rewards: torch.Tensor  # [T, B, N]
+    values: torch.Tensor  # [T, B, N] V(s_t), raw units ([T, B, N, G] per reward group with ppo.value_split)
+    next_values: torch.Tensor  # [T, B, N] V(s_{t+1}) (final observation at episode ends), raw units (likewise)
+    rewards: torch.Tensor  # [T, B, N] (likewise)
     ends: torch.Tensor  # [T, B] episode ended after step t, or [T, B, N] where collision_terminal cut returns
     starts: torch.Tensor  # [T, B] episode started at step t (recurrent state reset before it)
     actor_h0: torch.Tensor | None  # [B, N, d] recurrent state at t = 0
@@ -305,7 +317,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model_cfg = cfg.model_config(self.world)
         self.actor, self.critic = build_actor(self.model_cfg), build_critic(self.model_cfg)
-        self.value_norm = mappo.ValueNorm()
+        self.value_split = tuple(cfg.ppo.value_split)
+        self.value_norm = mappo.ValueNorm(heads=len(self.value_split) + 1 if self.value_split else 0)
         self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
                                           lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -406,6 +419,15 @@ class Trainer:
         info.collision_events = events
         return obs, reward, done, info
 
+    def _group_rewards(self, reward: np.ndarray, info) -> np.ndarray:
+        """The reward (B, N), or with ppo.value_split its groups (B, N, G): each split term weighted, then the
+        rest (the total minus those), so that the groups sum to the reward exactly."""
+        if not self.value_split:
+            return reward
+        w = self.world.reward.weights
+        parts = [getattr(w, name) * info.reward_terms[name] for name in self.value_split]
+        return np.stack(parts + [reward - sum(parts)], axis=-1)
+
     def _sde_noise(self, z: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
         """gSDE noise z @ (sigma * W) (B, N, 3): W unit normal per UAV, redrawn where an episode starts and
         every sde_sample_every steps, so a deviation follows the state for a while instead of one step."""
@@ -427,7 +449,9 @@ class Trainer:
         t_len, b, n = cfg.rollout_steps, cfg.num_envs, env.num_uavs
         store = {k: torch.empty((t_len,) + v.shape, dtype=v.dtype) for k, v in self.obs.items()}
         actions = torch.empty(t_len, b, n, 3)
-        log_probs, values, next_values, rewards = (torch.empty(t_len, b, n) for _ in range(4))
+        heads = (len(self.value_split) + 1,) if self.value_split else ()  # values and rewards per reward group
+        log_probs = torch.empty(t_len, b, n)
+        values, next_values, rewards = (torch.empty((t_len, b, n) + heads) for _ in range(3))
         ends, starts = torch.empty(t_len, b, dtype=torch.bool), torch.empty(t_len, b, dtype=torch.bool)
         crashed = torch.empty(t_len, b, n, dtype=torch.bool)
         actor_h0 = critic_h0 = None
@@ -468,7 +492,7 @@ class Trainer:
                     info.final_observation["cost_to_go"] = lookup(fields, info.positions_m)
                     fields = self.cost_to_go.fields(env)
                 self.obs["cost_to_go"] = torch.from_numpy(lookup(fields, env.pos))
-            rewards[t] = torch.from_numpy(reward.astype(np.float32))
+            rewards[t] = torch.from_numpy(self._group_rewards(reward, info).astype(np.float32))
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)
             if done.any():
@@ -478,7 +502,8 @@ class Trainer:
         self.rollout_std = std_sum / t_len  # the mean action std it sampled with (logged as action_std)
         boot, _ = self._value(self.obs, self.critic_h)
         following = torch.cat([values[1:], boot[None]])
-        next_values = torch.where(ends[..., None], next_values, following)
+        end_mask = ends.reshape(ends.shape + (1,) * (next_values.dim() - ends.dim()))
+        next_values = torch.where(end_mask, next_values, following)
         if cfg.ppo.collision_terminal:  # the learner's return stops at a crash; the flight itself goes on
             next_values = torch.where(crashed, torch.zeros_like(next_values), next_values)
             ends = ends[..., None] | crashed
@@ -517,12 +542,19 @@ class Trainer:
     def learn(self, ro: Rollout) -> dict[str, float]:
         """PPO epochs on one rollout. Returns mean diagnostics."""
         p = self.cfg.ppo
-        adv, returns = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma ** self.cfg.action_repeat,
-                                 p.gae_lambda)
+        gamma = p.gamma ** self.cfg.action_repeat
+        if self.value_split:  # GAE per reward group; the policy follows their sum
+            groups = [mappo.gae(ro.rewards[..., g], ro.values[..., g], ro.next_values[..., g], ro.ends, gamma,
+                                p.gae_lambda) for g in range(ro.rewards.shape[-1])]
+            adv = sum(a for a, _ in groups)
+            returns = torch.stack([r for _, r in groups], dim=-1)
+        else:
+            adv, returns = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, gamma, p.gae_lambda)
         self.value_norm.update(returns)
         ret_n, old_v_n = self.value_norm.normalize(returns), self.value_norm.normalize(ro.values)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        explained = 1.0 - float((returns - ro.values).var() / (returns.var() + 1e-8))
+        total_ret, total_v = (returns.sum(-1), ro.values.sum(-1)) if self.value_split else (returns, ro.values)
+        explained = 1.0 - float((total_ret - total_v).var() / (total_ret.var() + 1e-8))
         t_len, b = ro.rewards.shape[:2]
         if self.recurrent:
             flat = lambda x: x  # noqa: E731  sequences are indexed along B, [T, B, ...] kept

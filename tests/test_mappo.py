@@ -104,3 +104,15 @@ def test_value_norm_tracks_mean_and_std_and_inverts():
     # debiased EMAs of a constant batch are exact: mean 12, E[x^2] = 148, std = sqrt(148 - 144) = 2
     torch.testing.assert_close(vn.normalize(x), torch.tensor([-1.0, 1.0]))
     torch.testing.assert_close(vn.denormalize(vn.normalize(torch.tensor([3.0]))), torch.tensor([3.0]))
+
+
+def test_value_norm_with_heads_keeps_one_statistic_per_last_axis_entry():
+    norm = mappo.ValueNorm(beta=0.9, heads=2)
+    x = torch.stack([torch.full((50, 3), -100.0), torch.randn(50, 3) * 5 + 200], dim=-1)  # [..., 2]
+    for _ in range(200):
+        norm.update(x)
+    z = norm.normalize(x)
+    assert z.shape == x.shape
+    assert abs(float(z[..., 0].mean())) < 1e-3 and abs(float(z[..., 1].mean())) < 0.05
+    assert 0.8 < float(z[..., 1].std()) < 1.2  # each head on its own scale
+    torch.testing.assert_close(norm.denormalize(z), x, rtol=1e-4, atol=1e-3)

@@ -314,3 +314,44 @@ def test_collision_terminal_cuts_a_uavs_return_at_its_crash_and_nothing_else(tmp
     assert (plain.rewards[crashed] <= -100 + 20).all()  # each cut step carries a collision's -100
     assert torch.all(cut.next_values[crashed] == 0)
     assert torch.equal(cut.next_values[~crashed], plain.next_values[~crashed])
+
+
+def test_value_split_gives_each_reward_group_its_own_value_head_and_normaliser(tmp_path):
+    """[ppo] value_split = ["collision"]: the same flights, their reward split into the weighted collision
+    term and the rest (summing to the reward), a critic head and a ValueNorm statistic per group, and one
+    PPO update on the groups' summed advantages."""
+    import math
+
+    from flightgnn.config import ConfigError
+
+    kw = dict(total_steps=1000, num_envs=4, scene_pool=4, scenario_overrides={})
+    rollouts, trainers = [], []
+    for split in ((), ("collision",)):
+        cfg = load_train_config("ec-informappo", (Stage("hard"),), rollout_steps=250, checkpoint_every_steps=10**9,
+                                seed=3, pool_refresh=0.0, ppo_value_split=split, **kw)
+        t = Trainer(cfg, tmp_path / str(len(split)), progress=False, tensorboard=False, log=lambda s: None)
+        t._open_env(0)
+        rollouts.append(t.collect())
+        trainers.append(t)
+    plain, split = rollouts
+    assert torch.equal(plain.actions, split.actions)  # same actor, same noise: the same flights
+    assert split.rewards.shape == plain.rewards.shape + (2,) and split.values.shape == plain.values.shape + (2,)
+    torch.testing.assert_close(split.rewards.sum(-1), plain.rewards)
+    collision = split.rewards[..., 0]
+    assert (collision <= -100).sum() >= 3, "the hard scenes under exploration noise should see some crashes"
+    assert torch.all((collision == 0) | (collision % 100 == 0))  # -100 per collision event, nothing else
+    from flightgnn import mappo
+
+    diag = trainers[1].learn(split)
+    assert all(math.isfinite(v) for v in diag.values())
+    stats = trainers[1].value_norm.mean / trainers[1].value_norm.debias  # after one update: each group's mean return
+    means = [mappo.gae(split.rewards[..., g], split.values[..., g], split.next_values[..., g], split.ends, 0.99,
+                       0.95)[1].mean() for g in range(2)]
+    torch.testing.assert_close(stats, torch.stack(means), rtol=1e-4, atol=1e-4)
+    assert stats[0] < 0  # the collision group's returns
+    for t in trainers:
+        t.close()
+    with pytest.raises(ConfigError, match="value_split"):
+        _cfg(ppo_value_split=("crash",))
+    with pytest.raises(ConfigError, match="value_split"):
+        load_train_config("rmappo", (Stage("easy"),), ppo_value_split=("collision",))

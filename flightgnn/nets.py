@@ -32,12 +32,12 @@ plus the UAV's own embedding because rewards (and so values) are per UAV.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import nn
 
-from flightgnn.observation import F_EDGE, F_EGO, F_NODE
+from flightgnn.observation import EDGE_COLUMNS, F_EDGE, F_EGO, F_NODE
 
 ALGOS = ("ec-informappo", "informappo", "rmappo")
 OFFPOLICY_ALGOS = ("rmaddpg", "rmatd3")  # flightgnn.offpolicy; their actor is RecurrentActor (deterministic)
@@ -73,6 +73,9 @@ class ModelConfig:
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
     sde: bool = False  # feed-forward graph actor: generalised state-dependent exploration (gSDE, Raffin et al.
     # 2022): noise = z(s) @ E, z the head's hidden features, E ~ N(0, sigma^2) held for a while (train.py)
+    graph_actor: bool = False  # rmaddpg / rmatd3: the deterministic actor is the feed-forward EC graph actor (the
+    # encoder options apply) instead of the flat MLP + GRU; the centralised recurrent critics stay as they are
+    value_heads: int = 1  # the graph critic's outputs: > 1, one value per reward group (train.py's ppo.value_split)
     critic_cost_to_go: bool = False  # the graph critic also reads each UAV's cost-to-go through the scene
     # (privileged, training only: flightgnn.cost_to_go); the actor is unchanged
 
@@ -101,6 +104,9 @@ class ModelConfig:
             raise ValueError("sde is for the feed-forward graph actors (no memory, no std_head)")
         if self.critic_cost_to_go and self.algo not in ("ec-informappo", "informappo"):
             raise ValueError("critic_cost_to_go is an input of the graph critics (ec-informappo, informappo)")
+        if self.graph_actor and self.algo not in OFFPOLICY_ALGOS:
+            raise ValueError(f"graph_actor is an option of the off-policy learners {list(OFFPOLICY_ALGOS)}; "
+                             f"{self.algo}'s actor is set by its algo")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -389,9 +395,11 @@ class GraphCritic(nn.Module):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
         self.uses_cost_to_go, self.inv_pos_scale = cfg.critic_cost_to_go, 1.0 / cfg.pos_scale_m
-        self.head = _mlp(2 * self.encoder.out_dim + int(cfg.critic_cost_to_go), cfg.hidden, 1)
+        self.heads = cfg.value_heads
+        self.head = _mlp(2 * self.encoder.out_dim + int(cfg.critic_cost_to_go), cfg.hidden, cfg.value_heads)
 
     def forward(self, ego, nodes, edges, mask, cost_to_go: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., N), or (..., N, value_heads) with more than one head."""
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
         pooled = x.mean(dim=-2, keepdim=True).expand_as(x)
         parts = [pooled, x]
@@ -399,7 +407,8 @@ class GraphCritic(nn.Module):
             if cost_to_go is None:
                 raise ValueError("this critic reads the cost-to-go (critic_cost_to_go): pass cost_to_go (..., N)")
             parts.append(cost_to_go.unsqueeze(-1) * self.inv_pos_scale)
-        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
+        v = self.head(torch.cat(parts, dim=-1))
+        return v.squeeze(-1) if self.heads == 1 else v
 
 
 # ---------------------------------------------------------------------------------------------- RMAPPO
@@ -490,7 +499,15 @@ class RecurrentCritic(nn.Module):
 
 
 def build_actor(cfg: ModelConfig) -> nn.Module:
+    if cfg.graph_actor:  # an off-policy learner flying the EC actor
+        return GraphActor(replace(cfg, algo="ec-informappo", graph_actor=False))
     return RecurrentActor(cfg) if cfg.algo in ("rmappo",) + OFFPOLICY_ALGOS else GraphActor(cfg)
+
+
+def edges_from_nodes(nodes: torch.Tensor) -> torch.Tensor:
+    """The edge features e_ij = (p_ij, v_ij, |p_ij|) (..., K, 7) that flightgnn.observation derives from the
+    node features (..., K, F_NODE): for observations stored without them (the off-policy replay's flat rows)."""
+    return nodes[..., list(EDGE_COLUMNS)]
 
 
 def build_critic(cfg: ModelConfig) -> nn.Module:

@@ -35,6 +35,7 @@ _REL_POS = slice(4, 7)
 _REL_VEL = slice(7, 10)
 _ATTR = slice(10, 13)
 _DIST = 13
+EDGE_COLUMNS = (4, 5, 6, 7, 8, 9, _DIST)  # e_ij = (p_ij, v_ij, |p_ij|): the node features these come from
 
 
 def _nearest(dist: np.ndarray, k: int) -> np.ndarray:
@@ -125,7 +126,7 @@ def build_observation(
     mask[:, :, k - 1] = True
 
     nodes *= mask[..., None]
-    edges = np.concatenate([nodes[..., _REL_POS], nodes[..., _REL_VEL], nodes[..., _DIST : _DIST + 1]], axis=-1)
+    edges = nodes[..., list(EDGE_COLUMNS)]
     ego = np.concatenate([goal, vel], axis=-1).astype(np.float32)
     shape = batch + (n,)
     return {

@@ -62,7 +62,7 @@ from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoi
 from flightgnn.config import PRESET_DIR, ConfigError, load_scenario, load_world, read_toml
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats
-from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig, build_actor
+from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig, build_actor, edges_from_nodes
 from flightgnn.observation import F_EGO, F_NODE, flat_observation_size, flatten_observation
 from flightgnn.replay import SequenceReplay, load_replay, save_replay
 from flightgnn.train import (CSV_FIELDS, Stage, _bar, _Logs, _restore_scene_source, _scene_source_state, episode_row,
@@ -220,6 +220,12 @@ def split_flat(flat: torch.Tensor, num_slots: int) -> tuple[torch.Tensor, torch.
     return ego, nodes, flat[..., F_EGO + num_slots * F_NODE:]
 
 
+def graph_of(flat: torch.Tensor, num_slots: int) -> tuple[torch.Tensor, ...]:
+    """(ego, nodes, edges, mask bool) of flat observations, for the graph actor."""
+    ego, nodes, mask = split_flat(flat, num_slots)
+    return ego, nodes, edges_from_nodes(nodes), mask > 0.5
+
+
 def _unroll(cell: nn.GRUCell, x: torch.Tensor, starts: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
     """GRU states after each step: x (T, B, N, d_in), starts (T, B) (the state is reset to 0 before such a
     step), h0 (B, N, d) the state before step 0 (default 0) -> (T, B, N, d)."""
@@ -251,8 +257,11 @@ def unroll_actor(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor,
 
 
 def actor_preactivation(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor, burn_in: int = 0) -> torch.Tensor:
-    """`unroll_actor` before its tanh (the action-regularised quantity)."""
+    """`unroll_actor` before its tanh (the action-regularised quantity). A feed-forward graph actor
+    ([model] graph_actor) reads each step on its own: no state, so no burn-in either."""
     num_slots = (flat_obs.shape[-1] - F_EGO) // (F_NODE + 1)
+    if not actor.recurrent:
+        return actor.head(actor.encoder(*graph_of(flat_obs, num_slots)))
 
     def embed(ts: slice) -> torch.Tensor:
         return torch.tanh(actor.core.mlp(actor.flat(*split_flat(flat_obs[ts], num_slots))))
@@ -363,8 +372,12 @@ class OffPolicyTrainer:
     @torch.no_grad()
     def _act(self) -> np.ndarray:
         """Exploration actions (B, N, 3) for the current observation; advances the actor's GRU state."""
-        ego, nodes, mask = split_flat(torch.from_numpy(self.obs), self.model_cfg.num_slots)
-        mean, self.actor_h = self.actor.step(ego, nodes, None, mask, self.actor_h)
+        flat = torch.from_numpy(self.obs)
+        if self.actor.recurrent:
+            ego, nodes, mask = split_flat(flat, self.model_cfg.num_slots)
+            mean, self.actor_h = self.actor.step(ego, nodes, None, mask, self.actor_h)
+        else:  # the feed-forward graph actor
+            mean = self.actor.mean(*graph_of(flat, self.model_cfg.num_slots))
         if self.step < self.cfg.hp.warmup_steps:
             return (torch.rand(mean.shape, generator=self.gen) * 2.0 - 1.0).numpy()
         noise = torch.randn(mean.shape, generator=self.gen) * self.cfg.hp.explore_noise

@@ -223,3 +223,33 @@ def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, load_tool, a
     assert flights["start_m"] > 5.0, flights
     assert flights["closest_m"] < 0.25 * flights["start_m"], flights
     assert flights["collision_rate"] <= 0.4, flights
+
+
+def test_graph_actor_reads_the_replays_flat_rows_as_the_env_graph_and_trains(tmp_path):
+    """[model] graph_actor: the off-policy learner flies the feed-forward EC actor. Its actions from the
+    replay's flat rows (edges rebuilt from the nodes) equal those from the environment's observation dict;
+    a short run trains it (the actor's parameters move), and load_policy flies the checkpoint."""
+    from flightgnn.env import BatchedEnv
+    from flightgnn.nets import GraphActor
+    from flightgnn.observation import flatten_observation
+
+    model = {"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "graph_actor": True}
+    cfg = _cfg(model=model)
+    t = _trainer(cfg, tmp_path)
+    assert isinstance(t.actor, GraphActor) and not t.actor.recurrent
+    with BatchedEnv("easy", num_envs=3, scene_pool=None, num_uavs=2, num_obstacles=6) as env:
+        obs = env.reset(seed=5)
+    graph = [torch.as_tensor(obs[k]) for k in ("ego", "nodes", "edges", "mask")]
+    flat = torch.as_tensor(flatten_observation(obs))
+    with torch.no_grad():
+        torch.testing.assert_close(op.unroll_actor(t.actor, flat[None], torch.zeros(1, 3, dtype=torch.bool))[0],
+                                   t.actor.mean(*graph))
+    before = torch.cat([p.detach().flatten() for p in t.actor_params])
+    row = t.run()
+    t.close()
+    assert row["update"] > 0 and np.isfinite(t.last_actor_loss) and np.isfinite(row["critic_loss"])
+    assert not torch.equal(before, torch.cat([p.detach().flatten() for p in t.actor_params]))
+    policy = load_policy(tmp_path / "final.pt")
+    assert isinstance(policy.actor, GraphActor) and policy.meta["algo"] == "rmatd3"
+    with pytest.raises(ValueError, match="graph_actor"):
+        ModelConfig(algo="ec-informappo", graph_actor=True)

@@ -58,7 +58,7 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
-`--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml (variant "paper" only):
+`--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml (variants "paper", the preset, and "graph", the encoder's EC graph actor in place of theirs):
 a learner whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
@@ -131,9 +131,17 @@ VARIANTS = {
     "sde10": {"model": {**ENCODER, "sde": True}, "ppo_sde_sample_every": 10},
     "repeat5": {"model": ENCODER, "action_repeat": 5},
     "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
+    "split-c": {"model": ENCODER, "ppo_value_split": ("collision",)},
+    "split-cs": {"model": ENCODER, "ppo_value_split": ("collision", "safety")},
+    "split-all": {"model": ENCODER, "ppo_value_split": ("arrival", "movement", "orientation", "time", "wait",
+                                                         "collision")},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")
+OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the EC graph actor in place of theirs
+    "paper": {},
+    "graph": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True}},
+}
 
 
 def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo", seed: int = 0) -> str:
@@ -160,6 +168,8 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     out = runs_dir / result_name(rung, variant, steps, algo, seed)
     if algo in OFFPOLICY:
         return _run_offpolicy(rung, variant, steps, episodes, out, seed, threads, algo, extend)
+    if variant not in VARIANTS:
+        raise SystemExit(f"variant {variant!r} is one of the off-policy learners' (--algo rmaddpg / rmatd3)")
     over = dict(VARIANTS[variant])
     if "distill" in over:
         over["distill"] = DistillConfig(**over["distill"])
@@ -182,19 +192,21 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
                    algo: str, extend: Path | None = None) -> dict:
-    """RMADDPG / RMATD3 from presets/offpolicy.toml on a rung (variant "paper" only: the MAPPO variants'
-    options are not theirs)."""
+    """RMADDPG / RMATD3 from presets/offpolicy.toml on a rung: variant "paper" (the preset) or "graph" (the
+    encoder variant's EC graph actor, feed-forward, in place of the flat MLP + GRU; critics unchanged)."""
     from flightgnn.offpolicy import OffPolicyTrainer, load_offpolicy_config
 
-    if variant != "paper":
-        raise SystemExit(f"--algo {algo} runs the variant 'paper' only (the preset), not {variant!r}")
+    if variant not in OFFPOLICY_VARIANTS:
+        raise SystemExit(f"--algo {algo} runs the variants {list(OFFPOLICY_VARIANTS)}, not {variant!r}")
     scenario, overrides = RUNGS[rung]
     cfg = load_offpolicy_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
-                                scenario_overrides=overrides, checkpoint_every_steps=10**12, save_replay=False)
+                                scenario_overrides=overrides, checkpoint_every_steps=10**12, save_replay=False,
+                                **OFFPOLICY_VARIANTS[variant])
     resume = _start(out, extend)  # without its replay buffer (not saved here): refilled before updates resume
     result = _train_and_score(OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
                               resume, out, rung, episodes, 1, ("step", "success_rate", "collision_rate"))
-    return {"algo": algo, "rung": rung, "variant": variant, "seed": seed, **result, "variant_overrides": {}}
+    return {"algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
+            "variant_overrides": OFFPOLICY_VARIANTS[variant]}
 
 
 def _train_and_score(trainer, resume: bool, out: Path, rung: str, episodes: int, hold: int,
@@ -307,7 +319,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--algo", default="ec-informappo", choices=["ec-informappo", "informappo", "rmappo", *OFFPOLICY])
     ap.add_argument("--rungs", nargs="+", default=list(RUNGS), choices=list(RUNGS))
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS) + ["graph"],
+                    help="MAPPO variants; for --algo rmaddpg / rmatd3: paper or graph")
     ap.add_argument("--steps", default="200k", help="environment steps per run (default: %(default)s)")
     ap.add_argument("--episodes", type=int, default=200, help="evaluation episodes per run (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (default: %(default)s)")

@@ -1,0 +1,54 @@
+"""The learning diagnostics under tools/ (plateau_probe.py, sb3_reference.py): their helpers by hand, and the
+SB3 reference's VecEnv wrapper against the environment it wraps."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # the tools import tools/ladder.py
+
+
+def test_ahead_marks_a_collision_within_the_window_and_never_across_an_episode_end(load_tool):
+    probe = load_tool("plateau_probe")
+    crashed = torch.zeros(8, 1, 1, dtype=torch.bool)
+    crashed[5] = True
+    ends = torch.zeros(8, 1, dtype=torch.bool)
+    got = probe._ahead(crashed, ends, 2, 3)[:, 0, 0].tolist()
+    assert got == [False, False, True, True, False, False, False, False]  # t = 2, 3: the crash 3 and 2 steps on
+    ends[3] = True  # an episode ends after step 3: the crash at 5 belongs to the next one
+    got = probe._ahead(crashed, ends, 2, 3)[:, 0, 0].tolist()
+    assert got == [False] * 8
+
+
+def test_auc_and_average_precision_by_hand(load_tool):
+    probe = load_tool("plateau_probe")
+    y = np.array([0, 1, 0, 1])
+    assert probe._auc(y, np.array([0.1, 0.9, 0.2, 0.8])) == (1.0, 1.0)
+    auc, ap = probe._auc(y, np.array([0.9, 0.1, 0.8, 0.2]))
+    assert auc == 0.0 and ap == pytest.approx((1 / 3 + 2 / 4) / 2)
+
+
+def test_sb3_wrapper_steps_the_rung_and_marks_truncation_for_bootstrapping(load_tool):
+    sb3 = load_tool("sb3_reference")
+    from flightgnn.observation import flat_observation_size
+    from flightgnn.config import load_world
+
+    env = sb3.FlatRung("one-uav-easy", num_envs=2, seed=0)
+    try:
+        obs = env.reset()
+        assert obs.shape == (2, flat_observation_size(load_world().sensing)) and obs.dtype == np.float32
+        for t in range(250):
+            obs, reward, done, infos = env.step(np.zeros((2, 3), np.float32))
+            assert reward.shape == (2,) and done.shape == (2,)
+            if t < 249:
+                assert not done.any() and infos == [{}, {}]
+        assert done.all() and all(i["TimeLimit.truncated"] for i in infos)  # episodes end by truncation only
+        assert not np.array_equal(infos[0]["terminal_observation"], obs[0])  # the final one, not the reset one
+        assert len(env.episodes) == 2
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="UAVs"):
+        sb3.FlatRung("easy", num_envs=1, seed=0)

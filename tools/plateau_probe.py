@@ -15,7 +15,8 @@ disagree about colliding: the contrast a policy gradient at greedy could learn f
 `advantages` collects PPO rollouts with a ladder run's last checkpoint (actor, critic, value norm) and asks
 whether the advantages of the UAV-steps 3-20 steps before a collision carry the direction of the noise that
 would have avoided it: the correlation of A with the noise away from the nearest box (sideways to the
-velocity) and with braking, beside the critic's error there.
+velocity) and with braking, beside |A| there (the GAE return minus the critic's value: how far the critic
+missed what followed).
 `predictability` fits fresh networks offline (the run's graph critic, and a flat MLP) on whole episodes of
 that policy: can anything read from the observation that a collision is coming (AUC / average precision of
 "a collision event within 20 steps")?
@@ -156,7 +157,7 @@ def _ahead(crashed: torch.Tensor, ends: torch.Tensor, first: int, last: int) -> 
 def advantages(run: Path, rollouts: int = 20) -> dict:
     trainer, events = _trainer_at(run)
     p = trainer.cfg.ppo
-    cols = {k: [] for k in ("adv", "err", "away", "brake", "ahead")}
+    cols = {k: [] for k in ("adv", "away", "brake", "ahead")}
     for _ in range(rollouts):
         events.clear()
         ro = trainer.collect()
@@ -164,10 +165,9 @@ def advantages(run: Path, rollouts: int = 20) -> dict:
         if ro.values.dim() == 4:  # a critic per reward group: their GAE summed, as learn() does
             parts = [mappo.gae(ro.rewards[..., g], ro.values[..., g], ro.next_values[..., g], ro.ends, p.gamma,
                                p.gae_lambda) for g in range(ro.values.shape[-1])]
-            adv, ret, values = sum(a for a, _ in parts), sum(r for _, r in parts), ro.values.sum(-1)
+            adv = sum(a for a, _ in parts)
         else:
-            adv, ret = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma, p.gae_lambda)
-            values = ro.values
+            adv, _ = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma, p.gae_lambda)
         obs = [ro.obs[k] for k in ("ego", "nodes", "edges", "mask")]
         with torch.no_grad():
             mean, log_std = trainer.actor.dist(*obs)
@@ -182,7 +182,6 @@ def advantages(run: Path, rollouts: int = 20) -> dict:
         away = -to_box - (-to_box * v_hat).sum(-1, keepdim=True) * v_hat
         away = away / (away.norm(dim=-1, keepdim=True) + 1e-9)
         cols["adv"].append(adv[seen])
-        cols["err"].append((ret - values)[seen])
         cols["away"].append((eps * away).sum(-1)[seen])
         cols["brake"].append(-(eps * v_hat).sum(-1)[seen])
         cols["ahead"].append(_ahead(crashed, ro.ends, 3, 20)[seen])
@@ -191,7 +190,6 @@ def advantages(run: Path, rollouts: int = 20) -> dict:
     for name, m in (("collision_3_to_20_steps_ahead", c["ahead"]), ("box_seen_no_collision_ahead", ~c["ahead"])):
         a = c["adv"][m]
         out[name] = {"uav_steps": int(m.sum()), "mean_abs_advantage": float(np.abs(a).mean()),
-                     "mean_abs_critic_error": float(np.abs(c["err"][m]).mean()),
                      "corr_advantage_noise_away_from_box": float(np.corrcoef(a, c["away"][m])[0, 1]),
                      "corr_advantage_noise_braking": float(np.corrcoef(a, c["brake"][m])[0, 1])}
     print(json.dumps(out, indent=1), flush=True)

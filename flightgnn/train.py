@@ -75,6 +75,9 @@ class PPOConfig:
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
+    def __post_init__(self) -> None:  # a TOML or JSON list reads back as the same config
+        object.__setattr__(self, "value_split", tuple(self.value_split))
+
 
 @dataclass(frozen=True)
 class Stage:

@@ -150,7 +150,8 @@ class TrainConfig:
         split = tuple(self.ppo.value_split)
         unknown = [t for t in split if t not in reward_fn.TERMS]
         if unknown or len(set(split)) != len(split):
-            raise ConfigError(f"ppo.value_split must name distinct reward terms of {list(reward_fn.TERMS)}, got {list(split)}")
+            raise ConfigError(f"ppo.value_split must name distinct reward terms of {list(reward_fn.TERMS)}, "
+                              f"got {list(split)}")
         if split and (self.algo == "rmappo" or self.distill is not None or self.warm_start is not None
                       or self.action_repeat > 1 or self.ppo.collision_terminal):
             raise ConfigError("ppo.value_split is for the graph critics trained by PPO from scratch (not rmappo, "

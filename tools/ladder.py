@@ -53,13 +53,16 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     from-distilled  the same question from a policy that does avoid: the shipped feed-forward student
              (models/policies/ec_informappo_distilled_ff.pt, 900k steps, counted), 2 DAgger rounds on the
              rung, then PPO; --steps must exceed 940k; from-distilled-lr3e-5 with a tenth of the paper's lr
+    split-c  encoder, and the critic has a head of its own for the collision term (ppo.value_split: one value
+             head and ValueNorm statistic per reward group, the groups' GAE summed for the policy)
     crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
              there; the flight goes on): a crash then costs -100 and everything the flight would still have
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
-`--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml (variants "paper", the preset, and "graph", the encoder's EC graph actor in place of theirs):
-a learner whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
+`--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
+preset) and "graph" (the encoder's EC graph actor, feed-forward, in place of their flat MLP + GRU): learners
+whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M).
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
 over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
@@ -132,9 +135,6 @@ VARIANTS = {
     "repeat5": {"model": ENCODER, "action_repeat": 5},
     "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
     "split-c": {"model": ENCODER, "ppo_value_split": ("collision",)},
-    "split-cs": {"model": ENCODER, "ppo_value_split": ("collision", "safety")},
-    "split-all": {"model": ENCODER, "ppo_value_split": ("arrival", "movement", "orientation", "time", "wait",
-                                                         "collision")},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

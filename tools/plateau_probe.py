@@ -302,7 +302,8 @@ def one_scene(rung: str, steps: int = 300_000, search: int = 200) -> dict:
             while not done.all():
                 obs, _, done, info = env.step(policy(obs))
         e = info.episodes
-        return {"return": float(e.returns.mean()), "collisions": int(e.collisions.sum()), "arrived": bool(e.arrived.all())}
+        return {"return": float(e.returns.mean()), "collisions": int(e.collisions.sum()),
+                "arrived": bool(e.arrived.all())}
 
     reactive = get_controller("reactive")
     for seed in range(search):
@@ -341,7 +342,8 @@ def main() -> None:
     ap.add_argument("probe", choices=["contrast", "blend", "advantages", "predictability", "one-scene"])
     ap.add_argument("--rung", default="one-box", choices=list(ladder.RUNGS))
     ap.add_argument("--checkpoint", help="the plateau policy (blend)")
-    ap.add_argument("--run", type=Path, help="a ladder run folder with last.pt and config.json (advantages, predictability)")
+    ap.add_argument("--run", type=Path,
+                    help="a ladder run folder with last.pt and config.json (advantages, predictability)")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--json", type=Path, required=True)
     args = ap.parse_args()

@@ -122,7 +122,8 @@ def main() -> None:
     width = [args.width, args.width]
     model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=args.n_steps, batch_size=args.batch_size,
                 n_epochs=args.epochs, gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=args.ent_coef,
-                policy_kwargs={"net_arch": {"pi": width, "vf": width}, "log_std_init": args.log_std_init}, seed=args.seed, verbose=0)
+                policy_kwargs={"net_arch": {"pi": width, "vf": width}, "log_std_init": args.log_std_init},
+                seed=args.seed, verbose=0)
     curve, start, done = [], time.time(), 0
     chunk = args.num_envs * args.n_steps * 10
     while done < steps:

@@ -543,17 +543,21 @@ class Trainer:
             a = ro.actions[:, idx]
         return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v
 
+    def advantages(self, ro: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
+        """GAE advantages [T, B, N] and returns (raw units, [T, B, N] or per reward group [T, B, N, G]): with
+        ppo.value_split GAE runs per group and the policy follows their sum."""
+        p = self.cfg.ppo
+        gamma = p.gamma ** self.cfg.action_repeat
+        if not self.value_split:
+            return mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, gamma, p.gae_lambda)
+        groups = [mappo.gae(ro.rewards[..., g], ro.values[..., g], ro.next_values[..., g], ro.ends, gamma,
+                            p.gae_lambda) for g in range(ro.rewards.shape[-1])]
+        return sum(a for a, _ in groups), torch.stack([r for _, r in groups], dim=-1)
+
     def learn(self, ro: Rollout) -> dict[str, float]:
         """PPO epochs on one rollout. Returns mean diagnostics."""
         p = self.cfg.ppo
-        gamma = p.gamma ** self.cfg.action_repeat
-        if self.value_split:  # GAE per reward group; the policy follows their sum
-            groups = [mappo.gae(ro.rewards[..., g], ro.values[..., g], ro.next_values[..., g], ro.ends, gamma,
-                                p.gae_lambda) for g in range(ro.rewards.shape[-1])]
-            adv = sum(a for a, _ in groups)
-            returns = torch.stack([r for _, r in groups], dim=-1)
-        else:
-            adv, returns = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, gamma, p.gae_lambda)
+        adv, returns = self.advantages(ro)
         self.value_norm.update(returns)
         ret_n, old_v_n = self.value_norm.normalize(returns), self.value_norm.normalize(ro.values)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)

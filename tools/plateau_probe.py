@@ -36,7 +36,6 @@ import torch
 from flightgnn.controllers import get_controller, greedy
 from flightgnn.evaluate import EVAL_SEED_BASE, evaluate, run_episodes
 from flightgnn.policy import load_policy
-from flightgnn import mappo
 
 import ladder  # tools/ladder.py: the rungs
 
@@ -156,18 +155,12 @@ def _ahead(crashed: torch.Tensor, ends: torch.Tensor, first: int, last: int) -> 
 
 def advantages(run: Path, rollouts: int = 20) -> dict:
     trainer, events = _trainer_at(run)
-    p = trainer.cfg.ppo
     cols = {k: [] for k in ("adv", "away", "brake", "ahead")}
     for _ in range(rollouts):
         events.clear()
         ro = trainer.collect()
         crashed = torch.from_numpy(np.stack(events))
-        if ro.values.dim() == 4:  # a critic per reward group: their GAE summed, as learn() does
-            parts = [mappo.gae(ro.rewards[..., g], ro.values[..., g], ro.next_values[..., g], ro.ends, p.gamma,
-                               p.gae_lambda) for g in range(ro.values.shape[-1])]
-            adv = sum(a for a, _ in parts)
-        else:
-            adv, _ = mappo.gae(ro.rewards, ro.values, ro.next_values, ro.ends, p.gamma, p.gae_lambda)
+        adv, _ = trainer.advantages(ro)
         obs = [ro.obs[k] for k in ("ego", "nodes", "edges", "mask")]
         with torch.no_grad():
             mean, log_std = trainer.actor.dist(*obs)

@@ -10,7 +10,8 @@ everything gathered so far. A loss weight on states near obstacles fixes the fir
 Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole episode per round):
 1. every scene is flown by the teacher with probability beta[r] (0 once the schedule has ended), else by the
    student's deterministic mean; the teacher is called on every state either way, its memory advancing
-   along the flight actually flown, and its action is the label;
+   along the flight actually flown, and its action is the label (for a student that commands a velocity,
+   nets.ModelConfig `velocity_gain`, the teacher's velocity command is);
 2. the round's (observation, label, weight) UAV-steps go into a FIFO buffer of at most `buffer_size`
    UAV-steps (this bounds memory: ~1.2 kB a UAV-step); a recurrent student (a GRU actor, nets.ModelConfig
    `memory`) keeps whole UAV-episodes, its memory running along the flight it flew;
@@ -70,6 +71,7 @@ class DistillConfig:
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
+    takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
     init_from: str | None = None  # start the student from this checkpoint's actor (its env steps count too)
@@ -89,6 +91,10 @@ class DistillConfig:
             raise ValueError(f"distill: fail_weight must be >= 0, got {self.fail_weight}")
         if self.memory_weight < 0:
             raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
+        if not 0.0 <= self.takeover <= 1.0:
+            raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
+        if self.takeover > 0 and not self.teacher.startswith("reactive"):
+            raise ValueError(f"distill: takeover needs a teacher with stall escapes (reactive), got {self.teacher!r}")
         if not 0 < self.target_clip < 1:
             raise ValueError(f"distill: target_clip must be in (0, 1), got {self.target_clip}")
 
@@ -140,17 +146,20 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     except that a student with memory may start from the same network without it: its GRU keeps its fresh
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
     as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` may
-    start from the same GRU actor without them (the weights on the progress input start at zero).
+    start from the same GRU actor without them (the weights on the progress input start at zero), and one
+    with `velocity_gain` from one without it (the same weights; its head's output is read as a velocity
+    command from then on, which DAgger's first rounds, flown mostly by the teacher, retrain).
     """
     from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    if source_cfg not in (want, dataclasses.replace(want, progress_steps=0),
-                          dataclasses.replace(want, memory=0, progress_steps=0)):
+    bare = dataclasses.replace(want, velocity_gain=0.0)
+    if source_cfg not in (want, bare, dataclasses.replace(bare, progress_steps=0),
+                          dataclasses.replace(bare, memory=0, progress_steps=0)):
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
-                              f"(apart from the GRU: memory, progress_steps)")
+                              f"(apart from the GRU: memory, progress_steps, velocity_gain)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
@@ -192,15 +201,21 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
               cfg: DistillConfig, rng: np.random.Generator, gamma: float):
     """One episode on every slot of `env` (just reset), teacher-labelled (see the module docstring, step 1).
 
+    With `takeover`, a student-flown scene is, with that probability, one where the teacher flies its own
+    committed stall escapes (an intervention, as in HG-DAgger): the student's memory then runs through whole
+    escapes as the teacher flies them, where on its own it turns back before the end of one. Those scenes
+    are labelled as any other, and left out of the student's statistics.
+
     Returns (obs, labels, weights) per buffer item (UAV-steps, or UAV-episodes for a recurrent actor), the
-    student-flown scenes' EpisodeStats (None if all were the teacher's), the discounted returns (T, B, N),
-    the round's observations (T, B, N, ...) and the observation after the auto-reset.
+    unassisted student-flown scenes' EpisodeStats (None if there were none), the discounted returns
+    (T, B, N), the round's observations (T, B, N, ...) and the observation after the auto-reset.
     """
     if np.any(env.t != 0):
         raise ValueError("fly_round needs freshly reset scenes (rounds are whole episodes)")
     t_len, b = env.world.time.episode_steps, env.num_envs
     recurrent = getattr(actor, "recurrent", False)
     by_teacher = rng.random(b) < beta  # (B,)
+    assisted = ~by_teacher & (rng.random(b) < cfg.takeover) if cfg.takeover > 0 else np.zeros(b, bool)
     if hasattr(teacher, "bind"):
         teacher.bind(env)
     if hasattr(teacher, "reset"):
@@ -211,10 +226,17 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory), np.float32)  # action | teacher's memory
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
+    commands = bool(getattr(actor, "velocity_gain", 0.0))  # the student is taught velocity commands
     for t in range(t_len):
         for k in OBSERVATION_KEYS:
             store[k][t] = obs[k]
-        labels[t, ..., :3] = teacher(obs)
+        taught = teacher_act = teacher(obs)
+        if commands:
+            if getattr(teacher, "velocity_command", None) is None:
+                raise ValueError(f"a velocity-commanding student (model velocity_gain) needs a teacher that gives "
+                                 f"its velocity command (the reactive controllers), got {type(teacher).__name__}")
+            taught = teacher.velocity_command / actor.vel_scale
+        labels[t, ..., :3] = taught
         if n_memory:
             labels[t, ..., 3:] = teacher.memory_features
         if getattr(teacher, "escaping", None) is not None:
@@ -223,10 +245,12 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
             student, h = actor.step(*_tensors(obs), h)
         else:
             student = actor.mean(*_tensors(obs))
-        act = np.where(by_teacher[:, None, None], labels[t, ..., :3], student.numpy())
+        act = np.where(by_teacher[:, None, None], teacher_act, student.numpy())
+        if assisted.any():
+            act = np.where(assisted[:, None, None] & escaping[t][..., None], teacher_act, act)
         obs, rewards[t], done, info = env.step(act)
     ep = info.episodes
-    mine = ~by_teacher
+    mine = ~by_teacher & ~assisted
     failed = mine[:, None] & (~ep.arrived | (ep.collisions > 0))  # (B, N): the student lost this UAV
     weights = near_weights(store, cfg, env.world.uav.radius_m) + cfg.escape_weight * escaping
     weights = (weights * (1.0 + cfg.fail_weight * failed)).astype(np.float32)
@@ -267,7 +291,7 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
             w = torch.from_numpy(buffer.weights[idx])
             if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
                 o = [x.transpose(0, 1) for x in o]
-                pred, memory = actor.unroll(*o, with_memory=True)
+                pred, memory = actor.unroll(*o, with_memory=True, command=True)
                 pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
             else:
                 pred = actor.mean(*o)[:, 0]

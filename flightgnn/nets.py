@@ -71,6 +71,9 @@ class ModelConfig:
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
     progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
+    velocity_gain: float = 0.0  # > 0 (GRU graph actor): the head gives a velocity command v_c = vel_scale * tanh(.)
+    # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
+    # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
     sde: bool = False  # feed-forward graph actor: generalised state-dependent exploration (gSDE, Raffin et al.
     # 2022): noise = z(s) @ E, z the head's hidden features, E ~ N(0, sigma^2) held for a while (train.py)
     graph_actor: bool = False  # rmaddpg / rmatd3: the deterministic actor is the feed-forward EC graph actor (the
@@ -98,6 +101,9 @@ class ModelConfig:
             raise ValueError(f"progress_steps must be an integer >= 0, got {self.progress_steps!r}")
         if self.progress_steps and not self.memory:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
+        if self.velocity_gain < 0 or (self.velocity_gain and not self.memory):
+            raise ValueError(f"velocity_gain must be >= 0 and needs the GRU actor (memory > 0), got "
+                             f"{self.velocity_gain!r} with memory {self.memory}")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
         if self.sde and (self.memory or self.std_head or self.algo not in ("ec-informappo", "informappo")):
@@ -290,6 +296,13 @@ class GraphActor(nn.Module):
     what the graph says now reaches the action directly and the GRU adds what happened before (a stall,
     a detour under way). Then step(ego, nodes, edges, mask, h (..., N, M)) -> (mean, h') is one control
     step, and unroll(...) runs whole sequences (T, ...) from a zero state (training).
+
+    With `velocity_gain` the head's output is a velocity command v_c (over the terminal speed vel_scale) and
+    the action tracks it, a = clip(v_c / vel_scale + velocity_gain * (v_c - v)): drag compensation plus a
+    proportional term on the observed own velocity v, the reactive controller's step 5. A student can then
+    be taught the teacher's velocity command (unroll(..., command=True)), which is smooth and held through a
+    committed detour, instead of the accelerations, which switch between the bounds with every small error
+    of v (at the teacher's gain a 0.1 m/s error moves the action by 0.27).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -312,6 +325,14 @@ class GraphActor(nn.Module):
             nn.init.zeros_(self.std_head.weight)
             nn.init.zeros_(self.std_head.bias)
         self._out = torch.tanh if cfg.squash else nn.Identity()
+        self.velocity_gain, self.vel_scale = cfg.velocity_gain, cfg.vel_scale_m_s
+
+    def _action(self, command: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """The action of the head's output (..., N, 3): itself, or the velocity tracking law (velocity_gain)."""
+        if not self.velocity_gain:
+            return command
+        v_c = command * self.vel_scale
+        return (command + self.velocity_gain * (v_c - ego[..., 3:6])).clamp(-1.0, 1.0)
 
     def mean(self, ego, nodes, edges, mask) -> torch.Tensor:
         return self.dist(ego, nodes, edges, mask)[0]
@@ -359,12 +380,13 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
-        mean = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
+        mean = self._action(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         return mean, torch.cat([y, history], dim=-1) if self.progress_steps else y
 
-    def unroll(self, ego, nodes, edges, mask, with_memory: bool = False):
+    def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
-        (means, the GRU's outputs (T, ..., N, memory))."""
+        (means, the GRU's outputs (T, ..., N, memory)); command: the head's outputs instead of the actions
+        (with velocity_gain, the velocity commands over vel_scale)."""
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
         lead, m = x.shape[:-1], self.gru.hidden_size
         extra = []
@@ -376,6 +398,8 @@ class GraphActor(nn.Module):
         y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (m,))
         means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
+        if not command:
+            means = self._action(means, ego)
         return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:

@@ -148,6 +148,7 @@ class ReactiveController:
         self.world = world or load_world()
         self._shape: tuple[int, int] | None = None
         self._escaping: np.ndarray | None = None
+        self.velocity_command: np.ndarray | None = None  # the last call's v_cmd (B, N, 3), m/s
 
     def reset(self, num_envs: int | None = None) -> None:
         self._shape = None
@@ -204,6 +205,7 @@ class ReactiveController:
         v_nom = v_nom + self._right_hand(obs, offset, is_uav, v)
 
         v_cmd = safety_filter(obs, v_nom, cfg, world, points)
+        self.velocity_command = v_cmd  # (B, N, 3) m/s: what a velocity-commanding student is taught
         accel = world.uav.drag_1_s * v_cmd + cfg.velocity_gain_1_s * (v_cmd - v)
         return np.clip(accel / world.uav.accel_max_m_s2, -1.0, 1.0)
 

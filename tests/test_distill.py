@@ -379,3 +379,76 @@ def test_the_flights_a_student_lost_weigh_fail_weight_more():
     assert teacher_flown.max() <= 1.0 + DistillConfig.near_weight  # it arrived: nothing failed, no x4
     with pytest.raises(ValueError, match="fail_weight"):
         DistillConfig(fail_weight=-1.0)
+
+
+def test_takeover_lets_the_teacher_fly_its_escapes_in_some_student_scenes():
+    """With takeover = 1 every student-flown scene has the teacher's action exactly where it is escaping
+    (UAV 0 here) and the student's elsewhere; those scenes are left out of the student's statistics."""
+
+    class Teacher:
+        escaping = None
+
+        def __call__(self, obs):
+            self.escaping = np.zeros(obs["ego"].shape[:2], bool)
+            self.escaping[:, 0] = True
+            return np.tile([0.0, 0.0, 1.0], obs["ego"].shape[:2] + (1,))  # climb at full thrust
+
+    heights = {}
+    for takeover in (0.0, 1.0):
+        cfg = DistillConfig(rounds=1, takeover=takeover)
+        with BatchedEnv("easy", num_envs=2, nthread=1) as env:
+            obs0 = env.reset(seed=0)
+            data, stats, _, store, _ = fly_round(env, obs0, Hover(), Teacher(), 0.0, cfg,
+                                                 np.random.default_rng(0), 0.99)
+        # the target offset's z falls as a UAV climbs: compare the first and last steps
+        dz = store["ego"][0, ..., 2] - store["ego"][-1, ..., 2]  # (B, N) metres climbed
+        heights[takeover] = dz
+        assert (stats is None) == (takeover == 1.0)
+    assert np.all(heights[1.0][:, 0] > 0.5) and np.all(np.abs(heights[0.0]) < 0.2)
+    np.testing.assert_allclose(heights[1.0][:, 1:], heights[0.0][:, 1:], atol=1e-6)
+    with pytest.raises(ValueError, match="takeover"):
+        DistillConfig(takeover=1.5)
+    with pytest.raises(ValueError, match="takeover"):
+        DistillConfig(teacher="planner", takeover=0.5)
+
+
+def test_a_velocity_commanding_student_is_taught_the_teachers_command_and_its_law_is_the_teachers():
+    """With velocity_gain = 8/3 the GRU actor's action is the reactive controller's step 5 applied to its
+    head's velocity command: the labels DAgger stores for it are the teacher's commands (over the terminal
+    speed), and that law applied to them gives back exactly the teacher's actions."""
+    from flightgnn.config import load_world
+
+    world = load_world()
+    gain = ReactiveController().cfg.velocity_gain_1_s / world.uav.accel_max_m_s2
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, velocity_gain=gain)
+    assert cfg.vel_scale_m_s == world.uav.accel_max_m_s2 / world.uav.drag_1_s  # drag compensation = v_c / vel_scale
+    torch.manual_seed(0)
+    actor = build_actor(cfg)
+    torch.nn.init.normal_(actor.head[2].weight, std=1.0)
+    t, b, n, k = 6, 2, 5, 13
+    obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
+    with torch.no_grad():
+        command, action = actor.unroll(*obs, command=True), actor.unroll(*obs)
+        v_c = command * cfg.vel_scale_m_s
+        torch.testing.assert_close(action, (command + gain * (v_c - obs[0][..., 3:6])).clamp(-1, 1))
+        h = actor.initial_state(b, n)
+        for i in range(t):  # stepping equals the unroll
+            a, h = actor.step(*(x[i] for x in obs), h)
+            torch.testing.assert_close(a, action[i], atol=1e-5, rtol=0)
+
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (o, labels, _), *_ = fly_round(env, env.reset(seed=1_000_003), actor, ReactiveController(), 1.0,
+                                       DistillConfig(rounds=1), np.random.default_rng(0), 0.99)
+    # replay the teacher on the stored flight (its memory runs along it, as in the round)
+    teacher, ego = ReactiveController(), o["ego"].reshape(2, 5, 250, 6)  # items are (B * N, T, ...)
+    nodes, mask = o["nodes"].reshape(2, 5, 250, k, 14), o["mask"].reshape(2, 5, 250, k)
+    taught = labels.reshape(2, 5, 250, 3)
+    for step in range(0, 250):
+        step_obs = {"ego": ego[:, :, step], "nodes": nodes[:, :, step], "mask": mask[:, :, step],
+                    "edges": np.zeros((2, 5, k, 7), np.float32)}
+        want = teacher(step_obs)
+        np.testing.assert_allclose(taught[:, :, step], teacher.velocity_command / cfg.vel_scale_m_s, atol=1e-6)
+        law = np.clip(taught[:, :, step] + gain * (taught[:, :, step] * cfg.vel_scale_m_s - ego[:, :, step, 3:6]), -1, 1)
+        np.testing.assert_allclose(law, want, atol=1e-5)
+    with pytest.raises(ValueError, match="velocity_gain"):
+        ModelConfig(velocity_gain=1.0)  # no GRU

@@ -71,6 +71,7 @@ class DistillConfig:
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
+    action_weight: float = 0.0  # velocity-commanding student: + this x the MSE of the actions (see fit_actor)
     takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -91,6 +92,8 @@ class DistillConfig:
             raise ValueError(f"distill: fail_weight must be >= 0, got {self.fail_weight}")
         if self.memory_weight < 0:
             raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
+        if self.action_weight < 0:
+            raise ValueError(f"distill: action_weight must be >= 0, got {self.action_weight}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
@@ -275,7 +278,13 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     the loss adds memory_weight x the MSE of the probe's prediction: the student's memory is asked to hold
     what the teacher's holds (a stall under way, an escape and its direction), which the action loss alone
     teaches only through the few steps where that memory changes the action. The probe is trained beside
-    the actor and not kept: the policy does not use it."""
+    the actor and not kept: the policy does not use it.
+
+    For a velocity-commanding student (model velocity_gain) the labels are the teacher's commands, and
+    `action_weight` adds the MSE between the actions the tracking law makes of the student's command and
+    of the teacher's (which is the teacher's action): the command loss is smooth and holds through a
+    detour, the action loss weighs a command error by the law's gain where the UAV flies at its command
+    (near a face, where the safety filter has slowed it)."""
     recurrent = getattr(actor, "recurrent", False)
     per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
     batch = max(1, cfg.minibatch // per_item)
@@ -296,6 +305,9 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
             else:
                 pred = actor.mean(*o)[:, 0]
             err = (pred - target).pow(2).sum(-1)
+            if cfg.action_weight and getattr(actor, "velocity_gain", 0.0):  # the law on both commands
+                ego = o[0][..., 0, :].transpose(0, 1)  # (S, T, 6)
+                err = err + cfg.action_weight * (actor.action_of(pred, ego) - actor.action_of(target, ego)).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             loss_sum += loss.item()
             if probe is not None:

@@ -327,7 +327,7 @@ class GraphActor(nn.Module):
         self._out = torch.tanh if cfg.squash else nn.Identity()
         self.velocity_gain, self.vel_scale = cfg.velocity_gain, cfg.vel_scale_m_s
 
-    def _action(self, command: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    def action_of(self, command: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         """The action of the head's output (..., N, 3): itself, or the velocity tracking law (velocity_gain)."""
         if not self.velocity_gain:
             return command
@@ -380,7 +380,7 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
-        mean = self._action(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
+        mean = self.action_of(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         return mean, torch.cat([y, history], dim=-1) if self.progress_steps else y
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False):
@@ -399,7 +399,7 @@ class GraphActor(nn.Module):
         y = y.reshape(lead + (m,))
         means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
         if not command:
-            means = self._action(means, ego)
+            means = self.action_of(means, ego)
         return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:

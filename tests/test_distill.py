@@ -452,3 +452,38 @@ def test_a_velocity_commanding_student_is_taught_the_teachers_command_and_its_la
         np.testing.assert_allclose(law, want, atol=1e-5)
     with pytest.raises(ValueError, match="velocity_gain"):
         ModelConfig(velocity_gain=1.0)  # no GRU
+
+
+def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_commands():
+    """fit_actor's loss for a velocity-commanding student: the command MSE, plus action_weight x the MSE
+    between law(student's command) and law(taught command), both weighted per step."""
+    from flightgnn.distill import fit_actor
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, velocity_gain=8 / 3)
+    actor = build_actor(cfg)
+    torch.nn.init.normal_(actor.head[2].weight, std=1.0)
+    s, t, k = 3, 8, 13
+    rng = np.random.default_rng(0)
+    buf = Buffer(capacity=s)
+    obs = {"ego": rng.normal(size=(s, t, 6)).astype(np.float32), "nodes": rng.normal(size=(s, t, k, 14)).astype(np.float32),
+           "edges": rng.normal(size=(s, t, k, 7)).astype(np.float32), "mask": rng.random((s, t, k)) < 0.6}
+    labels = rng.uniform(-0.9, 0.9, (s, t, 3)).astype(np.float32)
+    weights = rng.uniform(1, 5, (s, t)).astype(np.float32)
+    buf.add(obs, labels, weights)
+    losses = {}
+    for aw in (0.0, 2.0):
+        opt = torch.optim.SGD(actor.parameters(), lr=0.0)
+        losses[aw], _ = fit_actor(actor, buf, DistillConfig(rounds=1, epochs=1, minibatch=s * t, action_weight=aw),
+                                  opt, torch.Generator().manual_seed(0))
+    o = [torch.from_numpy(obs[key]).unsqueeze(_k).transpose(0, 1) for key, _k in
+         (("ego", -2), ("nodes", -3), ("edges", -3), ("mask", -2))]
+    with torch.no_grad():
+        cmd = actor.unroll(*o, command=True)[..., 0, :].transpose(0, 1)
+        ego, w = torch.from_numpy(obs["ego"]), torch.from_numpy(weights)
+        act_err = (actor.action_of(cmd, ego) - actor.action_of(torch.from_numpy(labels), ego)).pow(2).sum(-1)
+        cmd_err = (cmd - torch.from_numpy(labels)).pow(2).sum(-1)
+    assert losses[0.0] == pytest.approx(float((w * cmd_err).sum() / w.sum()), rel=1e-5)
+    assert losses[2.0] == pytest.approx(float((w * (cmd_err + 2.0 * act_err)).sum() / w.sum()), rel=1e-5)
+    with pytest.raises(ValueError, match="action_weight"):
+        DistillConfig(action_weight=-1.0)

@@ -23,7 +23,9 @@ for another world. Export uses the torch.export-based exporter (onnxscript), ops
 Before the file appears, onnxruntime runs the written model on random observations (and random states)
 and on real flights (scenes of every scenario flown by the actor itself through `BatchedEnv`, 40
 consecutive steps, onnxruntime carrying its own state), and must match torch to `tolerance` (1e-5)
-everywhere, actions and states; otherwise `ExportError` and no file. The model is written to a temp file
+everywhere, actions and states (for an actor whose head commands a velocity, nets.ModelConfig
+`velocity_gain`, the tolerance is multiplied by the tracking law's amplification of the head's rounding,
+1 + velocity_gain * vel_scale); otherwise `ExportError` and no file. The model is written to a temp file
 beside `out` and renamed, so `out` is either the old file or a complete, verified new one.
 """
 
@@ -68,6 +70,7 @@ class ExportReport:
     random_samples: int  # UAV rows compared
     real_samples: int
     metadata: dict[str, str] = field(repr=False)
+    tolerance: float = TOLERANCE  # the one verified against (see the module docstring)
 
 
 class DeterministicActor(nn.Module):
@@ -99,6 +102,9 @@ def export_onnx(checkpoint: str | Path, out: str | Path, world: WorldConfig | No
     actor, meta = load_actor(checkpoint)
     _check_exportable(meta, world)
     module = DeterministicActor(actor).eval()
+    gain = getattr(actor, "velocity_gain", 0.0)
+    if gain:  # the law a = v_c / v_term + gain (v_c - v) scales the head's float error by this
+        tolerance *= 1.0 + gain * actor.vel_scale
     with _one_torch_thread():
         return _export(module, meta, Path(checkpoint), Path(out), world, seed, tolerance)
 
@@ -124,7 +130,8 @@ def _export(module: nn.Module, meta: dict, checkpoint: Path, out: Path, world: W
         shuffled = [[obs] for obs in random_observations(world, seed)]  # flights of one step each
         diff_random, n_random = verify_onnx(tmp, module, shuffled, tolerance, "random", random_state=True)
         diff_real, n_real = verify_onnx(tmp, module, real_flights(module, world, seed), tolerance, "real")
-    return ExportReport(out, meta["algo"], meta["step"], diff_random, diff_real, n_random, n_real, metadata)
+    return ExportReport(out, meta["algo"], meta["step"], diff_random, diff_real, n_random, n_real, metadata,
+                        tolerance)
 
 
 @contextlib.contextmanager

@@ -35,6 +35,7 @@ def make_checkpoint(path, algo: str, seed: int = 0, **model):
 
 RECURRENT_EC = {"entity_mlp": 32, "head_ego": True, "memory": 16}
 PROGRESS_EC = {**RECURRENT_EC, "progress_steps": 10}  # the GRU state plus the last 10 target distances
+VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a velocity, the law tracks it
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
@@ -125,8 +126,9 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
         OnnxPolicy(tmp_path / "junk.onnx")
 
 
-@pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("ec-informappo", PROGRESS_EC), ("rmappo", {})],
-                         ids=["ec-gru", "ec-gru-progress", "rmappo"])
+@pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("ec-informappo", PROGRESS_EC),
+                                         ("ec-informappo", VELOCITY_EC), ("rmappo", {})],
+                         ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "rmappo"])
 def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, algo, model):
     """Over a 40-step flight the ONNX policy (state carried inside OnnxPolicy) acts like the torch policy;
     the state matters (a stateless replay differs); reset([i]) restarts vehicle i's memory only."""
@@ -147,7 +149,7 @@ def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, a
         for _ in range(40):
             one = {k: v[0] for k, v in obs.items()}
             got, want = onnx_policy(one), torch_policy(obs)[0]
-            np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+            np.testing.assert_allclose(got, want, atol=1e-5 * (1 + 2.0 * model.get("velocity_gain", 0.0)), rtol=0)
             fresh.reset()
             stateless_gap = max(stateless_gap, float(np.abs(fresh(one) - got).max()))
             obs = env.step(np.clip(want + 0.3, -1, 1)[None])[0]

@@ -33,5 +33,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {report.path}: {report.algorithm} actor, step {report.step:,}")
     print(f"verified with onnxruntime: max |onnx - torch| = {report.max_abs_diff_random:.2e} on "
           f"{report.random_samples} random UAV observations, {report.max_abs_diff_real:.2e} on "
-          f"{report.real_samples} from flown scenes (tolerance {args.tolerance:g})")
+          f"{report.real_samples} from flown scenes (tolerance {report.tolerance:g})")
     return 0

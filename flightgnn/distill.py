@@ -247,7 +247,7 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
         if recurrent:
             student, h = actor.step(*_tensors(obs), h)
         else:
-            student = actor.mean(*_tensors(obs))
+            student = actor(*_tensors(obs))
         act = np.where(by_teacher[:, None, None], teacher_act, student.numpy())
         if assisted.any():
             act = np.where(assisted[:, None, None] & escaping[t][..., None], teacher_act, act)
@@ -306,7 +306,7 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 pred = actor.mean(*o)[:, 0]
             err = (pred - target).pow(2).sum(-1)
             if cfg.action_weight and getattr(actor, "velocity_gain", 0.0):  # the law on both commands
-                ego = o[0][..., 0, :].transpose(0, 1)  # (S, T, 6)
+                ego = o[0][..., 0, :].transpose(0, 1) if recurrent else o[0][:, 0]  # (S, T, 6) or (S, 6)
                 err = err + cfg.action_weight * (actor.action_of(pred, ego) - actor.action_of(target, ego)).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             loss_sum += loss.item()

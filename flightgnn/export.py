@@ -88,7 +88,7 @@ class DeterministicActor(nn.Module):
         if self.state_dim:
             mean, state_out = self.actor.step(ego, nodes, edges, mask, state_in)
             return mean.clamp(-1.0, 1.0), state_out
-        return self.actor.mean(ego, nodes, edges, mask).clamp(-1.0, 1.0)
+        return self.actor(ego, nodes, edges, mask).clamp(-1.0, 1.0)
 
 
 def export_onnx(checkpoint: str | Path, out: str | Path, world: WorldConfig | None = None, *, seed: int = 0,

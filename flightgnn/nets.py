@@ -71,7 +71,7 @@ class ModelConfig:
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
     progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
-    velocity_gain: float = 0.0  # > 0 (GRU graph actor): the head gives a velocity command v_c = vel_scale * tanh(.)
+    velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
     sde: bool = False  # feed-forward graph actor: generalised state-dependent exploration (gSDE, Raffin et al.
@@ -101,9 +101,9 @@ class ModelConfig:
             raise ValueError(f"progress_steps must be an integer >= 0, got {self.progress_steps!r}")
         if self.progress_steps and not self.memory:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
-        if self.velocity_gain < 0 or (self.velocity_gain and not self.memory):
-            raise ValueError(f"velocity_gain must be >= 0 and needs the GRU actor (memory > 0), got "
-                             f"{self.velocity_gain!r} with memory {self.memory}")
+        if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
+            raise ValueError(f"velocity_gain must be >= 0 and is for the graph actors, got {self.velocity_gain!r} "
+                             f"for {self.algo}")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
         if self.sde and (self.memory or self.std_head or self.algo not in ("ec-informappo", "informappo")):
@@ -302,7 +302,9 @@ class GraphActor(nn.Module):
     proportional term on the observed own velocity v, the reactive controller's step 5. A student can then
     be taught the teacher's velocity command (unroll(..., command=True)), which is smooth and held through a
     committed detour, instead of the accelerations, which switch between the bounds with every small error
-    of v (at the teacher's gain a 0.1 m/s error moves the action by 0.27).
+    of v (at the teacher's gain a 0.1 m/s error moves the action by 0.27). A feed-forward actor's Gaussian
+    (dist, mean) is then over the command, and PPO explores in velocity space: the sample goes through the
+    law (action_of) to the environment. A recurrent actor's step/unroll give the law's action.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -404,7 +406,7 @@ class GraphActor(nn.Module):
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""
-        return self.mean(ego, nodes, edges, mask).clamp(-1.0, 1.0)
+        return self.action_of(self.mean(ego, nodes, edges, mask), ego).clamp(-1.0, 1.0)
 
 
 class GraphCritic(nn.Module):

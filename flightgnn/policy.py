@@ -43,6 +43,8 @@ class TorchPolicy:
             mean, log_std = self.actor.mean(*t), self.actor.log_std
         if not self.deterministic:
             mean = mean + log_std.exp() * torch.randn(mean.shape, generator=self._gen)
+        if not self.recurrent and getattr(self.actor, "velocity_gain", 0.0):  # a velocity command -> its action
+            mean = self.actor.action_of(mean, t[0])
         return mean.clamp(-1.0, 1.0).numpy()
 
 

@@ -328,6 +328,8 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.recurrent = bool(self.actor.recurrent)  # RMAPPO's actor, or a graph actor with a GRU (memory)
         self.critic_recurrent = bool(self.critic.recurrent)  # RMAPPO's critic; the graph critic is feed-forward
+        # a feed-forward actor commanding a velocity ([model] velocity_gain): PPO's Gaussian is over the command
+        self.commands = not self.recurrent and bool(getattr(self.actor, "velocity_gain", 0.0))
         self.step = self.update = self.stage_idx = self.stage_start = 0
         self.wall_s = 0.0
         self.success_history: list[float] = []
@@ -489,7 +491,11 @@ class Trainer:
             actions[t], values[t] = action, value
             log_probs[t] = mappo.gaussian_log_prob(action, mean, log_std)
             std_sum += float(log_std.exp().mean())
-            obs_np, reward, done, info = self._env_step(action.clamp(-1.0, 1.0).numpy())
+            if self.commands:  # a velocity command sampled; its action goes to the environment
+                action_env = self.actor.action_of(action, o[0])
+            else:
+                action_env = action
+            obs_np, reward, done, info = self._env_step(action_env.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
             if fields is not None:  # slots that reset fly a new scene; the others keep theirs
                 if done.any():

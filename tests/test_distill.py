@@ -451,7 +451,7 @@ def test_a_velocity_commanding_student_is_taught_the_teachers_command_and_its_la
         law = np.clip(taught[:, :, step] + gain * (taught[:, :, step] * cfg.vel_scale_m_s - ego[:, :, step, 3:6]), -1, 1)
         np.testing.assert_allclose(law, want, atol=1e-5)
     with pytest.raises(ValueError, match="velocity_gain"):
-        ModelConfig(velocity_gain=1.0)  # no GRU
+        ModelConfig(velocity_gain=-1.0)
 
 
 def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_commands():

@@ -2,11 +2,12 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
 from flightgnn.checkpoint import CheckpointError, load_actor, load_checkpoint, save_checkpoint
-from flightgnn.policy import load_policy
+from flightgnn.policy import TorchPolicy, load_policy
 from flightgnn.train import Stage, Trainer, load_train_config, parse_steps, stages_from_budgets
 
 TINY = {"num_uavs": 1, "num_obstacles": 0}  # one UAV, no boxes: start slab -> target slab across the arena
@@ -253,6 +254,40 @@ def test_gsde_noise_has_the_std_its_log_prob_uses_and_holds_its_matrices_between
         from flightgnn.nets import ModelConfig
 
         ModelConfig(sde=True, memory=16)
+
+
+def test_a_feed_forward_velocity_actor_explores_in_command_space_and_the_law_flies_the_sample(tmp_path):
+    """[model] velocity_gain on the feed-forward EC actor: PPO's Gaussian is over the velocity command (the
+    stored sample's log-prob is under dist()), the environment gets the tracking law of that sample, and the
+    deterministic policy (evaluation, export) flies the law of the mean."""
+    from flightgnn import mappo
+
+    model = {"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "velocity_gain": 8 / 3,
+             "log_std_init": -1.6}
+    cfg = _cfg(total_steps=100, num_envs=4, scene_pool=4, scenario_overrides={"num_uavs": 2}, model=model)
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    trainer._open_env(0)
+    sent, step = [], trainer._env_step
+    trainer._env_step = lambda a: (sent.append(a.copy()), step(a))[1]
+    ro = trainer.collect()
+    actor = trainer.actor
+    o = [ro.obs[k] for k in ("ego", "nodes", "edges", "mask")]
+    with torch.no_grad():
+        mean, log_std = actor.dist(*o)
+        law = (ro.actions + actor.velocity_gain * (ro.actions * actor.vel_scale - o[0][..., 3:6])).clamp(-1, 1)
+    torch.testing.assert_close(mappo.gaussian_log_prob(ro.actions, mean, log_std), ro.log_probs, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(torch.from_numpy(np.stack(sent)), law, atol=1e-6, rtol=0)
+    assert not torch.allclose(law, ro.actions.clamp(-1, 1), atol=1e-2)  # the law, not the raw command
+    policy = TorchPolicy(actor, {})
+    with torch.no_grad():
+        flown = policy({k: v[0].numpy() for k, v in ro.obs.items()})
+        want = actor.action_of(mean[0], o[0][0]).clamp(-1, 1)
+    np.testing.assert_allclose(flown, want.numpy(), atol=1e-6)
+    trainer.close()
+    from flightgnn.nets import ModelConfig
+
+    with pytest.raises(ValueError, match="velocity_gain"):
+        ModelConfig(algo="rmappo", velocity_gain=1.0)  # RMAPPO's flat actor has no tracking law
 
 
 def test_action_repeat_holds_a_decision_for_k_steps_with_the_discounted_reward_and_counts_every_step(tmp_path):

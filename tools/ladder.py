@@ -55,6 +55,10 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              rung, then PPO; --steps must exceed 940k; from-distilled-lr3e-5 with a tenth of the paper's lr
     split-c  encoder, and the critic has a head of its own for the collision term (ppo.value_split: one value
              head and ValueNorm statistic per reward group, the groups' GAE summed for the policy)
+    velocity encoder whose head commands a velocity v_c (over the terminal speed), tracked by the law
+             a = clip(v_c / v_term + g (v_c - v)) with g = 1 (a 0.22 s time constant): PPO's Gaussian is over
+             the command (std 0.2, 0.4 m/s), so the policy is a velocity field and its exploration is
+             low-pass filtered by the law; velocity-g8: the reactive controller's gain 8/3, std 0.1
     crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
              there; the flight goes on): a crash then costs -100 and everything the flight would still have
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
@@ -135,6 +139,8 @@ VARIANTS = {
     "repeat5": {"model": ENCODER, "action_repeat": 5},
     "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
     "split-c": {"model": ENCODER, "ppo_value_split": ("collision",)},
+    "velocity": {"model": {**ENCODER, "velocity_gain": 1.0, "log_std_init": -1.6}},
+    "velocity-g8": {"model": {**ENCODER, "velocity_gain": 8 / 3, "log_std_init": -2.3}},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

@@ -76,6 +76,7 @@ class DistillConfig:
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
     init_from: str | None = None  # start the student from this checkpoint's actor (its env steps count too)
+    average_from: int | None = None  # the policy is the mean of the student's weights after rounds >= this (SWA)
     log_std_after: float | None = -1.6  # None: keep the actor's log-std
     critic_epochs: int = 5
 
@@ -100,9 +101,41 @@ class DistillConfig:
             raise ValueError(f"distill: takeover needs a teacher with stall escapes (reactive), got {self.teacher!r}")
         if not 0 < self.target_clip < 1:
             raise ValueError(f"distill: target_clip must be in (0, 1), got {self.target_clip}")
+        if self.average_from is not None and not 0 <= self.average_from < self.rounds:
+            raise ValueError(f"distill: average_from must be a round in [0, rounds = {self.rounds}), "
+                             f"got {self.average_from}")
 
     def beta_at(self, round_idx: int) -> float:
         return self.beta[round_idx] if round_idx < len(self.beta) else 0.0
+
+
+class WeightAverage:
+    """The equal-weight mean of a network's parameters over the rounds it is updated after (stochastic weight
+    averaging, Izmailov et al. 2018): each round's refit moves the student along the noise of its newest
+    flights, and the mean over rounds keeps what they agree on. The student flies and trains on its own
+    weights; the mean becomes the policy after the last round."""
+
+    def __init__(self) -> None:
+        self.mean: dict[str, torch.Tensor] | None = None
+        self.count = 0
+
+    @torch.no_grad()
+    def update(self, net: nn.Module) -> None:
+        self.count += 1
+        if self.mean is None:
+            self.mean = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            return
+        for k, v in net.state_dict().items():
+            self.mean[k] += (v - self.mean[k]) / self.count
+
+    def copy_to(self, net: nn.Module) -> None:
+        net.load_state_dict(self.mean)
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean, "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.count = state["mean"], int(state["count"])
 
 
 @dataclass
@@ -346,13 +379,16 @@ def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.nda
 
 def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, critic: nn.Module,
             value_norm: ValueNorm, cfg: DistillConfig, gamma: float, seed: int, log=print,
-            start_round: int = 0, on_round=None) -> tuple[dict[str, np.ndarray], list[dict]]:
+            start_round: int = 0, on_round=None, average: WeightAverage | None = None
+            ) -> tuple[dict[str, np.ndarray], list[dict]]:
     """Run DAgger rounds start_round .. rounds-1 on `env` (just reset; `obs` its observation).
 
     After every round, `on_round(round_idx, env_steps, obs, row)` is called (the trainer counts the steps
     and checkpoints there: the scenes have just been reset). A run resumed at `start_round` starts with
-    an empty buffer and a fresh optimiser. Returns the observation after the last auto-reset and the
-    per-round log rows."""
+    an empty buffer and a fresh optimiser. With cfg.average_from, `average` (kept by the caller, so that it
+    survives a resume) takes the student's weights after every round from then on, and the actor holds
+    that mean after the last round. Returns the observation after the last auto-reset and the per-round
+    log rows."""
     teacher = controllers.get_controller(cfg.teacher, **cfg.teacher_params)
     rng = np.random.default_rng([seed, start_round])
     gen = torch.Generator().manual_seed(seed * 1000 + start_round)
@@ -379,6 +415,8 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
         loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
+        if cfg.average_from is not None and r >= cfg.average_from:
+            average.update(actor)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,
                "loss": loss}
         if probe is not None:
@@ -395,6 +433,9 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}"
             f"{memory}")
         if r == cfg.rounds - 1:
+            if cfg.average_from is not None:
+                average.copy_to(actor)
+                log(f"distill: the policy is the mean of the student's weights over its last {average.count} rounds")
             finish(actor, critic, value_norm, cfg, store, returns, gen, log)
         if on_round is not None:
             on_round(r, round_steps, obs, row)

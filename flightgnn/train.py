@@ -39,7 +39,7 @@ from flightgnn import reward as reward_fn
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_world, read_toml
 from flightgnn.cost_to_go import CostToGoCache, lookup
-from flightgnn.distill import DistillConfig, distill, init_student, resolve_init
+from flightgnn.distill import DistillConfig, WeightAverage, distill, init_student, resolve_init
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
@@ -342,6 +342,7 @@ class Trainer:
         self.rollout_std = float("nan")  # the mean action std the last rollout sampled with
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
+        self.distill_average = WeightAverage()  # [distill] average_from: the student's mean weights so far
         # the critic's privileged input (critic_cost_to_go): obs["cost_to_go"] (B, N) beside the observation
         self.cost_to_go = CostToGoCache(self.world) if self.model_cfg.critic_cost_to_go else None
 
@@ -619,7 +620,7 @@ class Trainer:
                       "start_step": self.stage_start, "success_history": list(self.success_history)},
             "train_config": self.cfg.to_dict(), "wall_s": self.wall_s,
             "rng": {"torch": self.gen.get_state()}, "env": _scene_source_state(self.env),
-            "distill_round": self.distill_round,
+            "distill_round": self.distill_round, "distill_average": self.distill_average.state_dict(),
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -650,6 +651,8 @@ class Trainer:
         self.success_history = list(st["success_history"])
         saved = (ck.get("train_config") or {}).get("distill") or {}
         self.distill_round = int(ck.get("distill_round", saved.get("rounds", 0)))  # older checkpoints: all done
+        if ck.get("distill_average"):
+            self.distill_average.load_state_dict(ck["distill_average"])
         self._open_env(self.stage_idx, env_state=ck["env"])
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")
@@ -695,9 +698,11 @@ class Trainer:
                     {**row, "step": self.step, "wall_s": round(self.wall_s, 1)})
             self.save()
 
+        if dc.average_from is None or dc.average_from >= start_round:  # the mean starts (again) in these rounds
+            self.distill_average = WeightAverage()
         obs = {k: v.numpy() for k, v in self.obs.items()}
         distill(self.env, obs, self.actor, self.critic, self.value_norm, dc, self.cfg.ppo.gamma, self.cfg.seed,
-                log=self.log, start_round=start_round, on_round=on_round)
+                log=self.log, start_round=start_round, on_round=on_round, average=self.distill_average)
         self.save("distilled.pt")
         self.log(f"distill: done at step {self.step:,} (the flights count in the budget), {self.wall_s:.0f} s; wrote "
                  f"{path}, {self.out / 'distilled.pt'} (before PPO) and last.pt")

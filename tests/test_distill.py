@@ -154,6 +154,53 @@ def test_distillation_interrupted_after_a_round_resumes_at_the_next(tmp_path, mo
     assert [int(r["round"]) for r in rows] == [0, 1]
 
 
+def test_average_from_makes_the_policy_the_mean_of_the_students_weights_across_a_resume(tmp_path, monkeypatch):
+    """[distill] average_from = 1 over rounds 0..2, the run interrupted after round 1: the final actor is the
+    mean of the student's weights after rounds 1 and 2 (the average survives the resume in last.pt)."""
+    import flightgnn.distill as distill_mod
+
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), PRESET_DIR / "train_distill.toml", total_steps=1_000,
+                            num_envs=2, scene_pool=4, checkpoint_every_steps=10**9, threads=1)
+    cfg = dataclasses.replace(cfg, distill=DistillConfig(rounds=3, buffer_size=2_000, epochs=1, average_from=1),
+                              model={"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True})
+    fitted, real_fit, real = [], distill_mod.fit_actor, train_mod.distill
+
+    def recording_fit(actor, *a, **kw):
+        out = real_fit(actor, *a, **kw)
+        fitted.append({k: v.clone() for k, v in actor.state_dict().items()})
+        return out
+
+    def interrupted(*args, on_round, **kwargs):
+        def after(r, *a):
+            on_round(r, *a)
+            if r == 1:
+                raise KeyboardInterrupt  # the session ends right after round 1's checkpoint
+
+        return real(*args, on_round=after, **kwargs)
+
+    monkeypatch.setattr(distill_mod, "fit_actor", recording_fit)
+    monkeypatch.setattr(train_mod, "distill", interrupted)
+    first = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    first.close()
+    assert load_checkpoint(tmp_path / "last.pt")["distill_average"]["count"] == 1
+    monkeypatch.setattr(train_mod, "distill", real)
+    second = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        second.run(resume=True)
+    finally:
+        second.close()
+    assert len(fitted) == 3
+    final = second.actor.state_dict()
+    for k in final:
+        if k != "log_std":  # set for PPO after the last round
+            torch.testing.assert_close(final[k], (fitted[1][k] + fitted[2][k]) / 2)
+    assert not torch.equal(fitted[1]["head.2.weight"], fitted[2]["head.2.weight"])
+    with pytest.raises(ValueError, match="average_from"):
+        DistillConfig(rounds=3, average_from=3)
+
+
 def test_a_recurrent_student_learns_from_whole_flights():
     """A GRU student: fly_round keeps one item per UAV-episode, in time order, the buffer is bounded in
     those, and the BPTT loss over whole episodes falls on a fixed batch (the teacher's flights)."""

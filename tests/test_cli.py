@@ -227,3 +227,25 @@ def test_evaluate_prints_its_result_row_once(capsys):
     out = capsys.readouterr().out
     assert [line.split()[0] for line in out.splitlines() if line.startswith("greedy")] == ["greedy/easy"]
     assert out.count("/10 = ") == 2  # two episodes of five UAVs: counts beside both rates
+
+
+def test_train_resume_with_more_distill_rounds_takes_them_before_the_configs_checks(tmp_path):
+    """--resume --distill-rounds N on a run whose config.json now asks to average from a round past its old
+    last one: the saved config is checked with the new rounds (not rejected), and the run goes on to N."""
+    from flightgnn.checkpoint import load_checkpoint
+
+    preset = (REPO / "flightgnn" / "presets" / "train_distill.toml").read_text()
+    preset = preset.replace("rounds = 30", "rounds = 1").replace("buffer_size = 1_500_000", "buffer_size = 1_000")
+    preset = preset.replace("hidden = 128", "hidden = 32").replace("entity_mlp = 128", "entity_mlp = 32")
+    (tmp_path / "p.toml").write_text(preset)
+    out = tmp_path / "run"
+    args = ["train", "--config", str(tmp_path / "p.toml"), "--scenario", "easy", "--num-envs", "2", "--threads", "1",
+            "--total-steps", "500", "--out", str(out), "--no-progress", "--no-tensorboard"]
+    assert main(args) == 0
+    saved = json.loads((out / "config.json").read_text())
+    saved["distill"]["average_from"] = 1
+    (out / "config.json").write_text(json.dumps(saved))
+    assert main(["train", "--out", str(out), "--resume", "--distill-rounds", "2", "--total-steps", "1000",
+                 "--no-progress", "--no-tensorboard"]) == 0
+    ck = load_checkpoint(out / "last.pt")
+    assert (ck["distill_round"], ck["step"], ck["distill_average"]["count"]) == (2, 1_000, 1)

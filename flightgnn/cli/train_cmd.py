@@ -98,7 +98,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     saved = args.out / "config.json"
     if args.resume and saved.exists():
-        cfg = TrainConfig.from_dict(json.loads(saved.read_text()))
+        d = json.loads(saved.read_text())
+        if args.distill_rounds is not None and d.get("distill"):  # before its checks (e.g. average_from < rounds)
+            d["distill"]["rounds"] = args.distill_rounds
+        cfg = TrainConfig.from_dict(d)
         cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
         print(f"resuming {args.out} with its saved config ({cfg.algo}, {len(cfg.stages)} stage(s), "
               f"total {cfg.total_steps:,} steps)")

@@ -9,9 +9,10 @@ everything gathered so far. A loss weight on states near obstacles fixes the fir
 
 Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole episode per round):
 1. every scene is flown by the teacher with probability beta[r] (0 once the schedule has ended), else by the
-   student's deterministic mean; the teacher is called on every state either way, its memory advancing
-   along the flight actually flown, and its action is the label (for a student that commands a velocity,
-   nets.ModelConfig `velocity_gain`, the teacher's velocity command is);
+   student's deterministic action (for a velocity-commanding student, the law of its mean); the teacher is
+   called on every state either way, its memory advancing along the flight actually flown, and its action
+   is the label (for a student that commands a velocity, nets.ModelConfig `velocity_gain`, the teacher's
+   velocity command is);
 2. the round's (observation, label, weight) UAV-steps go into a FIFO buffer of at most `buffer_size`
    UAV-steps (this bounds memory: ~1.2 kB a UAV-step); a recurrent student (a GRU actor, nets.ModelConfig
    `memory`) keeps whole UAV-episodes, its memory running along the flight it flew;
@@ -390,6 +391,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
     that mean after the last round. Returns the observation after the last auto-reset and the per-round
     log rows."""
     teacher = controllers.get_controller(cfg.teacher, **cfg.teacher_params)
+    average = average if average is not None else WeightAverage()
     rng = np.random.default_rng([seed, start_round])
     gen = torch.Generator().manual_seed(seed * 1000 + start_round)
     steps_per_item = env.world.time.episode_steps if getattr(actor, "recurrent", False) else 1

@@ -74,7 +74,8 @@ class ExportReport:
 
 
 class DeterministicActor(nn.Module):
-    """accel_ratio = clip(mean(ego, nodes, edges, mask), -1, 1): what `flightgnn.policy` flies.
+    """accel_ratio = clip(mean(ego, nodes, edges, mask), -1, 1), or the velocity law of the mean (the actor's
+    forward / step; [model] velocity_gain): what `flightgnn.policy` flies.
 
     For a recurrent actor (state_dim > 0) forward takes state_in and returns (accel_ratio, state_out).
     """

@@ -102,8 +102,8 @@ class ModelConfig:
         if self.progress_steps and not self.memory:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
-            raise ValueError(f"velocity_gain must be >= 0 and is for the graph actors, got {self.velocity_gain!r} "
-                             f"for {self.algo}")
+            raise ValueError(f"velocity_gain must be >= 0 and is for the MAPPO graph actors (ec-informappo, "
+                             f"informappo), got {self.velocity_gain!r} for {self.algo}")
         if self.std_head and (self.memory or self.algo not in ("ec-informappo", "informappo")):
             raise ValueError("std_head is for the feed-forward graph actors (no memory)")
         if self.sde and (self.memory or self.std_head or self.algo not in ("ec-informappo", "informappo")):

@@ -127,10 +127,16 @@ class TrainConfig:
                               "rmappo's flat recurrent actor is not one of them")
         if self.model.get("memory", 0) and self.warm_start is not None:
             raise ConfigError("warm_start clones into a feed-forward actor; this [model] has memory (a GRU)")
+        if self.model.get("velocity_gain", 0) and self.warm_start is not None:
+            raise ConfigError("warm_start clones a controller's accelerations; this [model] commands a velocity "
+                              "(velocity_gain): use [distill], which teaches the teacher's velocity command")
         if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) or self.action_repeat < 1:
             raise ConfigError(f"action_repeat must be an integer >= 1, got {self.action_repeat!r}")
         if self.action_repeat > 1 and (self.distill is not None or self.warm_start is not None):
             raise ConfigError("action_repeat > 1 is for PPO from scratch: [distill] and [warm_start] label every step")
+        if self.action_repeat > 1 and self.model.get("velocity_gain", 0):
+            raise ConfigError("action_repeat > 1 would hold the velocity law's action of the decision's first step "
+                              "while the velocity changes; [model] velocity_gain needs action_repeat = 1")
         if not 0.0 <= self.ppo.noise_correlation < 1.0:
             raise ConfigError(f"ppo.noise_correlation must be in [0, 1), got {self.ppo.noise_correlation!r}")
         if not 0.0 <= self.ppo.noise_correlated_share <= 1.0:
@@ -700,6 +706,10 @@ class Trainer:
 
         if dc.average_from is None or dc.average_from >= start_round:  # the mean starts (again) in these rounds
             self.distill_average = WeightAverage()
+        elif self.distill_average.count != start_round - dc.average_from:
+            raise ConfigError(f"[distill] average_from = {dc.average_from}, but this run's last.pt holds the mean of "
+                              f"{self.distill_average.count} round(s), not of rounds {dc.average_from}..{start_round - 1}: "
+                              f"set average_from >= {start_round} (the next round) to start the mean there")
         obs = {k: v.numpy() for k, v in self.obs.items()}
         distill(self.env, obs, self.actor, self.critic, self.value_norm, dc, self.cfg.ppo.gamma, self.cfg.seed,
                 log=self.log, start_round=start_round, on_round=on_round, average=self.distill_average)

@@ -199,6 +199,14 @@ def test_average_from_makes_the_policy_the_mean_of_the_students_weights_across_a
     assert not torch.equal(fitted[1]["head.2.weight"], fitted[2]["head.2.weight"])
     with pytest.raises(ValueError, match="average_from"):
         DistillConfig(rounds=3, average_from=3)
+    # a resume that asks for a mean from a round the checkpoint's mean does not start at is refused
+    more = dataclasses.replace(cfg, distill=dataclasses.replace(cfg.distill, rounds=5, average_from=0))
+    third = Trainer(more, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        with pytest.raises(ConfigError, match="average_from"):
+            third.run(resume=True)
+    finally:
+        third.close()
 
 
 def test_a_recurrent_student_learns_from_whole_flights():
@@ -499,6 +507,40 @@ def test_a_velocity_commanding_student_is_taught_the_teachers_command_and_its_la
         np.testing.assert_allclose(law, want, atol=1e-5)
     with pytest.raises(ValueError, match="velocity_gain"):
         ModelConfig(velocity_gain=-1.0)
+
+
+def test_a_feed_forward_velocity_student_flies_the_law_of_its_command():
+    """The feed-forward EC actor with velocity_gain in a DAgger round: the environment gets the law of its
+    command at every step (not the command read as an action), and fit_actor's action_weight term works on
+    single UAV-steps."""
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, velocity_gain=8 / 3)
+    torch.manual_seed(0)
+    actor = build_actor(cfg)
+    torch.nn.init.normal_(actor.head[2].weight, std=1.0)
+    dc = DistillConfig(rounds=1, epochs=1, minibatch=256, action_weight=1.0)
+    with BatchedEnv("easy", num_envs=2, nthread=1) as env:
+        seen, sent, step = [], [], env.step
+        env.step = lambda a: (sent.append(a.copy()), step(a))[1]
+        obs = env.reset(seed=1_000_003)
+        real_actor_call = actor.forward
+
+        def recording(*x):
+            seen.append([t.clone() for t in x])
+            return real_actor_call(*x)
+
+        actor.forward = recording
+        (o, labels, w), *_ = fly_round(env, obs, actor, ReactiveController(), 0.0, dc, np.random.default_rng(0), 0.99)
+        del actor.forward
+    with torch.no_grad():
+        for x, a in zip(seen, sent):
+            command = actor.mean(*x)
+            np.testing.assert_allclose(a, actor.action_of(command, x[0]).numpy(), atol=1e-6)
+    assert len(sent) == 250 and np.abs(np.stack(sent) - np.clip(np.stack([actor.mean(*x).detach().numpy() for x in seen]),
+                                                               -1, 1)).max() > 0.1  # the law, not the command
+    buf = Buffer(capacity=len(labels))
+    buf.add(o, labels, w)
+    loss, _ = fit_actor(actor, buf, dc, torch.optim.Adam(actor.parameters(), lr=1e-3), torch.Generator().manual_seed(0))
+    assert np.isfinite(loss)
 
 
 def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_commands():

@@ -99,6 +99,23 @@ def test_onnx_policy_flies_what_torch_flies(exported):
         np.testing.assert_allclose(onnx_policy(batch), torch_policy(batch), atol=1e-5, rtol=0)
 
 
+def test_a_feed_forward_velocity_actor_exports_its_tracking_law(tmp_path):
+    """[model] velocity_gain on the feed-forward EC actor: the ONNX graph flies the law of the commanded
+    velocity (as the torch policy does), not the command itself; verified within the law's tolerance."""
+    ckpt = make_checkpoint(tmp_path / "actor.pt", "ec-informappo", entity_mlp=32, head_ego=True, velocity_gain=8 / 3)
+    actor, _ = load_actor_raw(ckpt)
+    report = export_onnx(ckpt, tmp_path / "policy.onnx")
+    assert report.tolerance == pytest.approx(1e-5 * (1 + 8 / 3 * 2.0))
+    obs = scene_observation()
+    got = OnnxPolicy(tmp_path / "policy.onnx")(obs)
+    t = [torch.as_tensor(obs[k]).float() for k in ("ego", "nodes", "edges")] + [torch.as_tensor(obs["mask"])]
+    with torch.no_grad():
+        command = actor.mean(*t)
+        law = actor.action_of(command, t[0]).numpy()
+    np.testing.assert_allclose(got, law, atol=report.tolerance, rtol=0)
+    assert np.abs(got - command.clamp(-1, 1).numpy()).max() > 0.1  # the law, not the command
+
+
 def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
     _, path, _ = exported
     model = onnx.load(str(path))

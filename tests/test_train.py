@@ -288,6 +288,13 @@ def test_a_feed_forward_velocity_actor_explores_in_command_space_and_the_law_fli
 
     with pytest.raises(ValueError, match="velocity_gain"):
         ModelConfig(algo="rmappo", velocity_gain=1.0)  # RMAPPO's flat actor has no tracking law
+    from flightgnn.config import ConfigError
+    from flightgnn.warm_start import WarmStartConfig
+
+    with pytest.raises(ConfigError, match="velocity_gain"):  # the law must see every step's velocity
+        _cfg(model=model, action_repeat=5, rollout_steps=50)
+    with pytest.raises(ConfigError, match="velocity_gain"):  # warm start clones accelerations, not commands
+        _cfg(model=model, warm_start=WarmStartConfig())
 
 
 def test_action_repeat_holds_a_decision_for_k_steps_with_the_discounted_reward_and_counts_every_step(tmp_path):

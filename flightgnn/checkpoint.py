@@ -123,6 +123,25 @@ def save_policy_only(src: str | Path, dst: str | Path) -> Path:
     return save_checkpoint(dst, keep)
 
 
+def save_weight_mean(sources: list[str | Path], dst: str | Path) -> Path:
+    """Write a policy-only checkpoint whose actor is the equal-weight mean of the actors of `sources` (the
+    same algo and model, e.g. snapshots of one DAgger run; as [distill] average_from does over rounds); its
+    other keys are the last source's. Raises CheckpointError where the sources differ."""
+    if len(sources) < 2:
+        raise CheckpointError(f"a weight mean needs at least two checkpoints, got {len(sources)}")
+    payloads = [load_checkpoint(p) for p in sources]
+    last = payloads[-1]
+    for path, payload in zip(sources, payloads):
+        if payload["algo"] != last["algo"] or payload["model"] != last["model"]:
+            raise CheckpointError(f"{path}: algo/model {payload['algo']}/{payload['model']} differ from "
+                                  f"{sources[-1]}'s {last['algo']}/{last['model']}: their weights cannot be averaged")
+    mean = {k: sum(p["actor"][k] for p in payloads) / len(payloads) for k in last["actor"]}
+    keep = {k: last[k] for k in (*REQUIRED_KEYS, "stage", "train_config") if k in last}
+    payload = {**keep, "actor": mean}
+    actor_from_payload(payload, str(dst))
+    return save_checkpoint(dst, payload)
+
+
 def load_actor(path: str | Path) -> tuple[torch.nn.Module, dict]:
     """(actor, meta) from a checkpoint file. A feed-forward actor: actor.forward(ego, nodes, edges, mask)
     -> (B, N, 3) in [-1, 1]. A recurrent one (RMAPPO, the off-policy baselines, a graph actor with memory;

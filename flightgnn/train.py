@@ -28,6 +28,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
+from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any, Callable
 
@@ -188,16 +189,16 @@ class TrainConfig:
 
 
 def parse_steps(text: str | int) -> int:
-    """'3M' -> 3_000_000, '500k' -> 500_000, '2.5M', '12000'."""
+    """'3M' -> 3_000_000, '500k' -> 500_000, '4.1M', '12000'."""
     if isinstance(text, int):
         return text
     s = str(text).strip().lower().replace("_", "")
     mult = {"k": 1_000, "m": 1_000_000, "g": 1_000_000_000}.get(s[-1:], 1)
-    try:
-        value = float(s[:-1] if mult > 1 else s) * mult
-    except ValueError:
+    try:  # decimal, so that '4.1M' is 4,100,000 and not 4,099,999.999...
+        value = Decimal(s[:-1] if mult > 1 else s) * mult
+    except InvalidOperation:
         raise ConfigError(f"cannot read a step count from {text!r} (e.g. 3M, 500k, 12000)") from None
-    if value < 0 or value != int(value):
+    if not value.is_finite() or value < 0 or value != int(value):
         raise ConfigError(f"step count must be a non-negative integer, got {text!r}")
     return int(value)
 

@@ -268,3 +268,24 @@ def test_a_recurrent_onnx_policy_starts_every_batch_of_evaluation_episodes_afres
     second, _ = run_episodes(OnnxPolicy(tmp_path / "policy.onnx"), "easy", 2, num_envs=2, seed=EVAL_SEED_BASE + 2)
     np.testing.assert_array_equal(both.returns[2:], second.returns)
     assert not np.array_equal(both.returns[:2], second.returns)
+
+
+def test_policy_only_of_several_checkpoints_writes_the_mean_of_their_weights(tmp_path):
+    """tools/policy_only.py A B C OUT: OUT's actor is the mean of the three actors' weights; checkpoints of
+    different models are refused with the reason."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    paths = [make_checkpoint(tmp_path / f"{i}.pt", "ec-informappo", seed=i, **VELOCITY_EC) for i in range(3)]
+    tool = Path(__file__).resolve().parents[1] / "tools" / "policy_only.py"
+    subprocess.run([sys.executable, str(tool), *map(str, paths), str(tmp_path / "mean.pt")], check=True)
+    mean, _ = load_actor_raw(tmp_path / "mean.pt")
+    actors = [load_actor_raw(p)[0].state_dict() for p in paths]
+    for k, v in mean.state_dict().items():
+        torch.testing.assert_close(v, (actors[0][k] + actors[1][k] + actors[2][k]) / 3)
+    assert not torch.equal(actors[0]["head.2.weight"], actors[1]["head.2.weight"])
+    other = make_checkpoint(tmp_path / "other.pt", "ec-informappo", **RECURRENT_EC)
+    bad = subprocess.run([sys.executable, str(tool), str(paths[0]), str(other), str(tmp_path / "x.pt")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "cannot be averaged" in bad.stderr and not (tmp_path / "x.pt").exists()

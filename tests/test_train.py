@@ -397,3 +397,13 @@ def test_value_split_gives_each_reward_group_its_own_value_head_and_normaliser(t
         _cfg(ppo_value_split=("crash",))
     with pytest.raises(ConfigError, match="value_split"):
         load_train_config("rmappo", (Stage("easy"),), ppo_value_split=("collision",))
+
+
+def test_step_counts_read_decimal_multiples_exactly_and_refuse_what_is_not_a_count():
+    """'4.1M' is 4,100,000 (as a float it is 4,099,999.999..., which used to be refused)."""
+    from flightgnn.config import ConfigError
+
+    assert [parse_steps(t) for t in ("4.1M", "3.5M", "500k", "12_000", 7)] == [4_100_000, 3_500_000, 500_000, 12_000, 7]
+    for bad in ("1.5", "-1k", "nan", "inf", "x", "3Q"):
+        with pytest.raises(ConfigError):
+            parse_steps(bad)

@@ -26,6 +26,8 @@ class Hover(torch.nn.Module):
     def mean(self, ego, nodes, edges, mask):
         return torch.zeros(ego.shape[:-1] + (3,))
 
+    forward = mean  # its action (a student flies forward(); fit_actor fits mean())
+
 
 def test_buffer_keeps_the_newest_within_its_capacity():
     buf = Buffer(capacity=5)

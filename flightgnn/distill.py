@@ -114,7 +114,9 @@ class WeightAverage:
     """The equal-weight mean of a network's parameters over the rounds it is updated after (stochastic weight
     averaging, Izmailov et al. 2018): each round's refit moves the student along the noise of its newest
     flights, and the mean over rounds keeps what they agree on. The student flies and trains on its own
-    weights; the mean becomes the policy after the last round."""
+    weights; the mean becomes the policy after the last round (the critic is fitted to the last round's
+    flights, flown on the student's own weights). A run resumed with more rounds after that goes on from the
+    mean."""
 
     def __init__(self) -> None:
         self.mean: dict[str, torch.Tensor] | None = None

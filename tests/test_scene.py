@@ -218,7 +218,9 @@ def test_unknown_override_names_the_field():
 
 
 def test_two_thousand_obstacles_fail_clearly_in_bounded_time(bounded_cpu):
-    with bounded_cpu(20.0), pytest.raises(SceneError, match="num_obstacles=2000"):
+    # ~13 s of CPU alone, 23.6 s measured once in the full suite beside Ray's workers (a shared core's CPU
+    # time stretches too): the bound is there to catch a generator that never gives up
+    with bounded_cpu(45.0), pytest.raises(SceneError, match="num_obstacles=2000"):
         generate_scene("easy", seed=0, num_obstacles=2000)
 
 

@@ -119,8 +119,12 @@ def save_policy_only(src: str | Path, dst: str | Path) -> Path:
     state. A few hundred kB instead of MBs, for shipping; it cannot be resumed."""
     payload = load_checkpoint(src)
     actor_from_payload(payload, str(src))  # refuse a checkpoint whose actor does not rebuild
-    keep = {k: payload[k] for k in (*REQUIRED_KEYS, "stage", "train_config") if k in payload}
-    return save_checkpoint(dst, keep)
+    return save_checkpoint(dst, _deployable(payload))
+
+
+def _deployable(payload: dict) -> dict:
+    """The keys of a policy-only checkpoint: REQUIRED_KEYS plus "stage" and "train_config"."""
+    return {k: payload[k] for k in (*REQUIRED_KEYS, "stage", "train_config") if k in payload}
 
 
 def save_weight_mean(sources: list[str | Path], dst: str | Path) -> Path:
@@ -136,8 +140,7 @@ def save_weight_mean(sources: list[str | Path], dst: str | Path) -> Path:
             raise CheckpointError(f"{path}: algo/model {payload['algo']}/{payload['model']} differ from "
                                   f"{sources[-1]}'s {last['algo']}/{last['model']}: their weights cannot be averaged")
     mean = {k: sum(p["actor"][k] for p in payloads) / len(payloads) for k in last["actor"]}
-    keep = {k: last[k] for k in (*REQUIRED_KEYS, "stage", "train_config") if k in last}
-    payload = {**keep, "actor": mean}
+    payload = {**_deployable(last), "actor": mean}
     actor_from_payload(payload, str(dst))
     return save_checkpoint(dst, payload)
 

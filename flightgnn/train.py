@@ -499,10 +499,8 @@ class Trainer:
             actions[t], values[t] = action, value
             log_probs[t] = mappo.gaussian_log_prob(action, mean, log_std)
             std_sum += float(log_std.exp().mean())
-            if self.commands:  # a velocity command sampled; its action goes to the environment
-                action_env = self.actor.action_of(action, o[0])
-            else:
-                action_env = action
+            # a sampled velocity command goes to the environment as the action its tracking law makes of it
+            action_env = self.actor.action_of(action, o[0]) if self.commands else action
             obs_np, reward, done, info = self._env_step(action_env.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
             if fields is not None:  # slots that reset fly a new scene; the others keep theirs

@@ -73,6 +73,9 @@ class PPOConfig:
     noise_correlated_share: float = 1.0  # ... the share of the noise's variance that is AR(1); the rest is white
     collision_terminal: bool = False  # a UAV's collision event ends its return (no bootstrap across it)
     sde_sample_every: int = 0  # [model] sde: redraw the exploration matrices every k steps (0: once an episode)
+    cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
+    # cost-to-go through the scene (flightgnn.cost_to_go; potential-based shaping, Ng et al. 1999, so the
+    # optimal policy is the Table 1 reward's); the flights' reward and every metric stay the world's
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
@@ -151,6 +154,12 @@ class TrainConfig:
         if self.model.get("critic_cost_to_go") and (self.distill is not None or self.warm_start is not None):
             raise ConfigError("[model] critic_cost_to_go is for PPO from scratch: [distill] and [warm_start] fit "
                               "the critic without it")
+        if not self.ppo.cost_to_go_shaping >= 0.0:
+            raise ConfigError(f"ppo.cost_to_go_shaping must be >= 0, got {self.ppo.cost_to_go_shaping!r}")
+        if self.ppo.cost_to_go_shaping and (self.distill is not None or self.warm_start is not None
+                                            or self.action_repeat > 1):
+            raise ConfigError("ppo.cost_to_go_shaping is for PPO from scratch with action_repeat = 1 (not [distill] "
+                              "or [warm_start])")
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")
@@ -350,8 +359,10 @@ class Trainer:
         self.prev_done: torch.Tensor | None = None
         self.distill_round = 0  # DAgger rounds done (flightgnn.distill)
         self.distill_average = WeightAverage()  # [distill] average_from: the student's mean weights so far
-        # the critic's privileged input (critic_cost_to_go): obs["cost_to_go"] (B, N) beside the observation
-        self.cost_to_go = CostToGoCache(self.world) if self.model_cfg.critic_cost_to_go else None
+        # obs["cost_to_go"] (B, N) beside the observation: the critic's privileged input (critic_cost_to_go)
+        # and the learner's shaping potential (ppo.cost_to_go_shaping)
+        uses_cost_to_go = self.model_cfg.critic_cost_to_go or self.cfg.ppo.cost_to_go_shaping > 0
+        self.cost_to_go = CostToGoCache(self.world) if uses_cost_to_go else None
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -389,7 +400,7 @@ class Trainer:
 
     def _critic(self, obs: dict, idx=slice(None)) -> torch.Tensor:
         """The feed-forward critic on obs[k][idx], with the cost-to-go where it reads it."""
-        extra = {"cost_to_go": obs["cost_to_go"][idx]} if self.cost_to_go is not None else {}
+        extra = {"cost_to_go": obs["cost_to_go"][idx]} if self.model_cfg.critic_cost_to_go else {}
         return self.critic(*[obs[k][idx] for k in OBSERVATION_KEYS], **extra)
 
     def _exploration_noise(self, shape: torch.Size, keep: torch.Tensor) -> torch.Tensor:
@@ -504,11 +515,20 @@ class Trainer:
             obs_np, reward, done, info = self._env_step(action_env.clamp(-1.0, 1.0).numpy())
             self.obs = to_torch(obs_np)
             if fields is not None:  # slots that reset fly a new scene; the others keep theirs
+                c_next = lookup(fields, info.positions_m)  # (B, N) where this step ended, in its own scene
                 if done.any():
-                    info.final_observation["cost_to_go"] = lookup(fields, info.positions_m)
+                    info.final_observation["cost_to_go"] = c_next
                     fields = self.cost_to_go.fields(env)
-                self.obs["cost_to_go"] = torch.from_numpy(lookup(fields, env.pos))
+                    self.obs["cost_to_go"] = torch.from_numpy(lookup(fields, env.pos))
+                else:
+                    self.obs["cost_to_go"] = torch.from_numpy(c_next)
             rewards[t] = torch.from_numpy(self._group_rewards(reward, info).astype(np.float32))
+            if cfg.ppo.cost_to_go_shaping:  # F = w (c(s) - gamma c(s')), into the last reward group
+                shaping = cfg.ppo.cost_to_go_shaping * (obs["cost_to_go"] - cfg.ppo.gamma * torch.from_numpy(c_next))
+                if heads:
+                    rewards[t][..., -1] += shaping
+                else:
+                    rewards[t] += shaping
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)
             if done.any():

@@ -59,6 +59,11 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              a = clip(v_c / v_term + g (v_c - v)) with g = 1 (a 0.22 s time constant): PPO's Gaussian is over
              the command (std 0.2, 0.4 m/s), so the policy is a velocity field and its exploration is
              low-pass filtered by the law; velocity-g8: the reactive controller's gain 8/3, std 0.1
+    shape10, shape30, shape100  encoder, and the learner's reward gains the potential-based shaping
+             F = w (c(s) - gamma c(s')), c the cost-to-go through the scene (the ctg critic's input; w = 10, the
+             movement term's weight, 30 or 100): a sideways step that shortens the way round pays in its own
+             step's reward instead of only through a critic that has to learn it. Policy-invariant (Ng et al.
+             1999); the flights' reward and every metric stay the world's
     crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
              there; the flight goes on): a crash then costs -100 and everything the flight would still have
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
@@ -139,6 +144,9 @@ VARIANTS = {
     "repeat5": {"model": ENCODER, "action_repeat": 5},
     "repeat5-16": {"model": ENCODER, "action_repeat": 5, "num_envs": 16},
     "split-c": {"model": ENCODER, "ppo_value_split": ("collision",)},
+    "shape10": {"model": ENCODER, "ppo_cost_to_go_shaping": 10.0},
+    "shape30": {"model": ENCODER, "ppo_cost_to_go_shaping": 30.0},
+    "shape100": {"model": ENCODER, "ppo_cost_to_go_shaping": 100.0},
     "velocity": {"model": {**ENCODER, "velocity_gain": 1.0, "log_std_init": -1.6}},
     "velocity-g8": {"model": {**ENCODER, "velocity_gain": 8 / 3, "log_std_init": -2.3}},
 }

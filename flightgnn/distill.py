@@ -184,8 +184,8 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     The source's network must be the student's (algorithm, encoder, widths; the log-std's start may differ),
     except that a student with memory may start from the same network without it: its GRU keeps its fresh
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
-    as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` may
-    start from the same GRU actor without them (the weights on the progress input start at zero), and one
+    as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` or
+    `stall_clock` may start from the same GRU actor without them (the weights on their inputs start at zero), and one
     with `velocity_gain` from one without it (the same weights; its head's output is read as a velocity
     command from then on, which DAgger's first rounds, flown mostly by the teacher, retrain).
     """
@@ -194,11 +194,17 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    bare = dataclasses.replace(want, velocity_gain=0.0)
-    if source_cfg not in (want, bare, dataclasses.replace(bare, progress_steps=0),
-                          dataclasses.replace(bare, memory=0, progress_steps=0)):
+    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, velocity_gain=0.0)]
+    for velocity_gain in {want.velocity_gain, 0.0}:
+        for progress_steps in {want.progress_steps, 0}:
+            for stall_clock in {want.stall_clock, False}:
+                if stall_clock and progress_steps < want.progress_steps:
+                    continue  # the clock's input columns would sit where the student's progress input is
+                allowed.append(dataclasses.replace(want, velocity_gain=velocity_gain, progress_steps=progress_steps,
+                                                   stall_clock=stall_clock))
+    if source_cfg not in allowed:
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
-                              f"(apart from the GRU: memory, progress_steps, velocity_gain)")
+                              f"(apart from the GRU: memory, progress_steps, stall_clock, velocity_gain)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from flightgnn.observation import EDGE_COLUMNS, F_EDGE, F_EGO, F_NODE
+from flightgnn.reactive import ReactiveConfig
 
 ALGOS = ("ec-informappo", "informappo", "rmappo")
 OFFPOLICY_ALGOS = ("rmaddpg", "rmatd3")  # flightgnn.offpolicy; their actor is RecurrentActor (deterministic)
@@ -71,6 +72,8 @@ class ModelConfig:
     std_head: bool = False  # feed-forward graph actor: log-std = the parameter + a linear map of the encoding
     progress_steps: int = 0  # > 0 (with memory): the state also keeps the last k target distances, and the GRU
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
+    stall_clock: bool = False  # (with memory) the state also keeps the reactive teacher's stall clock — its
+    # rule, run on the actor's own target distance — and the GRU and head read where it stands (StallClock)
     velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
@@ -101,6 +104,8 @@ class ModelConfig:
             raise ValueError(f"progress_steps must be an integer >= 0, got {self.progress_steps!r}")
         if self.progress_steps and not self.memory:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
+        if self.stall_clock and not self.memory:
+            raise ValueError("stall_clock extends the GRU actor's state: it needs memory > 0")
         if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
             raise ValueError(f"velocity_gain must be >= 0 and is for the MAPPO graph actors (ec-informappo, "
                              f"informappo), got {self.velocity_gain!r} for {self.algo}")
@@ -289,6 +294,42 @@ class GraphEncoder(nn.Module):
         return torch.cat([x, x_i], dim=-1) if self.head_ego else x
 
 
+class StallClock:
+    """The reactive teacher's stall clock (`flightgnn.reactive`, step 3) as a part of a recurrent state: no
+    progress of `stall_progress_m` on the best target distance for `stall_steps` steps starts an escape
+    phase of `escape_steps` steps, after which progress is measured afresh. The state (..., 4) is
+    [started, best distance, steps since progress, escape steps left], all zero before the first step; the
+    features (..., 3) are [escaping, share of the escape left, share of the stall test elapsed] — the
+    numbers of the teacher's `memory_features` without the direction, which stays the network's to choose
+    and hold. Torch, elementwise, so ONNX exports it."""
+
+    WIDTH, FEATURES = 4, 3
+
+    def __init__(self, cfg: ReactiveConfig = ReactiveConfig()):  # the default teacher's clock
+        self.stall_steps, self.progress, self.escape_steps = cfg.stall_steps, cfg.stall_progress_m, cfg.escape_steps
+        self.min_dist = 0.3  # no escape this near the target (ReactiveController._stall_escape)
+
+    def __call__(self, d: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """d (..., 1) the target distance now; state (..., 4) -> (features (..., 3), next state (..., 4))."""
+        started, best, since, left = state.split(1, dim=-1)
+        best = torch.where(started > 0, best, torch.full_like(d, float("inf")))
+        improved = d < best - self.progress
+        best = torch.where(improved, d, best)
+        since = torch.where(improved, torch.zeros_like(since), since + 1)
+        stalled = (since >= self.stall_steps) & (left <= 0) & (d > self.min_dist)
+        left = torch.where(stalled, torch.full_like(left, self.escape_steps), left)
+        since = torch.where(stalled, torch.zeros_like(since), since)
+        best = torch.where(stalled, d, best)
+        escaping = left > 0
+        left = (left - 1).clamp(min=0)
+        ended = escaping & (left <= 0)  # progress is measured again from where the escape ends
+        best = torch.where(ended, d, best)
+        since = torch.where(ended, torch.zeros_like(since), since)
+        features = torch.cat([escaping.float(), left / self.escape_steps,
+                              (since / self.stall_steps).clamp(max=1.0)], dim=-1)
+        return features, torch.cat([torch.ones_like(d), best, since, left], dim=-1)
+
+
 class GraphActor(nn.Module):
     """EC-InforMAPPO / InforMAPPO actor. forward(ego, nodes, edges, mask) -> accel_ratio (..., N, 3).
 
@@ -311,9 +352,12 @@ class GraphActor(nn.Module):
         super().__init__()
         self.encoder = GraphEncoder(cfg)
         self.progress_steps, self.inv_pos_scale = cfg.progress_steps, 1.0 / cfg.pos_scale_m
-        self.hidden = cfg.memory + cfg.progress_steps  # the recurrent state's width, as RecurrentActor.hidden
+        self.clock = StallClock() if cfg.stall_clock else None
+        clock_width = StallClock.WIDTH if cfg.stall_clock else 0
+        # the recurrent state's width, as RecurrentActor.hidden: [GRU | last k distances | stall clock]
+        self.hidden = cfg.memory + cfg.progress_steps + clock_width
         self.recurrent = cfg.memory > 0
-        extra = 1 if cfg.progress_steps else 0  # the progress input
+        extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0)  # inputs beside x
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.sde = cfg.sde
@@ -368,22 +412,26 @@ class GraphActor(nn.Module):
         return torch.zeros(lead + (self.hidden,))
 
     def step(self, ego, nodes, edges, mask, h) -> tuple[torch.Tensor, torch.Tensor]:
-        """h (..., N, memory + progress_steps): the GRU's state, then the last k target distances (oldest first;
-        all zero in a fresh state, which fills them with the present distance)."""
+        """h (..., N, hidden): the GRU's state, then the last k target distances (progress_steps; oldest first,
+        all zero in a fresh state, which fills them with the present distance), then the stall clock's."""
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
-        lead, m = x.shape[:-1], self.gru.hidden_size
-        h_gru, history = h[..., :m], h[..., m:]
-        extra = []
-        if self.progress_steps:
-            d = ego[..., :3].norm(dim=-1, keepdim=True)
+        lead, m, k = x.shape[:-1], self.gru.hidden_size, self.progress_steps
+        h_gru, history, clock = h[..., :m], h[..., m:m + k], h[..., m + k:]
+        d = ego[..., :3].norm(dim=-1, keepdim=True)
+        extra, rest = [], []
+        if k:
             history = torch.where(history == 0, d, history)
-            extra = [(history[..., :1] - d) * self.inv_pos_scale]  # d(t-k) - d(t), scaled
-            history = torch.cat([history[..., 1:], d], dim=-1)
+            extra.append((history[..., :1] - d) * self.inv_pos_scale)  # d(t-k) - d(t), scaled
+            rest.append(torch.cat([history[..., 1:], d], dim=-1))
+        if self.clock is not None:
+            features, clock = self.clock(d, clock)
+            extra.append(features)
+            rest.append(clock)
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
         mean = self.action_of(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
-        return mean, torch.cat([y, history], dim=-1) if self.progress_steps else y
+        return mean, torch.cat([y] + rest, dim=-1)
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
@@ -396,6 +444,13 @@ class GraphActor(nn.Module):
             d = ego[..., :3].norm(dim=-1, keepdim=True)  # (T, ..., N, 1)
             before = torch.clamp(torch.arange(d.shape[0]) - self.progress_steps, min=0)
             extra = [(d[before] - d) * self.inv_pos_scale]
+        if self.clock is not None:  # as step(), one step after another from a zero state
+            d = ego[..., :3].norm(dim=-1, keepdim=True)
+            state, features = d.new_zeros(d.shape[1:-1] + (StallClock.WIDTH,)), []
+            for t in range(d.shape[0]):
+                f, state = self.clock(d[t], state)
+                features.append(f)
+            extra.append(torch.stack(features))
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (m,))

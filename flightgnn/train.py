@@ -75,7 +75,7 @@ class PPOConfig:
     sde_sample_every: int = 0  # [model] sde: redraw the exploration matrices every k steps (0: once an episode)
     cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
     # cost-to-go through the scene (flightgnn.cost_to_go; potential-based shaping, Ng et al. 1999, so the
-    # optimal policy is the Table 1 reward's); the flights' reward and every metric stay the world's
+    # optimal policy is the Table 1 reward's); the flights' reward and the evaluation metrics stay the world's
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
@@ -157,9 +157,9 @@ class TrainConfig:
         if not self.ppo.cost_to_go_shaping >= 0.0:
             raise ConfigError(f"ppo.cost_to_go_shaping must be >= 0, got {self.ppo.cost_to_go_shaping!r}")
         if self.ppo.cost_to_go_shaping and (self.distill is not None or self.warm_start is not None
-                                            or self.action_repeat > 1):
-            raise ConfigError("ppo.cost_to_go_shaping is for PPO from scratch with action_repeat = 1 (not [distill] "
-                              "or [warm_start])")
+                                            or self.action_repeat > 1 or self.ppo.collision_terminal):
+            raise ConfigError("ppo.cost_to_go_shaping is for PPO from scratch with action_repeat = 1 (not [distill], "
+                              "[warm_start] or collision_terminal, whose cut return would keep the crash's potential)")
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")

@@ -100,21 +100,35 @@ def test_cost_to_go_is_a_graph_critics_input_for_ppo_from_scratch():
 def test_cost_to_go_shaping_adds_w_c_minus_gamma_c_next_to_the_learners_reward_only(tmp_path, world):
     """[ppo] cost_to_go_shaping = w: the learner's reward is the world's plus w (c(s) - gamma c(s')), the
     critic does not read c, and the flights (actions, episode returns, metrics) are the unshaped run's."""
-    rollouts = []
+    rollouts, last = [], {}
     for w in (0.0, 10.0):
         cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=1000, num_envs=2, rollout_steps=250,
                                 scene_pool=2, threads=1, scenario_overrides={"num_uavs": 2},
                                 checkpoint_every_steps=10**9, ppo_cost_to_go_shaping=w, model={"hidden": 16, "heads": 2})
         trainer = Trainer(cfg, tmp_path / str(w), progress=False, tensorboard=False, log=lambda s: None)
         trainer._open_env(0)
+        if w:  # the episode's own fields and where its last step ended (the env resets the slots after it)
+            last["fields"] = trainer.cost_to_go.fields(trainer.env)
+            env_step = trainer._env_step
+
+            def recording(action):
+                out = env_step(action)
+                last["pos"] = out[3].positions_m.copy()
+                return out
+
+            trainer._env_step = recording
         rollouts.append(trainer.collect())  # one whole episode: its last step ends it
+        gamma = cfg.ppo.gamma
         trainer.close()
     plain, shaped = rollouts
     assert "cost_to_go" not in plain.obs and torch.equal(plain.actions, shaped.actions)
+    torch.testing.assert_close(shaped.values, plain.values)  # the critic does not read c
     c = shaped.obs["cost_to_go"]  # (T, B, N) at each step's start
-    want = 10.0 * (c[:-1] - 0.99 * c[1:])
-    torch.testing.assert_close(shaped.rewards[:-1] - plain.rewards[:-1], want, rtol=1e-4, atol=1e-3)
+    c_next = torch.cat([c[1:], torch.from_numpy(lookup(last["fields"], last["pos"]))[None]])  # the last: the end's
+    want = 10.0 * (c - gamma * c_next)
+    torch.testing.assert_close(shaped.rewards - plain.rewards, want, rtol=1e-4, atol=1e-3)
     assert (want.abs() > 0.05).any()  # flying moves the potential
+    assert not torch.allclose(c[0], c_next[-1], atol=0.05)  # the end is not the next episode's start
     np.testing.assert_allclose(shaped.episodes[0].returns, plain.episodes[0].returns)  # the world's reward
     with pytest.raises(ConfigError, match="cost_to_go_shaping"):
         load_train_config("ec-informappo", (Stage("easy"),), ppo_cost_to_go_shaping=-1.0)
@@ -122,3 +136,5 @@ def test_cost_to_go_shaping_adds_w_c_minus_gamma_c_next_to_the_learners_reward_o
 
     with pytest.raises(ConfigError, match="cost_to_go_shaping"):
         load_train_config("ec-informappo", (Stage("easy"),), ppo_cost_to_go_shaping=1.0, distill=DistillConfig(rounds=1))
+    with pytest.raises(ConfigError, match="cost_to_go_shaping"):
+        load_train_config("ec-informappo", (Stage("easy"),), ppo_cost_to_go_shaping=1.0, ppo_collision_terminal=True)

@@ -304,9 +304,9 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
 
 
 def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialised_from(tmp_path):
-    """init_from a GRU actor into the same actor with progress_steps: the weights on the progress input start
-    at zero, so over a flight the student acts exactly as the loaded actor."""
-    from flightgnn.checkpoint import save_checkpoint
+    """init_from a GRU actor into the same actor with progress_steps and/or the stall clock: the weights on
+    their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
+    from flightgnn.checkpoint import CheckpointError, save_checkpoint
     from flightgnn.distill import init_student
 
     torch.manual_seed(0)
@@ -315,15 +315,22 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
     torch.nn.init.normal_(gru.head[2].weight, std=1.0)
     path = save_checkpoint(tmp_path / "gru.pt", {"algo": "ec-informappo", "model": gru_cfg.to_dict(),
                                                  "actor": gru.state_dict(), "step": 555})
-    student_cfg = dataclasses.replace(gru_cfg, progress_steps=10)
-    student = build_actor(student_cfg)
-    assert init_student(student, student_cfg, path) == 555
     t, b, n, k = 12, 3, 5, 13
     obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
-    with torch.no_grad():
-        want = gru.unroll(*obs)
-        assert want.abs().max() > 0.3
-        torch.testing.assert_close(student.unroll(*obs), want, atol=1e-6, rtol=0)
+    for extra in ({"progress_steps": 10}, {"stall_clock": True}, {"progress_steps": 10, "stall_clock": True}):
+        student_cfg = dataclasses.replace(gru_cfg, **extra)
+        student = build_actor(student_cfg)
+        assert init_student(student, student_cfg, path) == 555
+        with torch.no_grad():
+            want = gru.unroll(*obs)
+            assert want.abs().max() > 0.3
+            torch.testing.assert_close(student.unroll(*obs), want, atol=1e-6, rtol=0)
+    clock_cfg = dataclasses.replace(gru_cfg, stall_clock=True)  # its clock columns would land on the progress input
+    clock_path = save_checkpoint(tmp_path / "clock.pt", {"algo": "ec-informappo", "model": clock_cfg.to_dict(),
+                                                         "actor": build_actor(clock_cfg).state_dict(), "step": 1})
+    both = dataclasses.replace(clock_cfg, progress_steps=10)
+    with pytest.raises(CheckpointError, match="is not this student's"):
+        init_student(build_actor(both), both, clock_path)
 
 
 def test_states_on_the_teachers_stall_escape_weigh_more():

@@ -307,3 +307,53 @@ def test_progress_memory_steps_as_it_unrolls_and_feeds_the_stall_test():
     assert (actor.unroll(closing, nodes, edges, mask) - blind.unroll(closing, nodes, edges, mask)).abs().max() > 1e-3
     with pytest.raises(ValueError, match="progress_steps"):
         ModelConfig(progress_steps=3)
+
+
+def test_the_stall_clock_keeps_the_reactive_teachers_time_and_steps_as_it_unrolls():
+    """stall_clock: run on the distances of a flight, the clock's features are the reactive controller's own
+    memory (escaping, the stall test's share) at every step; step() and unroll() agree; and the features
+    reach the action."""
+    import numpy as np
+
+    from flightgnn.env import BatchedEnv
+    from flightgnn.nets import StallClock
+    from flightgnn.reactive import ReactiveController
+
+    teacher, clock = ReactiveController(), StallClock()
+    got, want = [], []
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        obs = env.reset(seed=11)
+        state = torch.zeros(2, 5, StallClock.WIDTH)
+        for _ in range(250):
+            action = teacher(obs)
+            d = torch.from_numpy(np.linalg.norm(obs["ego"][..., :3].astype(np.float64), axis=-1))[..., None]
+            f, state = clock(d, state)
+            got.append(f.numpy())
+            want.append(np.concatenate([teacher.memory_features[..., [0]], teacher.escape_left[..., None] / 20,
+                                        teacher.memory_features[..., [4]]], axis=-1))
+            obs = env.step(action)[0]
+    got, want = np.stack(got), np.stack(want)
+    assert want[..., 0].sum() >= 20, "the teacher should escape somewhere in two hard scenes"
+    np.testing.assert_allclose(got, want, atol=1e-6)  # escaping, the share of the escape left, the stall test's
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True)
+    actor = build_actor(cfg)
+    assert actor.hidden == 20 and actor.initial_state(2, 5).shape == (2, 5, 20)
+    with torch.no_grad():  # make the clock's inputs matter
+        actor.head[0].weight[:, -3:].fill_(3.0)
+    t, b, n = 25, 2, 5
+    ego, nodes, edges, mask = _random_sequence(t, b, n)
+    means, _ = _step_through(actor, ego, nodes, edges, mask)
+    torch.testing.assert_close(means, actor.unroll(ego, nodes, edges, mask), atol=1e-6, rtol=0)
+    still = ego[:1].expand(t, b, n, 6).contiguous()  # no progress: the stall test runs out after 10 steps
+    means, h = _step_through(actor, still, nodes, edges, mask)
+    torch.testing.assert_close(means, actor.unroll(still, nodes, edges, mask), atol=1e-6, rtol=0)
+    assert torch.all(h[..., 16] == 1) and torch.all(h[..., 19] > 0)  # started, and on an escape from step 11 to 30
+    blind = copy.deepcopy(actor)
+    with torch.no_grad():
+        blind.head[0].weight[:, -3:] = 0.0
+        blind.gru.weight_ih_l0[:, -3:] = 0.0
+    assert (means[12:] - blind.unroll(still, nodes, edges, mask)[12:]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="stall_clock"):
+        ModelConfig(stall_clock=True)

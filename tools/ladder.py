@@ -63,7 +63,7 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              F = w (c(s) - gamma c(s')), c the cost-to-go through the scene (the ctg critic's input; w = 10, the
              movement term's weight, 30 or 100): a sideways step that shortens the way round pays in its own
              step's reward instead of only through a critic that has to learn it. Policy-invariant (Ng et al.
-             1999); the flights' reward and every metric stay the world's
+             1999); the flights' reward and the evaluation metrics stay the world's
     crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
              there; the flight goes on): a crash then costs -100 and everything the flight would still have
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise

@@ -522,13 +522,9 @@ class Trainer:
                     self.obs["cost_to_go"] = torch.from_numpy(lookup(fields, env.pos))
                 else:
                     self.obs["cost_to_go"] = torch.from_numpy(c_next)
+            if cfg.ppo.cost_to_go_shaping:  # the learner's reward + w (c(s) - gamma c(s')): value_split's rest group
+                reward = reward + cfg.ppo.cost_to_go_shaping * (obs["cost_to_go"].numpy() - cfg.ppo.gamma * c_next)
             rewards[t] = torch.from_numpy(self._group_rewards(reward, info).astype(np.float32))
-            if cfg.ppo.cost_to_go_shaping:  # F = w (c(s) - gamma c(s')), into the last reward group
-                shaping = cfg.ppo.cost_to_go_shaping * (obs["cost_to_go"] - cfg.ppo.gamma * torch.from_numpy(c_next))
-                if heads:
-                    rewards[t][..., -1] += shaping
-                else:
-                    rewards[t] += shaping
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)
             if done.any():

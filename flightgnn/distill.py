@@ -25,7 +25,10 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    the most to learn, and at ~97 % success they are ~1 % of the data. A recurrent student is unrolled over
    whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps); with
    `memory_weight` its GRU is also fitted, through a linear probe, to what the teacher remembers (its
-   `memory_features`: a stall under way, an escape and its direction).
+   `memory_features`: a stall under way, an escape and its direction). A student with an escape head
+   (nets.ModelConfig `escape_head`) is unrolled with the teacher's latched escape direction as its own and
+   its head's scores are fitted, by cross-entropy weighted `choice_weight`, to the direction the teacher's
+   escape would take in every state (reactive.ReactiveController.escape_choice).
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
@@ -73,6 +76,7 @@ class DistillConfig:
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
     action_weight: float = 0.0  # velocity-commanding student: + this x the MSE of the actions (see fit_actor)
+    choice_weight: float = 0.1  # student with an escape head: + this x the cross-entropy of its direction choice
     takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -96,6 +100,8 @@ class DistillConfig:
             raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
         if self.action_weight < 0:
             raise ValueError(f"distill: action_weight must be >= 0, got {self.action_weight}")
+        if self.choice_weight < 0:
+            raise ValueError(f"distill: choice_weight must be >= 0, got {self.choice_weight}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
@@ -185,8 +191,8 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     except that a student with memory may start from the same network without it: its GRU keeps its fresh
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
     as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` or
-    `stall_clock` may start from the same GRU actor without them (the weights on their inputs start at zero), and one
-    with `velocity_gain` from one without it (the same weights; its head's output is read as a velocity
+    `stall_clock` (and `escape_head`) may start from the same GRU actor without them (the weights on their inputs
+    start at zero, a new escape head at its initialisation), and one with `velocity_gain` from one without it (the same weights; its head's output is read as a velocity
     command from then on, which DAgger's first rounds, flown mostly by the teacher, retrain).
     """
     from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
@@ -194,17 +200,19 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, velocity_gain=0.0)]
+    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head=False,
+                                         velocity_gain=0.0)]
     for velocity_gain in {want.velocity_gain, 0.0}:
         for progress_steps in {want.progress_steps, 0}:
-            for stall_clock in {want.stall_clock, False}:
+            for stall_clock, escape_head in {(want.stall_clock, want.escape_head), (want.stall_clock, False),
+                                             (False, False)}:
                 if stall_clock and progress_steps < want.progress_steps:
                     continue  # the clock's input columns would sit where the student's progress input is
                 allowed.append(dataclasses.replace(want, velocity_gain=velocity_gain, progress_steps=progress_steps,
-                                                   stall_clock=stall_clock))
+                                                   stall_clock=stall_clock, escape_head=escape_head))
     if source_cfg not in allowed:
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
-                              f"(apart from the GRU: memory, progress_steps, stall_clock, velocity_gain)")
+                              f"(apart from the GRU: memory, progress_steps, stall_clock, escape_head, velocity_gain)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
@@ -268,7 +276,12 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     h = actor.initial_state(b, env.num_uavs) if recurrent else None  # the student's memory
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
     n_memory = MEMORY_FEATURES if recurrent and cfg.memory_weight > 0 else 0
-    labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory), np.float32)  # action | teacher's memory
+    choosing = getattr(actor, "escape_head", None) is not None
+    if choosing and not hasattr(teacher, "escape_choice"):
+        raise ValueError(f"a student with an escape head needs a teacher with stall escapes (the reactive "
+                         f"controllers), got {type(teacher).__name__}")
+    # action | teacher's memory (memory_weight) | its escape direction x escaping, its choice now (escape head)
+    labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory + 4 * choosing), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
     commands = bool(getattr(actor, "velocity_gain", 0.0))  # the student is taught velocity commands
@@ -283,7 +296,10 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
             taught = teacher.velocity_command / actor.vel_scale
         labels[t, ..., :3] = taught
         if n_memory:
-            labels[t, ..., 3:] = teacher.memory_features
+            labels[t, ..., 3:3 + n_memory] = teacher.memory_features
+        if choosing:
+            labels[t, ..., 3 + n_memory:6 + n_memory] = teacher.memory_features[..., 1:4]
+            labels[t, ..., 6 + n_memory] = teacher.escape_choice(obs)
         if getattr(teacher, "escaping", None) is not None:
             escaping[t] = teacher.escaping
         if recurrent:
@@ -326,13 +342,19 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     `action_weight` adds the MSE between the actions the tracking law makes of the student's command and
     of the teacher's (which is the teacher's action): the command loss is smooth and holds through a
     detour, the action loss weighs a command error by the law's gain where the UAV flies at its command
-    (near a face, where the safety filter has slowed it)."""
+    (near a face, where the safety filter has slowed it).
+
+    A student with an escape head is unrolled with the teacher's escape directions in place of its own
+    (teacher forcing), and the loss adds choice_weight x the weighted cross-entropy of its scores against
+    the teacher's choice in every state; the mean cross-entropy of the last pass is the third value."""
     recurrent = getattr(actor, "recurrent", False)
+    choosing = getattr(actor, "escape_head", None) is not None
+    n_memory = MEMORY_FEATURES if probe is not None else 0
     per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
     batch = max(1, cfg.minibatch // per_item)
     for _ in range(cfg.epochs):
         perm = torch.randperm(buffer.size, generator=gen).numpy()
-        loss_sum, memory_sum, count = 0.0, 0.0, 0
+        loss_sum, memory_sum, choice_sum, count = 0.0, 0.0, 0.0, 0
         for start in range(0, buffer.size, batch):
             idx = np.sort(perm[start:start + batch])
             # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
@@ -342,7 +364,12 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
             w = torch.from_numpy(buffer.weights[idx])
             if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
                 o = [x.transpose(0, 1) for x in o]
-                pred, memory = actor.unroll(*o, with_memory=True, command=True)
+                if choosing:
+                    forced = labels[..., 3 + n_memory:6 + n_memory].transpose(0, 1).unsqueeze(-2)  # (T, S, 1, 3)
+                    pred, memory, scores = actor.unroll(*o, with_memory=True, command=True, escape_dirs=forced)
+                    scores = scores[..., 0, :].transpose(0, 1)  # (S, T, 26)
+                else:
+                    pred, memory = actor.unroll(*o, with_memory=True, command=True)
                 pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
             else:
                 pred = actor.mean(*o)[:, 0]
@@ -352,8 +379,14 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 err = err + cfg.action_weight * (actor.action_of(pred, ego) - actor.action_of(target, ego)).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             loss_sum += loss.item()
+            if choosing:
+                choice = labels[..., 6 + n_memory].long()
+                ce = nn.functional.cross_entropy(scores.flatten(0, -2), choice.flatten(), reduction="none")
+                ce = (w.flatten() * ce).sum() / w.sum()
+                choice_sum += ce.item()
+                loss = loss + cfg.choice_weight * ce
             if probe is not None:
-                memory_loss = (probe(memory) - labels[..., 3:]).pow(2).sum(-1).mean()
+                memory_loss = (probe(memory) - labels[..., 3:3 + n_memory]).pow(2).sum(-1).mean()
                 memory_sum += memory_loss.item()
                 loss = loss + cfg.memory_weight * memory_loss
             opt.zero_grad(set_to_none=True)
@@ -362,7 +395,9 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             opt.step()
             count += 1
-    return loss_sum / max(count, 1), (memory_sum / max(count, 1) if probe is not None else float("nan"))
+    n = max(count, 1)
+    return (loss_sum / n, memory_sum / n if probe is not None else float("nan"),
+            choice_sum / n if choosing else float("nan"))
 
 
 def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.ndarray], returns: np.ndarray,
@@ -424,13 +459,15 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                 group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
-        loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
+        loss, memory_loss, choice_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
         if cfg.average_from is not None and r >= cfg.average_from:
             average.update(actor)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,
                "loss": loss}
         if probe is not None:
             row["memory_loss"] = memory_loss
+        if not np.isnan(choice_loss):
+            row["choice_loss"] = choice_loss
         if stats is not None:
             m = summarize(stats)
             row.update(student_success=m["success_rate"], student_collision=m["collision_rate"],
@@ -440,6 +477,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                  f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
                  else "teacher only")
         memory = f", memory MSE {memory_loss:.4f}" if probe is not None else ""
+        memory += f", choice cross-entropy {choice_loss:.4f}" if "choice_loss" in row else ""
         log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}"
             f"{memory}")
         if r == cfg.rounds - 1:

@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from flightgnn.observation import EDGE_COLUMNS, F_EDGE, F_EGO, F_NODE
-from flightgnn.reactive import ReactiveConfig
+from flightgnn.reactive import DIRECTIONS, ReactiveConfig
 
 ALGOS = ("ec-informappo", "informappo", "rmappo")
 OFFPOLICY_ALGOS = ("rmaddpg", "rmatd3")  # flightgnn.offpolicy; their actor is RecurrentActor (deterministic)
@@ -74,6 +74,8 @@ class ModelConfig:
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
     stall_clock: bool = False  # (with memory) the state also keeps the reactive teacher's stall clock — its
     # rule, run on the actor's own target distance — and the GRU and head read where it stands (StallClock)
+    escape_head: bool = False  # (with stall_clock) a head chooses the escape's direction among the teacher's 26
+    # (reactive.DIRECTIONS) when the clock starts an escape; the state holds it, the GRU and head read it
     velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
@@ -106,6 +108,9 @@ class ModelConfig:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.stall_clock and not self.memory:
             raise ValueError("stall_clock extends the GRU actor's state: it needs memory > 0")
+        if self.escape_head and not self.stall_clock:
+            raise ValueError("escape_head chooses a direction when the stall clock starts an escape: it needs "
+                             "stall_clock = true")
         if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
             raise ValueError(f"velocity_gain must be >= 0 and is for the MAPPO graph actors (ec-informappo, "
                              f"informappo), got {self.velocity_gain!r} for {self.algo}")
@@ -329,6 +334,10 @@ class StallClock:
                               (since / self.stall_steps).clamp(max=1.0)], dim=-1)
         return features, torch.cat([torch.ones_like(d), best, since, left], dim=-1)
 
+    def started(self, features: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """(..., 1) bool: the step that returned (features, state) is the first of an escape."""
+        return (features[..., :1] > 0) & (state[..., 3:4] == self.escape_steps - 1)
+
 
 class GraphActor(nn.Module):
     """EC-InforMAPPO / InforMAPPO actor. forward(ego, nodes, edges, mask) -> accel_ratio (..., N, 3).
@@ -346,6 +355,14 @@ class GraphActor(nn.Module):
     of v (at the teacher's gain a 0.1 m/s error moves the action by 0.27). A feed-forward actor's Gaussian
     (dist, mean) is then over the command, and PPO explores in velocity space: the sample goes through the
     law (action_of) to the environment. A recurrent actor's step/unroll give the law's action.
+
+    With `escape_head` (and the stall clock) a second head scores the teacher's 26 escape directions
+    (reactive.DIRECTIONS) from x'_i and the clock's features; on the step the clock starts an escape the
+    best-scored direction is latched in the state, and the GRU and the head read it (times "escaping")
+    for the escape's 20 steps. The teacher's escape direction is an argmax over these directions, so a
+    squared-error fit of the command averages the ways out where their scores are close; a choice does
+    not. Training (unroll with escape_dirs) feeds the teacher's latched direction and fits the scores to
+    the teacher's choice (distill.fit_actor); flying, the actor latches its own.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -354,10 +371,16 @@ class GraphActor(nn.Module):
         self.progress_steps, self.inv_pos_scale = cfg.progress_steps, 1.0 / cfg.pos_scale_m
         self.clock = StallClock() if cfg.stall_clock else None
         clock_width = StallClock.WIDTH if cfg.stall_clock else 0
-        # the recurrent state's width, as RecurrentActor.hidden: [GRU | last k distances | stall clock]
-        self.hidden = cfg.memory + cfg.progress_steps + clock_width
+        latch_width = 3 if cfg.escape_head else 0
+        # the recurrent state's width, as RecurrentActor.hidden: [GRU | last k distances | stall clock | direction]
+        self.hidden = cfg.memory + cfg.progress_steps + clock_width + latch_width
         self.recurrent = cfg.memory > 0
-        extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0)  # inputs beside x
+        # inputs beside x: progress | clock features | latched direction x escaping
+        extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0) + latch_width
+        self.escape_head = None
+        if cfg.escape_head:
+            self.escape_head = _mlp(self.encoder.out_dim + StallClock.FEATURES, cfg.hidden, len(DIRECTIONS))
+            self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.sde = cfg.sde
@@ -413,10 +436,12 @@ class GraphActor(nn.Module):
 
     def step(self, ego, nodes, edges, mask, h) -> tuple[torch.Tensor, torch.Tensor]:
         """h (..., N, hidden): the GRU's state, then the last k target distances (progress_steps; oldest first,
-        all zero in a fresh state, which fills them with the present distance), then the stall clock's."""
+        all zero in a fresh state, which fills them with the present distance), then the stall clock's, then
+        the latched escape direction (escape_head)."""
         x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
-        lead, m, k = x.shape[:-1], self.gru.hidden_size, self.progress_steps
-        h_gru, history, clock = h[..., :m], h[..., m:m + k], h[..., m + k:]
+        lead, m, k, c = x.shape[:-1], self.gru.hidden_size, self.progress_steps, StallClock.WIDTH
+        h_gru, history = h[..., :m], h[..., m:m + k]
+        clock, latched = h[..., m + k:m + k + c], h[..., m + k + c:]
         d = ego[..., :3].norm(dim=-1, keepdim=True)
         extra, rest = [], []
         if k:
@@ -427,16 +452,29 @@ class GraphActor(nn.Module):
             features, clock = self.clock(d, clock)
             extra.append(features)
             rest.append(clock)
+            if self.escape_head is not None:
+                chosen = self.directions[self.escape_scores(x, features).argmax(dim=-1)]  # (..., N, 3)
+                latched = torch.where(self.clock.started(features, clock), chosen, latched)
+                extra.append(latched * features[..., :1])
+                rest.append(latched)
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
         mean = self.action_of(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         return mean, torch.cat([y] + rest, dim=-1)
 
-    def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False):
+    def escape_scores(self, x: torch.Tensor, clock_features: torch.Tensor) -> torch.Tensor:
+        """(..., N, 26) the escape head's scores of reactive.DIRECTIONS (escape_head)."""
+        return self.escape_head(torch.cat([x, clock_features], dim=-1))
+
+    def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False,
+               escape_dirs: torch.Tensor | None = None):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
         (means, the GRU's outputs (T, ..., N, memory)); command: the head's outputs instead of the actions
-        (with velocity_gain, the velocity commands over vel_scale)."""
+        (with velocity_gain, the velocity commands over vel_scale). With escape_head, the direction read
+        during an escape is the actor's own latched choice, as in step(), or, given escape_dirs (T, ..., N, 3),
+        those (a teacher's, times its escaping: teacher forcing); with_memory then also returns the escape
+        head's scores (T, ..., N, 26)."""
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
         lead, m = x.shape[:-1], self.gru.hidden_size
         extra = []
@@ -444,20 +482,34 @@ class GraphActor(nn.Module):
             d = ego[..., :3].norm(dim=-1, keepdim=True)  # (T, ..., N, 1)
             before = torch.clamp(torch.arange(d.shape[0]) - self.progress_steps, min=0)
             extra = [(d[before] - d) * self.inv_pos_scale]
+        scores = None
         if self.clock is not None:  # as step(), one step after another from a zero state
             d = ego[..., :3].norm(dim=-1, keepdim=True)
-            state, features = d.new_zeros(d.shape[1:-1] + (StallClock.WIDTH,)), []
+            state, features, starts = d.new_zeros(d.shape[1:-1] + (StallClock.WIDTH,)), [], []
             for t in range(d.shape[0]):
                 f, state = self.clock(d[t], state)
                 features.append(f)
-            extra.append(torch.stack(features))
+                starts.append(self.clock.started(f, state))
+            features = torch.stack(features)  # (T, ..., N, 3)
+            extra.append(features)
+            if self.escape_head is not None:
+                scores = self.escape_scores(x, features)
+                if escape_dirs is None:  # the actor's own choices, latched as step() does
+                    chosen, latched, own = self.directions[scores.argmax(dim=-1)], d.new_zeros(d.shape[1:-1] + (3,)), []
+                    for t in range(d.shape[0]):
+                        latched = torch.where(starts[t], chosen[t], latched)
+                        own.append(latched)
+                    escape_dirs = torch.stack(own) * features[..., :1]
+                extra.append(escape_dirs)
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (m,))
         means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
         if not command:
             means = self.action_of(means, ego)
-        return (means, y) if with_memory else means
+        if not with_memory:
+            return means
+        return (means, y, scores) if self.escape_head is not None else (means, y)
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""

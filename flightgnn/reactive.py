@@ -97,7 +97,7 @@ def _directions() -> np.ndarray:
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-_DIRS = _directions()
+DIRECTIONS = _directions()  # the stall escape's choices
 
 
 def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -250,20 +250,32 @@ class ReactiveController:
         self.since_progress[ended] = 0
         return np.where(escaping[..., None], self.escape_dir * cfg.escape_speed_m_s, v_nom)
 
+    def escape_choice(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(B, N) the index into DIRECTIONS of the direction a stall escape starting now would commit to: the
+        label of a student that learns to choose it (nets.ModelConfig `escape_head`)."""
+        ego = obs["ego"].astype(np.float64)
+        g_hat, _ = _unit(ego[..., :3])
+        offset, clearance, _, _ = obstacle_points(obs, self.world.uav.radius_m)
+        return self._freest_index(offset, clearance, g_hat, ego[..., 3:6])
+
     def _freest(self, offset, clearance, g_hat, v) -> np.ndarray:
-        """For each UAV, the direction of _DIRS with the most free distance, scored with the goal. (B, N, 3)"""
+        """For each UAV, the direction of DIRECTIONS with the most free distance, scored with the goal. (B, N, 3)"""
+        return DIRECTIONS[self._freest_index(offset, clearance, g_hat, v)]
+
+    def _freest_index(self, offset, clearance, g_hat, v) -> np.ndarray:
+        """(B, N) the index of _freest's direction into DIRECTIONS."""
         radius = self.world.uav.radius_m
-        along = np.einsum("...kc,dc->...dk", offset, _DIRS)  # (B, N, D, K) distance along each direction
+        along = np.einsum("...kc,dc->...dk", offset, DIRECTIONS)  # (B, N, D, K) distance along each direction
         across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
         blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius + 0.25)
         free = np.where(blocks, along, 2.0).min(axis=-1)  # (B, N, D)
         usable = free - radius - self.cfg.margin_m  # what the safety filter lets the UAV fly
-        goal_cos = np.einsum("...c,dc->...d", g_hat, _DIRS)
+        goal_cos = np.einsum("...c,dc->...d", g_hat, DIRECTIONS)
         v_hat, _ = _unit(v)
-        along_v = np.einsum("...c,dc->...d", v_hat, _DIRS)
+        along_v = np.einsum("...c,dc->...d", v_hat, DIRECTIONS)
         score = (np.minimum(free, 2.0) + 0.6 * goal_cos + self.cfg.escape_momentum * along_v - 1.5 * (goal_cos < -0.2)
                  - 5.0 * (usable < 0.3))
-        return _DIRS[np.argmax(score, axis=-1)]
+        return np.argmax(score, axis=-1)
 
     def _right_hand(self, obs, offset, is_uav, v) -> np.ndarray:
         """Sideways velocity to the right of UAVs that close head-on. (B, N, 3)"""

@@ -700,10 +700,10 @@ class Trainer:
                  f"the {self.cfg.num_envs} training scenes of {self.cfg.stages[0].scenario}")
         path = self.out / "distill.csv"
         fields = ("round", "beta", "env_steps", "buffer", "loss", "student_success", "student_collision",
-                  "student_episodes", "step", "wall_s", "memory_loss")
+                  "student_episodes", "step", "wall_s", "memory_loss", "choice_loss")
         if start_round == 0 or not path.exists():
             path.write_text(",".join(fields) + "\n")
-        else:  # a resumed run keeps the columns its file has (older files lack memory_loss)
+        else:  # a resumed run keeps the columns its file has (older files lack memory_loss, choice_loss)
             fields = tuple(path.read_text().splitlines()[0].split(","))
         t0 = time.perf_counter()
 

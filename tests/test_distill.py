@@ -317,7 +317,8 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
                                                  "actor": gru.state_dict(), "step": 555})
     t, b, n, k = 12, 3, 5, 13
     obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
-    for extra in ({"progress_steps": 10}, {"stall_clock": True}, {"progress_steps": 10, "stall_clock": True}):
+    for extra in ({"progress_steps": 10}, {"stall_clock": True}, {"progress_steps": 10, "stall_clock": True},
+                  {"stall_clock": True, "escape_head": True}):
         student_cfg = dataclasses.replace(gru_cfg, **extra)
         student = build_actor(student_cfg)
         assert init_student(student, student_cfg, path) == 555
@@ -398,6 +399,40 @@ def test_a_recurrent_students_memory_is_fitted_to_the_teachers():
     assert memory_losses[-1] < 0.7 * memory_losses[0], memory_losses
     with BatchedEnv("easy", num_envs=2, nthread=1) as env, pytest.raises(ValueError, match="memory_weight needs a recurrent"):
         distill(env, env.reset(seed=0), build_actor(ModelConfig(hidden=32, entity_mlp=32)), None, None, cfg, 0.99, 0)
+
+
+def test_a_student_with_an_escape_head_is_taught_the_teachers_choice():
+    """escape_head: fly_round appends the teacher's escape direction (times escaping) and its choice in every
+    state to the labels, beside the memory features when both are asked for; on the step an escape starts
+    the choice is the direction it commits to; the choice's cross-entropy falls on a fixed batch."""
+    from flightgnn.reactive import DIRECTIONS
+
+    cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0, memory_weight=1.0,
+                        choice_weight=1.0)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
+                                    escape_head=True, velocity_gain=8 / 3))
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, ReactiveController(), 1.0,
+                                                cfg, np.random.default_rng(1), 0.99)
+    n = 3 + MEMORY_FEATURES
+    assert labels.shape == (10, 250, n + 4)
+    np.testing.assert_array_equal(labels[..., n:n + 3], labels[..., 4:7])  # the direction x escaping
+    choice = labels[..., n + 3]
+    assert np.array_equal(choice, np.round(choice)) and choice.min() >= 0 and choice.max() < len(DIRECTIONS)
+    escaping = labels[..., 3] > 0
+    starts = escaping & ~np.concatenate([np.zeros((10, 1), bool), escaping[:, :-1]], axis=1)
+    assert starts.sum() >= 3
+    np.testing.assert_allclose(DIRECTIONS[choice[starts].astype(int)], labels[..., 4:7][starts], atol=1e-6)
+    buf = Buffer(capacity=10)
+    buf.add(data, labels, weights)
+    probe = torch.nn.Linear(16, MEMORY_FEATURES)
+    opt = torch.optim.Adam(list(actor.parameters()) + list(probe.parameters()), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(0)
+    choice_losses = [fit_actor(actor, buf, cfg, opt, gen, probe)[2] for _ in range(8)]
+    assert choice_losses[0] > 3.0 and choice_losses[-1] < 0.8 * choice_losses[0], choice_losses  # from ~ln 26
+    with pytest.raises(ValueError, match="choice_weight"):
+        DistillConfig(choice_weight=-1.0)
 
 
 def test_distillation_through_the_arducopter_response_flies_its_scenes_there(tmp_path, monkeypatch):
@@ -548,7 +583,7 @@ def test_a_feed_forward_velocity_student_flies_the_law_of_its_command():
                                                                -1, 1)).max() > 0.1  # the law, not the command
     buf = Buffer(capacity=len(labels))
     buf.add(o, labels, w)
-    loss, _ = fit_actor(actor, buf, dc, torch.optim.Adam(actor.parameters(), lr=1e-3), torch.Generator().manual_seed(0))
+    loss, *_ = fit_actor(actor, buf, dc, torch.optim.Adam(actor.parameters(), lr=1e-3), torch.Generator().manual_seed(0))
     assert np.isfinite(loss)
 
 
@@ -572,7 +607,7 @@ def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_command
     losses = {}
     for aw in (0.0, 2.0):
         opt = torch.optim.SGD(actor.parameters(), lr=0.0)
-        losses[aw], _ = fit_actor(actor, buf, DistillConfig(rounds=1, epochs=1, minibatch=s * t, action_weight=aw),
+        losses[aw], *_ = fit_actor(actor, buf, DistillConfig(rounds=1, epochs=1, minibatch=s * t, action_weight=aw),
                                   opt, torch.Generator().manual_seed(0))
     o = [torch.from_numpy(obs[key]).unsqueeze(_k).transpose(0, 1) for key, _k in
          (("ego", -2), ("nodes", -3), ("edges", -3), ("mask", -2))]

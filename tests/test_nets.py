@@ -357,3 +357,43 @@ def test_the_stall_clock_keeps_the_reactive_teachers_time_and_steps_as_it_unroll
     assert (means[12:] - blind.unroll(still, nodes, edges, mask)[12:]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="stall_clock"):
         ModelConfig(stall_clock=True)
+
+
+def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
+    """escape_head: on the step the stall clock starts an escape the state latches the best-scored of the
+    teacher's 26 directions, holds it to the escape's end, and the GRU and head read it; step() and unroll()
+    agree; unroll with teacher forcing reads the directions given instead."""
+    from flightgnn.reactive import DIRECTIONS
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True)
+    actor = build_actor(cfg)
+    assert actor.hidden == 23 and actor.initial_state(2, 5).shape == (2, 5, 23)
+    with torch.no_grad():  # make the direction inputs matter
+        actor.head[0].weight[:, -3:].fill_(3.0)
+    t, b, n = 45, 2, 5
+    ego, nodes, edges, mask = _random_sequence(t, b, n)
+    still = ego[:1].expand(t, b, n, 6).contiguous()  # no progress: escapes on steps 10-29, then from 39
+    h, means, held = actor.initial_state(b, n), [], []
+    with torch.no_grad():
+        for i in range(t):
+            m, h = actor.step(still[i], nodes[i], edges[i], mask[i], h)
+            means.append(m)
+            held.append(h[..., -3:])
+        means, held = torch.stack(means), torch.stack(held)
+        unrolled, _, scores = actor.unroll(still, nodes, edges, mask, with_memory=True)
+    torch.testing.assert_close(means, unrolled, atol=1e-6, rtol=0)
+    directions = torch.tensor(DIRECTIONS, dtype=torch.float32)
+    assert torch.all(held[:10] == 0)
+    torch.testing.assert_close(held[10:39], directions[scores[10].argmax(-1)].expand(29, b, n, 3))  # held after
+    torch.testing.assert_close(held[39:], directions[scores[39].argmax(-1)].expand(6, b, n, 3))  # a new choice
+    forced = torch.zeros(t, b, n, 3)
+    forced[10:30] = directions[0]  # a teacher's escape direction x escaping
+    forced[39:] = directions[1]
+    with torch.no_grad():
+        own, *_ = actor.unroll(still, nodes, edges, mask, with_memory=True)
+        taught, *_ = actor.unroll(still, nodes, edges, mask, with_memory=True, escape_dirs=forced)
+    torch.testing.assert_close(taught[:10], own[:10])  # the same until an escape starts
+    assert (taught[10:30] - own[10:30]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="escape_head"):
+        ModelConfig(memory=16, escape_head=True)

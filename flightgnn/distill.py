@@ -26,9 +26,11 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps); with
    `memory_weight` its GRU is also fitted, through a linear probe, to what the teacher remembers (its
    `memory_features`: a stall under way, an escape and its direction). A student with an escape head
-   (nets.ModelConfig `escape_head`) is unrolled with the teacher's latched escape direction as its own and
-   its head's scores are fitted, by cross-entropy weighted `choice_weight`, to the direction the teacher's
-   escape would take in every state (reactive.ReactiveController.escape_choice).
+   (nets.ModelConfig `escape_head`) learns two things apart: its head's scores are fitted, by cross-entropy
+   weighted `choice_weight`, to the direction the teacher's escape would take in every state
+   (reactive.ReactiveController.escape_choice), and during an escape it is unrolled with the direction it
+   chose in flight and taught the teacher's command for an escape that way (escape_command): how to fly
+   the escape it chose, which stays safe where the choice is poor.
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
@@ -77,6 +79,7 @@ class DistillConfig:
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
     action_weight: float = 0.0  # velocity-commanding student: + this x the MSE of the actions (see fit_actor)
     choice_weight: float = 0.1  # student with an escape head: + this x the cross-entropy of its direction choice
+    choice_lr: float | None = None  # the escape head's learning rate (None: lr), scaled by lr_final's schedule too
     takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -102,6 +105,8 @@ class DistillConfig:
             raise ValueError(f"distill: action_weight must be >= 0, got {self.action_weight}")
         if self.choice_weight < 0:
             raise ValueError(f"distill: choice_weight must be >= 0, got {self.choice_weight}")
+        if self.choice_lr is not None and not self.choice_lr > 0:
+            raise ValueError(f"distill: choice_lr must be > 0 (or unset), got {self.choice_lr}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
@@ -200,14 +205,16 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head=False,
+    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head="",
                                          velocity_gain=0.0)]
     for velocity_gain in {want.velocity_gain, 0.0}:
         for progress_steps in {want.progress_steps, 0}:
-            for stall_clock, escape_head in {(want.stall_clock, want.escape_head), (want.stall_clock, False),
-                                             (False, False)}:
+            for stall_clock, escape_head in {(want.stall_clock, want.escape_head), (want.stall_clock, ""),
+                                             (False, "")}:
                 if stall_clock and progress_steps < want.progress_steps:
                     continue  # the clock's input columns would sit where the student's progress input is
+                if escape_head and not velocity_gain:
+                    continue  # no such network
                 allowed.append(dataclasses.replace(want, velocity_gain=velocity_gain, progress_steps=progress_steps,
                                                    stall_clock=stall_clock, escape_head=escape_head))
     if source_cfg not in allowed:
@@ -277,10 +284,11 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
     n_memory = MEMORY_FEATURES if recurrent and cfg.memory_weight > 0 else 0
     choosing = getattr(actor, "escape_head", None) is not None
-    if choosing and not hasattr(teacher, "escape_choice"):
+    if choosing and not hasattr(teacher, "escape_command"):
         raise ValueError(f"a student with an escape head needs a teacher with stall escapes (the reactive "
                          f"controllers), got {type(teacher).__name__}")
-    # action | teacher's memory (memory_weight) | its escape direction x escaping, its choice now (escape head)
+    # action | teacher's memory (memory_weight) | the student's escape direction x escaping, the teacher's
+    # choice now (escape head)
     labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory + 4 * choosing), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
@@ -294,18 +302,21 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
                 raise ValueError(f"a velocity-commanding student (model velocity_gain) needs a teacher that gives "
                                  f"its velocity command (the reactive controllers), got {type(teacher).__name__}")
             taught = teacher.velocity_command / actor.vel_scale
-        labels[t, ..., :3] = taught
         if n_memory:
             labels[t, ..., 3:3 + n_memory] = teacher.memory_features
-        if choosing:
-            labels[t, ..., 3 + n_memory:6 + n_memory] = teacher.memory_features[..., 1:4]
-            labels[t, ..., 6 + n_memory] = teacher.escape_choice(obs)
         if getattr(teacher, "escaping", None) is not None:
             escaping[t] = teacher.escaping
         if recurrent:
             student, h = actor.step(*_tensors(obs), h)
         else:
             student = actor(*_tensors(obs))
+        if choosing:  # the student's clock is the teacher's (the same rule on the same flight)
+            chosen = h[..., -3:].numpy().astype(np.float64) * escaping[t][..., None]  # its latched direction
+            labels[t, ..., 3 + n_memory:6 + n_memory] = chosen
+            labels[t, ..., 6 + n_memory] = teacher.escape_choice(obs)
+            if escaping[t].any():  # the teacher's way to fly the escape the student chose
+                taught = np.where(escaping[t][..., None], teacher.escape_command(obs, chosen) / actor.vel_scale, taught)
+        labels[t, ..., :3] = taught
         act = np.where(by_teacher[:, None, None], teacher_act, student.numpy())
         if assisted.any():
             act = np.where(assisted[:, None, None] & escaping[t][..., None], teacher_act, act)
@@ -344,9 +355,10 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     detour, the action loss weighs a command error by the law's gain where the UAV flies at its command
     (near a face, where the safety filter has slowed it).
 
-    A student with an escape head is unrolled with the teacher's escape directions in place of its own
-    (teacher forcing), and the loss adds choice_weight x the weighted cross-entropy of its scores against
-    the teacher's choice in every state; the mean cross-entropy of the last pass is the third value."""
+    A student with an escape head is unrolled with the escape directions it chose in flight (labels, so the
+    latch does not depend on weights that have moved since), and the loss adds choice_weight x the weighted
+    cross-entropy of its scores against the teacher's choice in every state; the mean cross-entropy of the
+    last pass is the third value."""
     recurrent = getattr(actor, "recurrent", False)
     choosing = getattr(actor, "escape_head", None) is not None
     n_memory = MEMORY_FEATURES if probe is not None else 0
@@ -447,7 +459,12 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                              f"recurrent student {getattr(actor, 'recurrent', False)}")
         probe = nn.Linear(actor.gru.hidden_size, MEMORY_FEATURES)  # trained beside the actor, not kept
     params = list(actor.parameters()) + (list(probe.parameters()) if probe is not None else [])
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    head = getattr(actor, "escape_head", None)
+    chooser = {id(q) for q in head.parameters()} if head is not None and cfg.choice_lr is not None else set()
+    groups = [{"params": [q for q in params if id(q) not in chooser], "scale": 1.0}]
+    if chooser:  # a fresh escape head beside a student fine-tuned at a low rate
+        groups.append({"params": list(head.parameters()), "scale": cfg.choice_lr / cfg.lr})
+    opt = torch.optim.Adam([{**g, "lr": cfg.lr * g["scale"]} for g in groups])
     history = []
     store = returns = None
     round_steps = env.num_envs * env.world.time.episode_steps
@@ -456,7 +473,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         if cfg.lr_final is not None:
             frac = r / max(cfg.rounds - 1, 1)
             for group in opt.param_groups:
-                group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
+                group["lr"] = (cfg.lr + frac * (cfg.lr_final - cfg.lr)) * group["scale"]
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
         loss, memory_loss, choice_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)

@@ -258,6 +258,15 @@ class ReactiveController:
         offset, clearance, _, _ = obstacle_points(obs, self.world.uav.radius_m)
         return self._freest_index(offset, clearance, g_hat, ego[..., 3:6])
 
+    def escape_command(self, obs: dict[str, np.ndarray], direction: np.ndarray) -> np.ndarray:
+        """(B, N, 3) m/s: the velocity command of an escape along `direction` (B, N, 3) in this state, as
+        __call__ makes it during its own escapes (steps 3-4: the escape speed along it, the right-hand rule,
+        the safety filter): how to fly an escape that someone else chose."""
+        ego = obs["ego"].astype(np.float64)
+        points = obstacle_points(obs, self.world.uav.radius_m)
+        v_nom = direction * self.cfg.escape_speed_m_s + self._right_hand(obs, points[0], points[2], ego[..., 3:6])
+        return safety_filter(obs, v_nom, self.cfg, self.world, points)
+
     def _freest(self, offset, clearance, g_hat, v) -> np.ndarray:
         """For each UAV, the direction of DIRECTIONS with the most free distance, scored with the goal. (B, N, 3)"""
         return DIRECTIONS[self._freest_index(offset, clearance, g_hat, v)]

@@ -304,22 +304,23 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
 
 
 def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialised_from(tmp_path):
-    """init_from a GRU actor into the same actor with progress_steps and/or the stall clock: the weights on
-    their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
+    """init_from a GRU actor into the same actor with progress_steps, the stall clock and/or the escape head:
+    the weights on their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
     from flightgnn.checkpoint import CheckpointError, save_checkpoint
     from flightgnn.distill import init_student
 
-    torch.manual_seed(0)
-    gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
-    gru = build_actor(gru_cfg)
-    torch.nn.init.normal_(gru.head[2].weight, std=1.0)
-    path = save_checkpoint(tmp_path / "gru.pt", {"algo": "ec-informappo", "model": gru_cfg.to_dict(),
-                                                 "actor": gru.state_dict(), "step": 555})
     t, b, n, k = 12, 3, 5, 13
     obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
-    for extra in ({"progress_steps": 10}, {"stall_clock": True}, {"progress_steps": 10, "stall_clock": True},
-                  {"stall_clock": True, "escape_head": True}):
-        student_cfg = dataclasses.replace(gru_cfg, **extra)
+    gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
+    for source_cfg, extra in ((gru_cfg, {"progress_steps": 10}), (gru_cfg, {"stall_clock": True}),
+                              (gru_cfg, {"progress_steps": 10, "stall_clock": True}),
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": "rays"})):
+        torch.manual_seed(0)
+        gru = build_actor(source_cfg)
+        torch.nn.init.normal_(gru.head[2].weight, std=1.0)
+        path = save_checkpoint(tmp_path / "gru.pt", {"algo": "ec-informappo", "model": source_cfg.to_dict(),
+                                                     "actor": gru.state_dict(), "step": 555})
+        student_cfg = dataclasses.replace(source_cfg, **extra)
         student = build_actor(student_cfg)
         assert init_student(student, student_cfg, path) == 555
         with torch.no_grad():
@@ -401,26 +402,37 @@ def test_a_recurrent_students_memory_is_fitted_to_the_teachers():
         distill(env, env.reset(seed=0), build_actor(ModelConfig(hidden=32, entity_mlp=32)), None, None, cfg, 0.99, 0)
 
 
-def test_a_student_with_an_escape_head_is_taught_the_teachers_choice():
-    """escape_head: fly_round appends the teacher's escape direction (times escaping) and its choice in every
-    state to the labels, beside the memory features when both are asked for; on the step an escape starts
-    the choice is the direction it commits to; the choice's cross-entropy falls on a fixed batch."""
+def test_a_student_with_an_escape_head_is_taught_the_teachers_choice_and_how_to_fly_its_own():
+    """escape_head: fly_round appends the student's latched escape direction (times escaping) and the
+    teacher's choice in every state to the labels, beside the memory features when both are asked for; on
+    the step an escape starts the choice is the direction the teacher commits to; the teacher's
+    escape_command for its own direction is its command; the choice's cross-entropy falls on a fixed batch."""
     from flightgnn.reactive import DIRECTIONS
 
     cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0, memory_weight=1.0,
                         choice_weight=1.0)
     torch.manual_seed(0)
     actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
-                                    escape_head=True, velocity_gain=8 / 3))
+                                    escape_head="rays", velocity_gain=8 / 3))
+    teacher = ReactiveController()
     with BatchedEnv("hard", num_envs=2, nthread=1) as env:
-        (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, ReactiveController(), 1.0,
+        (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, teacher, 1.0,
                                                 cfg, np.random.default_rng(1), 0.99)
+        obs, gaps = env.reset(seed=1_000_003), []  # the teacher's own escapes, flown again
+        teacher.reset(2)
+        for _ in range(250):
+            action = teacher(obs)
+            if teacher.escaping.any():
+                own = teacher.escape_command(obs, teacher.escape_dir)
+                gaps.append(np.abs(own - teacher.velocity_command)[teacher.escaping].max())
+            obs = env.step(action)[0]
+    assert len(gaps) > 10 and max(gaps) < 1e-9
     n = 3 + MEMORY_FEATURES
     assert labels.shape == (10, 250, n + 4)
-    np.testing.assert_array_equal(labels[..., n:n + 3], labels[..., 4:7])  # the direction x escaping
+    escaping = labels[..., 3] > 0  # the teacher's, which is the student's clock
+    np.testing.assert_allclose(np.linalg.norm(labels[..., n:n + 3], axis=-1), escaping, atol=1e-6)
     choice = labels[..., n + 3]
     assert np.array_equal(choice, np.round(choice)) and choice.min() >= 0 and choice.max() < len(DIRECTIONS)
-    escaping = labels[..., 3] > 0
     starts = escaping & ~np.concatenate([np.zeros((10, 1), bool), escaping[:, :-1]], axis=1)
     assert starts.sum() >= 3
     np.testing.assert_allclose(DIRECTIONS[choice[starts].astype(int)], labels[..., 4:7][starts], atol=1e-6)

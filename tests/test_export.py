@@ -37,7 +37,7 @@ RECURRENT_EC = {"entity_mlp": 32, "head_ego": True, "memory": 16}
 PROGRESS_EC = {**RECURRENT_EC, "progress_steps": 10}  # the GRU state plus the last 10 target distances
 VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a velocity, the law tracks it
 # ... and the teacher's stall clock in the state (4 more), and the escape direction its escape head chose (3 more)
-ESCAPE_EC = {**VELOCITY_EC, "stall_clock": True, "escape_head": True}
+ESCAPE_EC = {**VELOCITY_EC, "stall_clock": True, "escape_head": "rays"}
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
@@ -161,7 +161,7 @@ def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, a
     onnx_policy, torch_policy, fresh = OnnxPolicy(tmp_path / "policy.onnx"), load_policy(ckpt), OnnxPolicy(tmp_path / "policy.onnx")
     assert onnx_policy.recurrent and onnx_policy.state_dim == (64 if algo == "rmappo" else
                                                              16 + model.get("progress_steps", 0) + 4 * model.get("stall_clock", 0)
-                                                             + 3 * model.get("escape_head", 0))
+                                                             + 3 * bool(model.get("escape_head")))
     from flightgnn.env import BatchedEnv
 
     with BatchedEnv("hard", num_envs=1) as env:

@@ -359,14 +359,16 @@ def test_the_stall_clock_keeps_the_reactive_teachers_time_and_steps_as_it_unroll
         ModelConfig(stall_clock=True)
 
 
-def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
+@pytest.mark.parametrize("head", ["mlp", "rays"])
+def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape(head):
     """escape_head: on the step the stall clock starts an escape the state latches the best-scored of the
     teacher's 26 directions, holds it to the escape's end, and the GRU and head read it; step() and unroll()
-    agree; unroll with teacher forcing reads the directions given instead."""
+    agree; unroll given directions (those flown) reads them instead."""
     from flightgnn.reactive import DIRECTIONS
 
     torch.manual_seed(0)
-    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=head,
+                      velocity_gain=8 / 3)
     actor = build_actor(cfg)
     assert actor.hidden == 23 and actor.initial_state(2, 5).shape == (2, 5, 23)
     with torch.no_grad():  # make the direction inputs matter
@@ -396,4 +398,4 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
     torch.testing.assert_close(taught[:10], own[:10])  # the same until an escape starts
     assert (taught[10:30] - own[10:30]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="escape_head"):
-        ModelConfig(memory=16, escape_head=True)
+        ModelConfig(memory=16, escape_head="mlp")

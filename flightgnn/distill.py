@@ -26,11 +26,11 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    whole episodes from a zero state, as it flies, and trained through them (BPTT over 250 steps); with
    `memory_weight` its GRU is also fitted, through a linear probe, to what the teacher remembers (its
    `memory_features`: a stall under way, an escape and its direction). A student with an escape head
-   (nets.ModelConfig `escape_head`) learns two things apart: its head's scores are fitted, by cross-entropy
-   weighted `choice_weight`, to the direction the teacher's escape would take in every state
-   (reactive.ReactiveController.escape_choice), and during an escape it is unrolled with the direction it
-   chose in flight and taught the teacher's command for an escape that way (escape_command): how to fly
-   the escape it chose, which stays safe where the choice is poor.
+   (nets.ModelConfig `escape_head`) learns two things apart: the head (its own weights) is fitted by
+   cross-entropy to the direction the teacher's escape would take in every state (fit_choice,
+   reactive.ReactiveController.escape_choice), and during an escape the student is unrolled with the
+   direction it chose in flight and taught the teacher's command for an escape that way (escape_command):
+   how to fly the escape it chose, which stays safe where the choice is poor.
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
@@ -78,8 +78,9 @@ class DistillConfig:
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
     action_weight: float = 0.0  # velocity-commanding student: + this x the MSE of the actions (see fit_actor)
-    choice_weight: float = 0.1  # student with an escape head: + this x the cross-entropy of its direction choice
-    choice_lr: float | None = None  # the escape head's learning rate (None: lr), scaled by lr_final's schedule too
+    choice_steps: int = 300  # student with an escape head: Adam steps on its choice after every round (fit_choice)
+    choice_batch: int = 2048  # UAV-steps drawn from the buffer for each
+    choice_lr: float = 1e-3
     takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -103,10 +104,9 @@ class DistillConfig:
             raise ValueError(f"distill: memory_weight must be >= 0, got {self.memory_weight}")
         if self.action_weight < 0:
             raise ValueError(f"distill: action_weight must be >= 0, got {self.action_weight}")
-        if self.choice_weight < 0:
-            raise ValueError(f"distill: choice_weight must be >= 0, got {self.choice_weight}")
-        if self.choice_lr is not None and not self.choice_lr > 0:
-            raise ValueError(f"distill: choice_lr must be > 0 (or unset), got {self.choice_lr}")
+        if self.choice_steps < 0 or self.choice_batch < 1 or not self.choice_lr > 0:
+            raise ValueError(f"distill: choice_steps must be >= 0, choice_batch >= 1 and choice_lr > 0, got "
+                             f"{self.choice_steps}, {self.choice_batch}, {self.choice_lr}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
@@ -205,12 +205,12 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head="",
+    allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head=False,
                                          velocity_gain=0.0)]
     for velocity_gain in {want.velocity_gain, 0.0}:
         for progress_steps in {want.progress_steps, 0}:
-            for stall_clock, escape_head in {(want.stall_clock, want.escape_head), (want.stall_clock, ""),
-                                             (False, "")}:
+            for stall_clock, escape_head in {(want.stall_clock, want.escape_head), (want.stall_clock, False),
+                                             (False, False)}:
                 if stall_clock and progress_steps < want.progress_steps:
                     continue  # the clock's input columns would sit where the student's progress input is
                 if escape_head and not velocity_gain:
@@ -356,17 +356,15 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     (near a face, where the safety filter has slowed it).
 
     A student with an escape head is unrolled with the escape directions it chose in flight (labels, so the
-    latch does not depend on weights that have moved since), and the loss adds choice_weight x the weighted
-    cross-entropy of its scores against the teacher's choice in every state; the mean cross-entropy of the
-    last pass is the third value."""
+    latch does not depend on weights that have moved since); the head itself is fitted by fit_choice."""
     recurrent = getattr(actor, "recurrent", False)
     choosing = getattr(actor, "escape_head", None) is not None
-    n_memory = MEMORY_FEATURES if probe is not None else 0
+    n_memory = MEMORY_FEATURES if probe is not None else 0  # label columns: action | memory | escape (4)
     per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
     batch = max(1, cfg.minibatch // per_item)
     for _ in range(cfg.epochs):
         perm = torch.randperm(buffer.size, generator=gen).numpy()
-        loss_sum, memory_sum, choice_sum, count = 0.0, 0.0, 0.0, 0
+        loss_sum, memory_sum, count = 0.0, 0.0, 0
         for start in range(0, buffer.size, batch):
             idx = np.sort(perm[start:start + batch])
             # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
@@ -376,12 +374,8 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
             w = torch.from_numpy(buffer.weights[idx])
             if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
                 o = [x.transpose(0, 1) for x in o]
-                if choosing:
-                    forced = labels[..., 3 + n_memory:6 + n_memory].transpose(0, 1).unsqueeze(-2)  # (T, S, 1, 3)
-                    pred, memory, scores = actor.unroll(*o, with_memory=True, command=True, escape_dirs=forced)
-                    scores = scores[..., 0, :].transpose(0, 1)  # (S, T, 26)
-                else:
-                    pred, memory = actor.unroll(*o, with_memory=True, command=True)
+                flown = labels[..., 3 + n_memory:6 + n_memory].transpose(0, 1).unsqueeze(-2) if choosing else None
+                pred, memory = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)
                 pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
             else:
                 pred = actor.mean(*o)[:, 0]
@@ -391,12 +385,6 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 err = err + cfg.action_weight * (actor.action_of(pred, ego) - actor.action_of(target, ego)).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             loss_sum += loss.item()
-            if choosing:
-                choice = labels[..., 6 + n_memory].long()
-                ce = nn.functional.cross_entropy(scores.flatten(0, -2), choice.flatten(), reduction="none")
-                ce = (w.flatten() * ce).sum() / w.sum()
-                choice_sum += ce.item()
-                loss = loss + cfg.choice_weight * ce
             if probe is not None:
                 memory_loss = (probe(memory) - labels[..., 3:3 + n_memory]).pow(2).sum(-1).mean()
                 memory_sum += memory_loss.item()
@@ -407,9 +395,30 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
                 nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             opt.step()
             count += 1
-    n = max(count, 1)
-    return (loss_sum / n, memory_sum / n if probe is not None else float("nan"),
-            choice_sum / n if choosing else float("nan"))
+    return loss_sum / max(count, 1), (memory_sum / max(count, 1) if probe is not None else float("nan"))
+
+
+def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
+               gen: torch.Generator) -> float:
+    """`choice_steps` Adam steps of the escape head (nets.RayScorer) on the teacher's choice in the buffer's
+    states: cross-entropy over `choice_batch` random UAV-steps each, weighted by their loss weights. The
+    choice is a function of the state now, so single steps serve; the head has its own weights (the
+    student's command does not depend on them through a gradient). Returns the mean of the last 50 steps."""
+    n_steps = buffer.size * buffer.weights.shape[1]  # a recurrent student's items are (flight, T)
+    losses = []
+    for _ in range(cfg.choice_steps):
+        flat = torch.randint(0, n_steps, (cfg.choice_batch,), generator=gen).numpy()
+        item, t = np.divmod(flat, buffer.weights.shape[1])
+        ego, nodes, mask = (torch.from_numpy(buffer.obs[k][item, t]) for k in ("ego", "nodes", "mask"))
+        choice = torch.from_numpy(buffer.labels[item, t, -1]).long()  # the last label column
+        w = torch.from_numpy(buffer.weights[item, t])
+        ce = nn.functional.cross_entropy(head(ego, nodes, mask), choice, reduction="none")
+        loss = (w * ce).sum() / w.sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return float(np.mean(losses[-50:])) if losses else float("nan")
 
 
 def fit_critic(critic: nn.Module, value_norm: ValueNorm, store: dict[str, np.ndarray], returns: np.ndarray,
@@ -460,11 +469,11 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         probe = nn.Linear(actor.gru.hidden_size, MEMORY_FEATURES)  # trained beside the actor, not kept
     params = list(actor.parameters()) + (list(probe.parameters()) if probe is not None else [])
     head = getattr(actor, "escape_head", None)
-    chooser = {id(q) for q in head.parameters()} if head is not None and cfg.choice_lr is not None else set()
-    groups = [{"params": [q for q in params if id(q) not in chooser], "scale": 1.0}]
-    if chooser:  # a fresh escape head beside a student fine-tuned at a low rate
-        groups.append({"params": list(head.parameters()), "scale": cfg.choice_lr / cfg.lr})
-    opt = torch.optim.Adam([{**g, "lr": cfg.lr * g["scale"]} for g in groups])
+    if head is not None:  # its own weights, its own optimiser (fit_choice)
+        mine = {id(q) for q in head.parameters()}
+        params = [q for q in params if id(q) not in mine]
+        choice_opt = torch.optim.Adam(head.parameters(), lr=cfg.choice_lr)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     history = []
     store = returns = None
     round_steps = env.num_envs * env.world.time.episode_steps
@@ -473,10 +482,11 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         if cfg.lr_final is not None:
             frac = r / max(cfg.rounds - 1, 1)
             for group in opt.param_groups:
-                group["lr"] = (cfg.lr + frac * (cfg.lr_final - cfg.lr)) * group["scale"]
+                group["lr"] = cfg.lr + frac * (cfg.lr_final - cfg.lr)
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
-        loss, memory_loss, choice_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
+        loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
+        choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen) if head is not None else float("nan")
         if cfg.average_from is not None and r >= cfg.average_from:
             average.update(actor)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,

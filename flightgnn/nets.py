@@ -48,7 +48,6 @@ ACTION_DIM = 3
 _NODE_KIND = ("one", "one", "one", "one", "pos", "pos", "pos", "vel", "vel", "vel", "pos", "pos", "pos", "pos")
 _EGO_KIND = ("pos", "pos", "pos", "vel", "vel", "vel")  # p_target - p (3) | v (3)
 _EDGE_KIND = ("pos", "pos", "pos", "vel", "vel", "vel", "pos")  # p_ij (3) | v_ij (3) | ||p_ij|| (1)
-ESCAPE_HEADS = ("", "mlp", "rays")  # ModelConfig.escape_head
 
 
 @dataclass(frozen=True)
@@ -75,9 +74,8 @@ class ModelConfig:
     # and head read the progress d(t-k) - d(t) (the reactive teacher's stall test, made an input)
     stall_clock: bool = False  # (with memory) the state also keeps the reactive teacher's stall clock — its
     # rule, run on the actor's own target distance — and the GRU and head read where it stands (StallClock)
-    escape_head: str = ""  # (with stall_clock) a head chooses the escape's direction among the teacher's 26
-    # (reactive.DIRECTIONS) when the clock starts an escape; the state holds it, the GRU and head read it.
-    # "mlp": an MLP on the encoding; "rays": RayScorer, each direction scored from the slots seen along it
+    escape_head: bool = False  # (with stall_clock) a head (RayScorer) chooses the escape's direction among the
+    # teacher's 26 (reactive.DIRECTIONS) when the clock starts an escape; the state holds it, the GRU and head read it
     velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
@@ -110,8 +108,6 @@ class ModelConfig:
             raise ValueError("progress_steps extends the GRU actor's state: it needs memory > 0")
         if self.stall_clock and not self.memory:
             raise ValueError("stall_clock extends the GRU actor's state: it needs memory > 0")
-        if self.escape_head not in ESCAPE_HEADS:
-            raise ValueError(f"escape_head must be one of {list(ESCAPE_HEADS)} ('': none), got {self.escape_head!r}")
         if self.escape_head and (not self.stall_clock or not self.velocity_gain):
             raise ValueError("escape_head chooses a direction when the stall clock starts an escape and is taught "
                              "a velocity command to fly it: it needs stall_clock = true and velocity_gain > 0")
@@ -346,18 +342,20 @@ class StallClock:
 class RayScorer(nn.Module):
     """Scores the 26 escape directions u (reactive.DIRECTIONS) from what is seen along each: every observed
     slot j as (p_j·u, |p_j × u|) over the sensing radius with its type, through a shared MLP and a max over
-    the slots; then with the goal's and the own velocity's cosines with u, v·u over the terminal speed and
-    the stall clock's features, a shared MLP gives u's score. (ego, nodes, mask, clock features) ->
-    (..., N, 26). The same weights score every direction, so what is learned about one applies to all."""
+    the slots; then with the goal's and the own velocity's cosines with u and v·u over the terminal speed,
+    a shared MLP gives u's score. (ego, nodes, mask) -> (..., N, 26): a function of the observation now, as
+    the teacher's choice is. The same weights score every direction, so what is learned about one applies
+    to all. (An MLP on the encoder's output and the clock, tried first, agreed with the teacher's choice on
+    35 % of its escapes: README.)"""
 
     def __init__(self, width: int, pos_scale_m: float, vel_scale_m_s: float):
         super().__init__()
         self.pos_scale, self.vel_scale = pos_scale_m, vel_scale_m_s
         self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
         self.pair = nn.Sequential(nn.Linear(2 + 4, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
-        self.score = nn.Sequential(nn.Linear(width + 3 + StallClock.FEATURES, width), nn.ReLU(), nn.Linear(width, 1))
+        self.score = nn.Sequential(nn.Linear(width + 3, width), nn.ReLU(), nn.Linear(width, 1))
 
-    def forward(self, ego, nodes, mask, clock_features) -> torch.Tensor:
+    def forward(self, ego, nodes, mask) -> torch.Tensor:
         p = nodes[..., 4:7] / self.pos_scale  # (..., N, K, 3) the slots' offsets
         along = torch.einsum("...kc,dc->...dk", p, self.directions)  # (..., N, D, K)
         across = (p.pow(2).sum(-1).unsqueeze(-2) - along.pow(2)).clamp(min=1e-12).sqrt()
@@ -369,8 +367,7 @@ class RayScorer(nn.Module):
         goal_cos = (goal / goal.norm(dim=-1, keepdim=True).clamp(min=1e-9)) @ self.directions.T  # (..., N, D)
         v_cos = (v / v.norm(dim=-1, keepdim=True).clamp(min=1e-9)) @ self.directions.T
         v_along = (v / self.vel_scale) @ self.directions.T
-        clock = clock_features.unsqueeze(-2).expand(seen.shape[:-1] + (StallClock.FEATURES,))
-        x = torch.cat([seen, goal_cos.unsqueeze(-1), v_cos.unsqueeze(-1), v_along.unsqueeze(-1), clock], dim=-1)
+        x = torch.cat([seen, goal_cos.unsqueeze(-1), v_cos.unsqueeze(-1), v_along.unsqueeze(-1)], dim=-1)
         return self.score(x).squeeze(-1)
 
 
@@ -392,7 +389,7 @@ class GraphActor(nn.Module):
     law (action_of) to the environment. A recurrent actor's step/unroll give the law's action.
 
     With `escape_head` (and the stall clock) a second head scores the teacher's 26 escape directions
-    (reactive.DIRECTIONS) — "mlp" from x'_i and the clock's features, "rays" by RayScorer; on the step the clock starts an escape the
+    (reactive.DIRECTIONS) from the observation (RayScorer); on the step the clock starts an escape the
     best-scored direction is latched in the state, and the GRU and the head read it (times "escaping")
     for the escape's 20 steps. The teacher's escape direction is an argmax over these directions, so a
     squared-error fit of the command averages the ways out where their scores are close; a choice does
@@ -411,11 +408,7 @@ class GraphActor(nn.Module):
         self.recurrent = cfg.memory > 0
         # inputs beside x: progress | clock features | latched direction x escaping
         extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0) + latch_width
-        self.escape_head = None
-        if cfg.escape_head == "mlp":
-            self.escape_head = _mlp(self.encoder.out_dim + StallClock.FEATURES, cfg.hidden, len(DIRECTIONS))
-        elif cfg.escape_head == "rays":
-            self.escape_head = RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s)
+        self.escape_head = RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s) if cfg.escape_head else None
         if cfg.escape_head:
             self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
@@ -490,7 +483,7 @@ class GraphActor(nn.Module):
             extra.append(features)
             rest.append(clock)
             if self.escape_head is not None:
-                chosen = self.directions[self.escape_scores(x, ego, nodes, mask, features).argmax(dim=-1)]
+                chosen = self.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]  # (..., N, 3)
                 latched = torch.where(self.clock.started(features, clock), chosen, latched)
                 extra.append(latched * features[..., :1])
                 rest.append(latched)
@@ -500,20 +493,13 @@ class GraphActor(nn.Module):
         mean = self.action_of(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         return mean, torch.cat([y] + rest, dim=-1)
 
-    def escape_scores(self, x, ego, nodes, mask, clock_features: torch.Tensor) -> torch.Tensor:
-        """(..., N, 26) the escape head's scores of reactive.DIRECTIONS (escape_head); x the encoding."""
-        if isinstance(self.escape_head, RayScorer):
-            return self.escape_head(ego, nodes, mask, clock_features)
-        return self.escape_head(torch.cat([x, clock_features], dim=-1))
-
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False,
                escape_dirs: torch.Tensor | None = None):
         """Means (T, ..., N, 3) of whole sequences (T, ..., N, ...) flown from a zero state; with_memory:
         (means, the GRU's outputs (T, ..., N, memory)); command: the head's outputs instead of the actions
         (with velocity_gain, the velocity commands over vel_scale). With escape_head, the direction read
         during an escape is the actor's own latched choice, as in step(), or, given escape_dirs (T, ..., N, 3),
-        those (the directions flown, times escaping); with_memory then also returns the escape
-        head's scores (T, ..., N, 26)."""
+        those (the directions flown, times escaping)."""
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
         lead, m = x.shape[:-1], self.gru.hidden_size
         extra = []
@@ -521,7 +507,6 @@ class GraphActor(nn.Module):
             d = ego[..., :3].norm(dim=-1, keepdim=True)  # (T, ..., N, 1)
             before = torch.clamp(torch.arange(d.shape[0]) - self.progress_steps, min=0)
             extra = [(d[before] - d) * self.inv_pos_scale]
-        scores = None
         if self.clock is not None:  # as step(), one step after another from a zero state
             d = ego[..., :3].norm(dim=-1, keepdim=True)
             state, features, starts = d.new_zeros(d.shape[1:-1] + (StallClock.WIDTH,)), [], []
@@ -532,9 +517,9 @@ class GraphActor(nn.Module):
             features = torch.stack(features)  # (T, ..., N, 3)
             extra.append(features)
             if self.escape_head is not None:
-                scores = self.escape_scores(x, ego, nodes, mask, features)
                 if escape_dirs is None:  # the actor's own choices, latched as step() does
-                    chosen, latched, own = self.directions[scores.argmax(dim=-1)], d.new_zeros(d.shape[1:-1] + (3,)), []
+                    chosen = self.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]
+                    latched, own = d.new_zeros(d.shape[1:-1] + (3,)), []
                     for t in range(d.shape[0]):
                         latched = torch.where(starts[t], chosen[t], latched)
                         own.append(latched)
@@ -546,9 +531,7 @@ class GraphActor(nn.Module):
         means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
         if not command:
             means = self.action_of(means, ego)
-        if not with_memory:
-            return means
-        return (means, y, scores) if self.escape_head is not None else (means, y)
+        return (means, y) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""

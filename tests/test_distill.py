@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from flightgnn.config import PRESET_DIR, ConfigError
-from flightgnn.distill import MEMORY_FEATURES, Buffer, DistillConfig, distill, fit_actor, fly_round
+from flightgnn.distill import MEMORY_FEATURES, Buffer, DistillConfig, distill, fit_actor, fit_choice, fly_round
 from flightgnn.env import BatchedEnv
 from flightgnn.nets import ModelConfig, build_actor
 from flightgnn.reactive import ReactiveController
@@ -314,7 +314,7 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
     gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
     for source_cfg, extra in ((gru_cfg, {"progress_steps": 10}), (gru_cfg, {"stall_clock": True}),
                               (gru_cfg, {"progress_steps": 10, "stall_clock": True}),
-                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": "rays"})):
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": True})):
         torch.manual_seed(0)
         gru = build_actor(source_cfg)
         torch.nn.init.normal_(gru.head[2].weight, std=1.0)
@@ -410,10 +410,10 @@ def test_a_student_with_an_escape_head_is_taught_the_teachers_choice_and_how_to_
     from flightgnn.reactive import DIRECTIONS
 
     cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0, memory_weight=1.0,
-                        choice_weight=1.0)
+                        choice_steps=25, choice_batch=256, choice_lr=3e-3)
     torch.manual_seed(0)
     actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
-                                    escape_head="rays", velocity_gain=8 / 3))
+                                    escape_head=True, velocity_gain=8 / 3))
     teacher = ReactiveController()
     with BatchedEnv("hard", num_envs=2, nthread=1) as env:
         (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, teacher, 1.0,
@@ -438,13 +438,15 @@ def test_a_student_with_an_escape_head_is_taught_the_teachers_choice_and_how_to_
     np.testing.assert_allclose(DIRECTIONS[choice[starts].astype(int)], labels[..., 4:7][starts], atol=1e-6)
     buf = Buffer(capacity=10)
     buf.add(data, labels, weights)
-    probe = torch.nn.Linear(16, MEMORY_FEATURES)
-    opt = torch.optim.Adam(list(actor.parameters()) + list(probe.parameters()), lr=cfg.lr)
+    opt = torch.optim.Adam(actor.escape_head.parameters(), lr=cfg.choice_lr)
     gen = torch.Generator().manual_seed(0)
-    choice_losses = [fit_actor(actor, buf, cfg, opt, gen, probe)[2] for _ in range(8)]
-    assert choice_losses[0] > 3.0 and choice_losses[-1] < 0.8 * choice_losses[0], choice_losses  # from ~ln 26
-    with pytest.raises(ValueError, match="choice_weight"):
-        DistillConfig(choice_weight=-1.0)
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    choice_losses = [fit_choice(actor.escape_head, buf, cfg, opt, gen) for _ in range(4)]  # 100 steps in all
+    assert choice_losses[0] > 2.0 and choice_losses[-1] < 0.7 * choice_losses[0], choice_losses  # from ~ln 26
+    changed = {k for k, v in actor.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("escape_head.") for k in changed)  # the head's own weights only
+    with pytest.raises(ValueError, match="choice_steps"):
+        DistillConfig(choice_batch=0)
 
 
 def test_distillation_through_the_arducopter_response_flies_its_scenes_there(tmp_path, monkeypatch):

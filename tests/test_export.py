@@ -37,7 +37,7 @@ RECURRENT_EC = {"entity_mlp": 32, "head_ego": True, "memory": 16}
 PROGRESS_EC = {**RECURRENT_EC, "progress_steps": 10}  # the GRU state plus the last 10 target distances
 VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a velocity, the law tracks it
 # ... and the teacher's stall clock in the state (4 more), and the escape direction its escape head chose (3 more)
-ESCAPE_EC = {**VELOCITY_EC, "stall_clock": True, "escape_head": "rays"}
+ESCAPE_EC = {**VELOCITY_EC, "stall_clock": True, "escape_head": True}
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),

@@ -359,15 +359,14 @@ def test_the_stall_clock_keeps_the_reactive_teachers_time_and_steps_as_it_unroll
         ModelConfig(stall_clock=True)
 
 
-@pytest.mark.parametrize("head", ["mlp", "rays"])
-def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape(head):
+def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
     """escape_head: on the step the stall clock starts an escape the state latches the best-scored of the
     teacher's 26 directions, holds it to the escape's end, and the GRU and head read it; step() and unroll()
     agree; unroll given directions (those flown) reads them instead."""
     from flightgnn.reactive import DIRECTIONS
 
     torch.manual_seed(0)
-    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=head,
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True,
                       velocity_gain=8 / 3)
     actor = build_actor(cfg)
     assert actor.hidden == 23 and actor.initial_state(2, 5).shape == (2, 5, 23)
@@ -383,7 +382,7 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape(head
             means.append(m)
             held.append(h[..., -3:])
         means, held = torch.stack(means), torch.stack(held)
-        unrolled, _, scores = actor.unroll(still, nodes, edges, mask, with_memory=True)
+        unrolled, scores = actor.unroll(still, nodes, edges, mask), actor.escape_head(still, nodes, mask)
     torch.testing.assert_close(means, unrolled, atol=1e-6, rtol=0)
     directions = torch.tensor(DIRECTIONS, dtype=torch.float32)
     assert torch.all(held[:10] == 0)
@@ -393,8 +392,8 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape(head
     forced[10:30] = directions[0]  # a teacher's escape direction x escaping
     forced[39:] = directions[1]
     with torch.no_grad():
-        own, *_ = actor.unroll(still, nodes, edges, mask, with_memory=True)
-        taught, *_ = actor.unroll(still, nodes, edges, mask, with_memory=True, escape_dirs=forced)
+        own = actor.unroll(still, nodes, edges, mask)
+        taught = actor.unroll(still, nodes, edges, mask, escape_dirs=forced)
     torch.testing.assert_close(taught[:10], own[:10])  # the same until an escape starts
     assert (taught[10:30] - own[10:30]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="escape_head"):

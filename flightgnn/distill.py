@@ -287,8 +287,8 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     if choosing and not hasattr(teacher, "escape_command"):
         raise ValueError(f"a student with an escape head needs a teacher with stall escapes (the reactive "
                          f"controllers), got {type(teacher).__name__}")
-    # action | teacher's memory (memory_weight) | the student's escape direction x escaping, the teacher's
-    # choice now (escape head)
+    # action | teacher's memory (memory_weight) | the student's escape direction x its escaping, the teacher's
+    # choice now (escape head: the last 4 columns)
     labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory + 4 * choosing), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
@@ -306,16 +306,21 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
             labels[t, ..., 3:3 + n_memory] = teacher.memory_features
         if getattr(teacher, "escaping", None) is not None:
             escaping[t] = teacher.escaping
+        if choosing:  # the student's own clock: its state ends [clock (4) | direction (3)]
+            d = torch.from_numpy(obs["ego"][..., :3]).norm(dim=-1, keepdim=True)
+            mine_escaping = (actor.clock(d, h[..., -7:-3])[0][..., 0] > 0).numpy()  # (B, N)
         if recurrent:
             student, h = actor.step(*_tensors(obs), h)
         else:
             student = actor(*_tensors(obs))
-        if choosing:  # the student's clock is the teacher's (the same rule on the same flight)
-            chosen = h[..., -3:].numpy().astype(np.float64) * escaping[t][..., None]  # its latched direction
-            labels[t, ..., 3 + n_memory:6 + n_memory] = chosen
-            labels[t, ..., 6 + n_memory] = teacher.escape_choice(obs)
-            if escaping[t].any():  # the teacher's way to fly the escape the student chose
-                taught = np.where(escaping[t][..., None], teacher.escape_command(obs, chosen) / actor.vel_scale, taught)
+        if choosing:
+            chosen = h[..., -3:].numpy().astype(np.float64) * mine_escaping[..., None]  # its latched direction
+            labels[t, ..., -4:-1] = chosen
+            labels[t, ..., -1] = teacher.escape_choice(obs)
+            if n_memory:  # the memory it is asked to hold is the direction it flies
+                labels[t, ..., 4:7] = chosen
+            if mine_escaping.any():  # the teacher's way to fly the escape the student chose
+                taught = np.where(mine_escaping[..., None], teacher.escape_command(obs, chosen) / actor.vel_scale, taught)
         labels[t, ..., :3] = taught
         act = np.where(by_teacher[:, None, None], teacher_act, student.numpy())
         if assisted.any():
@@ -343,7 +348,7 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     single steps for a feed-forward actor, whole episodes unrolled from a zero state (BPTT through the
     episode) for a recurrent one.
 
-    With a `probe` (a linear map from the GRU's output to the teacher's memory features, labels[..., 3:])
+    With a `probe` (a linear map from the GRU's output to the teacher's memory features, labels[..., 3:8])
     the loss adds memory_weight x the MSE of the probe's prediction: the student's memory is asked to hold
     what the teacher's holds (a stall under way, an escape and its direction), which the action loss alone
     teaches only through the few steps where that memory changes the action. The probe is trained beside
@@ -374,7 +379,7 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
             w = torch.from_numpy(buffer.weights[idx])
             if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
                 o = [x.transpose(0, 1) for x in o]
-                flown = labels[..., 3 + n_memory:6 + n_memory].transpose(0, 1).unsqueeze(-2) if choosing else None
+                flown = labels[..., -4:-1].transpose(0, 1).unsqueeze(-2) if choosing else None
                 pred, memory = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)
                 pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
             else:
@@ -418,6 +423,7 @@ def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
         loss.backward()
         opt.step()
         losses.append(loss.item())
+    opt.zero_grad(set_to_none=True)  # so that no stale gradient reaches fit_actor's clipping of the actor's norm
     return float(np.mean(losses[-50:])) if losses else float("nan")
 
 

@@ -406,7 +406,9 @@ def test_a_student_with_an_escape_head_is_taught_the_teachers_choice_and_how_to_
     """escape_head: fly_round appends the student's latched escape direction (times escaping) and the
     teacher's choice in every state to the labels, beside the memory features when both are asked for; on
     the step an escape starts the choice is the direction the teacher commits to; the teacher's
-    escape_command for its own direction is its command; the choice's cross-entropy falls on a fixed batch."""
+    escape_command for its own direction is its command; in a scene the student flies, the command taught
+    during its escapes is the teacher's escape_command for the direction it chose; the choice's
+    cross-entropy falls over fit_choice's steps."""
     from flightgnn.reactive import DIRECTIONS
 
     cfg = DistillConfig(rounds=1, epochs=1, minibatch=2 * 250, lr=2e-3, max_grad_norm=1.0, memory_weight=1.0,
@@ -418,33 +420,43 @@ def test_a_student_with_an_escape_head_is_taught_the_teachers_choice_and_how_to_
     with BatchedEnv("hard", num_envs=2, nthread=1) as env:
         (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, teacher, 1.0,
                                                 cfg, np.random.default_rng(1), 0.99)
-        obs, gaps = env.reset(seed=1_000_003), []  # the teacher's own escapes, flown again
+        obs, gaps, starts = env.reset(seed=1_000_003), [], 0  # the teacher's own escapes, flown again
         teacher.reset(2)
+        was = np.zeros((2, 5), bool)
         for _ in range(250):
             action = teacher(obs)
             if teacher.escaping.any():
                 own = teacher.escape_command(obs, teacher.escape_dir)
                 gaps.append(np.abs(own - teacher.velocity_command)[teacher.escaping].max())
+            start = teacher.escaping & ~was  # its choice in this state is the direction it commits to
+            np.testing.assert_allclose(DIRECTIONS[teacher.escape_choice(obs)][start], teacher.escape_dir[start])
+            starts, was = starts + start.sum(), teacher.escaping.copy()
             obs = env.step(action)[0]
-    assert len(gaps) > 10 and max(gaps) < 1e-9
+    assert len(gaps) > 10 and max(gaps) < 1e-9 and starts >= 3
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:  # the student flies: how to fly its own escapes
+        (mine, mine_labels, _), *_ = fly_round(env, env.reset(seed=1_000_003), actor, ReactiveController(), 0.0,
+                                               cfg, np.random.default_rng(1), 0.99)
+    chosen = mine_labels[..., -4:-1]
+    item, step = np.nonzero(np.linalg.norm(chosen, axis=-1) > 0.5)
+    assert len(item) >= 20
+    obs = {k: mine[k][item, step][:, None] for k in mine}  # each escaping UAV-step as a scene of one UAV
+    want = ReactiveController().escape_command(obs, chosen[item, step][:, None].astype(np.float64))[:, 0] / actor.vel_scale
+    np.testing.assert_allclose(mine_labels[item, step, :3], want, atol=1e-6)
     n = 3 + MEMORY_FEATURES
     assert labels.shape == (10, 250, n + 4)
-    escaping = labels[..., 3] > 0  # the teacher's, which is the student's clock
+    escaping = labels[..., 3] > 0  # the teacher's, which is the student's clock along the same flight
+    assert escaping.sum() >= 20
     np.testing.assert_allclose(np.linalg.norm(labels[..., n:n + 3], axis=-1), escaping, atol=1e-6)
+    np.testing.assert_array_equal(labels[..., 4:7], labels[..., n:n + 3])  # the memory held: the direction flown
     choice = labels[..., n + 3]
     assert np.array_equal(choice, np.round(choice)) and choice.min() >= 0 and choice.max() < len(DIRECTIONS)
-    starts = escaping & ~np.concatenate([np.zeros((10, 1), bool), escaping[:, :-1]], axis=1)
-    assert starts.sum() >= 3
-    np.testing.assert_allclose(DIRECTIONS[choice[starts].astype(int)], labels[..., 4:7][starts], atol=1e-6)
     buf = Buffer(capacity=10)
     buf.add(data, labels, weights)
     opt = torch.optim.Adam(actor.escape_head.parameters(), lr=cfg.choice_lr)
     gen = torch.Generator().manual_seed(0)
-    before = {k: v.clone() for k, v in actor.state_dict().items()}
     choice_losses = [fit_choice(actor.escape_head, buf, cfg, opt, gen) for _ in range(4)]  # 100 steps in all
     assert choice_losses[0] > 2.0 and choice_losses[-1] < 0.7 * choice_losses[0], choice_losses  # from ~ln 26
-    changed = {k for k, v in actor.state_dict().items() if not torch.equal(v, before[k])}
-    assert changed and all(k.startswith("escape_head.") for k in changed)  # the head's own weights only
+    assert all(q.grad is None for q in actor.parameters())  # nothing left for fit_actor's gradient clipping
     with pytest.raises(ValueError, match="choice_steps"):
         DistillConfig(choice_batch=0)
 
@@ -597,7 +609,7 @@ def test_a_feed_forward_velocity_student_flies_the_law_of_its_command():
                                                                -1, 1)).max() > 0.1  # the law, not the command
     buf = Buffer(capacity=len(labels))
     buf.add(o, labels, w)
-    loss, *_ = fit_actor(actor, buf, dc, torch.optim.Adam(actor.parameters(), lr=1e-3), torch.Generator().manual_seed(0))
+    loss, _ = fit_actor(actor, buf, dc, torch.optim.Adam(actor.parameters(), lr=1e-3), torch.Generator().manual_seed(0))
     assert np.isfinite(loss)
 
 
@@ -621,7 +633,7 @@ def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_command
     losses = {}
     for aw in (0.0, 2.0):
         opt = torch.optim.SGD(actor.parameters(), lr=0.0)
-        losses[aw], *_ = fit_actor(actor, buf, DistillConfig(rounds=1, epochs=1, minibatch=s * t, action_weight=aw),
+        losses[aw], _ = fit_actor(actor, buf, DistillConfig(rounds=1, epochs=1, minibatch=s * t, action_weight=aw),
                                   opt, torch.Generator().manual_seed(0))
     o = [torch.from_numpy(obs[key]).unsqueeze(_k).transpose(0, 1) for key, _k in
          (("ego", -2), ("nodes", -3), ("edges", -3), ("mask", -2))]

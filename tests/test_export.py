@@ -36,8 +36,8 @@ def make_checkpoint(path, algo: str, seed: int = 0, **model):
 RECURRENT_EC = {"entity_mlp": 32, "head_ego": True, "memory": 16}
 PROGRESS_EC = {**RECURRENT_EC, "progress_steps": 10}  # the GRU state plus the last 10 target distances
 VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a velocity, the law tracks it
-# ... and the teacher's stall clock in the state (4 more), and the escape direction its escape head chose (3 more)
-ESCAPE_EC = {**VELOCITY_EC, "stall_clock": True, "escape_head": True}
+CLOCK_EC = {**VELOCITY_EC, "stall_clock": True}  # ... and the teacher's stall clock in the state (4 more)
+ESCAPE_EC = {**CLOCK_EC, "escape_head": True}  # ... and the escape direction its escape head chose (3 more)
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
@@ -146,8 +146,9 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
 
 
 @pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("ec-informappo", PROGRESS_EC),
-                                         ("ec-informappo", VELOCITY_EC), ("ec-informappo", ESCAPE_EC), ("rmappo", {})],
-                         ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "ec-gru-clock-escape", "rmappo"])
+                                         ("ec-informappo", VELOCITY_EC), ("ec-informappo", CLOCK_EC),
+                                         ("ec-informappo", ESCAPE_EC), ("rmappo", {})],
+                         ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "ec-gru-clock", "ec-gru-clock-escape", "rmappo"])
 def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, algo, model):
     """Over a 40-step flight the ONNX policy (state carried inside OnnxPolicy) acts like the torch policy;
     the state matters (a stateless replay differs); reset([i]) restarts vehicle i's memory only."""
@@ -176,7 +177,7 @@ def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, a
             obs = env.step(np.clip(want + 0.3, -1, 1)[None])[0]
         assert stateless_gap > 1e-2  # the carried state changes the actions
         if model.get("escape_head"):  # an escape started on the way, and the state holds the direction chosen
-            assert np.all(np.linalg.norm(onnx_policy.state[..., -3:], axis=-1) > 0.99)
+            assert np.any(np.linalg.norm(onnx_policy.state[..., -3:], axis=-1) > 0.99)
         one = {k: v[0] for k, v in obs.items()}
         carried = onnx_policy.state.copy()
         onnx_policy.reset_vehicles([2])

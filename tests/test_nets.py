@@ -397,4 +397,4 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
     torch.testing.assert_close(taught[:10], own[:10])  # the same until an escape starts
     assert (taught[10:30] - own[10:30]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="escape_head"):
-        ModelConfig(memory=16, escape_head="mlp")
+        ModelConfig(memory=16, escape_head=True)

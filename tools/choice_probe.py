@@ -32,10 +32,11 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50) -> dic
     if getattr(actor, "escape_head", None) is None:
         raise SystemExit(f"{checkpoint}: its actor has no escape head ([model] escape_head)")
     teacher, clock = ReactiveController(), actor.clock
-    cosines = []
+    cosines, flown = [], 0
     with BatchedEnv("hard", num_envs=num_envs) as env:
         for start in range(seed, seed + episodes, num_envs):
             obs = env.reset(seed=start)
+            flown += num_envs
             teacher.reset(num_envs)
             h = actor.initial_state(num_envs, env.num_uavs)
             for _ in range(env.world.time.episode_steps):
@@ -49,7 +50,7 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50) -> dic
                     cosines.extend((mine * theirs).sum(-1))
                 obs = env.step(action.numpy())[0]
     cos = np.asarray(cosines)
-    return {"checkpoint": str(checkpoint), "scenario": "hard", "seed": seed, "episodes": episodes,
+    return {"checkpoint": str(checkpoint), "scenario": "hard", "seed": seed, "episodes": flown,
             "escape_starts": int(len(cos)), "agree": float(np.mean(cos > 1 - 1e-4)) if len(cos) else None,
             "cosine_mean": float(cos.mean()) if len(cos) else None,
             "cosine_below_0_5": float(np.mean(cos < 0.5)) if len(cos) else None}

@@ -409,8 +409,6 @@ class GraphActor(nn.Module):
         # inputs beside x: progress | clock features | latched direction x escaping
         extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0) + latch_width
         self.escape_head = RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s) if cfg.escape_head else None
-        if cfg.escape_head:
-            self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.sde = cfg.sde
@@ -483,7 +481,7 @@ class GraphActor(nn.Module):
             extra.append(features)
             rest.append(clock)
             if self.escape_head is not None:
-                chosen = self.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]  # (..., N, 3)
+                chosen = self.escape_head.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]  # (..., N, 3)
                 latched = torch.where(self.clock.started(features, clock), chosen, latched)
                 extra.append(latched * features[..., :1])
                 rest.append(latched)
@@ -513,12 +511,13 @@ class GraphActor(nn.Module):
             for t in range(d.shape[0]):
                 f, state = self.clock(d[t], state)
                 features.append(f)
-                starts.append(self.clock.started(f, state))
+                if self.escape_head is not None:
+                    starts.append(self.clock.started(f, state))
             features = torch.stack(features)  # (T, ..., N, 3)
             extra.append(features)
             if self.escape_head is not None:
                 if escape_dirs is None:  # the actor's own choices, latched as step() does
-                    chosen = self.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]
+                    chosen = self.escape_head.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]
                     latched, own = d.new_zeros(d.shape[1:-1] + (3,)), []
                     for t in range(d.shape[0]):
                         latched = torch.where(starts[t], chosen[t], latched)

@@ -6,6 +6,8 @@
 - `reactive` (`flightgnn.reactive`): observation only, with a little per-UAV memory; flies around
   what it sees with a braking-distance safety filter. `reactive-arducopter`: the same, tuned to fly
   through ArduCopter's response (`flightgnn.reactive.ARDUCOPTER`).
+- `reactive-guided` (`flightgnn.guided`): privileged — `reactive` with its stall escapes sent where the
+  scene's cost-to-go is lowest; a teacher for a student's escape choice.
 - `planner` (`flightgnn.planner`): privileged — it reads the scene, plans paths on a clearance grid and
   tracks them with the same kind of local safety layer.
 
@@ -19,8 +21,8 @@ from typing import Callable
 
 import numpy as np
 
-CONTROLLERS = ("greedy", "hover", "reactive", "reactive-arducopter", "planner")
-PRIVILEGED = ("planner",)  # they read the scene: they need `bind(env)` before flying
+CONTROLLERS = ("greedy", "hover", "reactive", "reactive-arducopter", "reactive-guided", "planner")
+PRIVILEGED = ("reactive-guided", "planner")  # they read the scene: they need `bind(env)` before flying
 
 
 def greedy(obs: dict[str, np.ndarray], kp: float = 1.5, kd: float = 0.6) -> np.ndarray:
@@ -37,9 +39,9 @@ def hover(obs: dict[str, np.ndarray]) -> np.ndarray:
 def get_controller(name: str, **params: float) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
     """The controller called `name` (a new object for the stateful ones). `params` change fields of the
     reactive controllers' `ReactiveConfig` (e.g. velocity_gain_1_s=4.0); other controllers take none."""
-    if params and name not in ("reactive", "reactive-arducopter"):
+    if params and name not in ("reactive", "reactive-arducopter", "reactive-guided"):
         raise ValueError(f"controller {name!r} takes no parameters, got {sorted(params)}")
-    if name in ("reactive", "reactive-arducopter"):
+    if name in ("reactive", "reactive-arducopter", "reactive-guided"):
         import dataclasses
 
         from flightgnn.reactive import ARDUCOPTER, ReactiveConfig, ReactiveController
@@ -48,6 +50,10 @@ def get_controller(name: str, **params: float) -> Callable[[dict[str, np.ndarray
         if unknown:
             raise ValueError(f"{unknown[0]!r} is not a ReactiveConfig field (flightgnn/reactive.py)")
         base = ARDUCOPTER if name == "reactive-arducopter" else ReactiveConfig()
+        if name == "reactive-guided":
+            from flightgnn.guided import GuidedEscapeController
+
+            return GuidedEscapeController(dataclasses.replace(base, **params))
         return ReactiveController(dataclasses.replace(base, **params))
     if name == "greedy":
         return greedy

@@ -42,6 +42,14 @@ class CostToGo:
         coords = np.concatenate([uav, lattice], axis=1).T  # (4, N): UAV index exact, position interpolated
         return ndimage.map_coordinates(self.fields, coords, order=1, mode="nearest")
 
+    def at_each(self, pos_m: np.ndarray) -> np.ndarray:
+        """Cost-to-go (N, M) of UAV i at each of pos_m[i] (N, M, 3), in its own field."""
+        n, m = pos_m.shape[:2]
+        lattice = ((np.asarray(pos_m, float).reshape(-1, 3) - self.low) / self.voxel - 0.5) * (self.voxel / self.spacing)
+        uav = np.repeat(np.arange(n, dtype=float), m)[:, None]
+        coords = np.concatenate([uav, lattice], axis=1).T
+        return ndimage.map_coordinates(self.fields, coords, order=1, mode="nearest").reshape(n, m)
+
 
 def cost_to_go(obstacle_center_m: np.ndarray, obstacle_half_m: np.ndarray, targets_m: np.ndarray,
                world: WorldConfig, cfg: PlannerConfig | None = None) -> CostToGo:

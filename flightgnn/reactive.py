@@ -113,6 +113,18 @@ def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.nda
     return offset, clearance, is_uav, nodes[..., _REL_VEL]
 
 
+def free_distance(offset: np.ndarray, clearance: np.ndarray, radius_m: float, margin_m: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Along each of DIRECTIONS, the distance to the first observed point within 0.25 m of the UAV's path
+    (at most 2 m, the sensing radius) and what of it the safety filter lets the UAV fly (less its radius
+    and the margin): both (B, N, D), from `obstacle_points`' offsets and clearances."""
+    along = np.einsum("...kc,dc->...dk", offset, DIRECTIONS)  # (B, N, D, K) distance along each direction
+    across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
+    blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius_m + 0.25)
+    free = np.where(blocks, along, 2.0).min(axis=-1)
+    return free, free - radius_m - margin_m
+
+
 def safety_filter(obs: dict[str, np.ndarray], v_des: np.ndarray, cfg: ReactiveConfig = ReactiveConfig(),
                   world: WorldConfig | None = None, points: tuple | None = None) -> np.ndarray:
     """Project desired velocities (B, N, 3) onto the braking limits of every observed point (step 4).
@@ -273,12 +285,7 @@ class ReactiveController:
 
     def _freest_index(self, offset, clearance, g_hat, v) -> np.ndarray:
         """(B, N) the index of _freest's direction into DIRECTIONS."""
-        radius = self.world.uav.radius_m
-        along = np.einsum("...kc,dc->...dk", offset, DIRECTIONS)  # (B, N, D, K) distance along each direction
-        across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
-        blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius + 0.25)
-        free = np.where(blocks, along, 2.0).min(axis=-1)  # (B, N, D)
-        usable = free - radius - self.cfg.margin_m  # what the safety filter lets the UAV fly
+        free, usable = free_distance(offset, clearance, self.world.uav.radius_m, self.cfg.margin_m)
         goal_cos = np.einsum("...c,dc->...d", g_hat, DIRECTIONS)
         v_hat, _ = _unit(v)
         along_v = np.einsum("...c,dc->...d", v_hat, DIRECTIONS)

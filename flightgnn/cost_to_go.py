@@ -37,17 +37,14 @@ class CostToGo:
 
     def at(self, pos_m: np.ndarray) -> np.ndarray:
         """Cost-to-go (N,) of UAV i at pos_m[i] (N, 3) in its own field."""
-        lattice = ((np.asarray(pos_m, float) - self.low) / self.voxel - 0.5) * (self.voxel / self.spacing)
-        uav = np.arange(len(lattice), dtype=float)[:, None]
-        coords = np.concatenate([uav, lattice], axis=1).T  # (4, N): UAV index exact, position interpolated
-        return ndimage.map_coordinates(self.fields, coords, order=1, mode="nearest")
+        return self.at_each(np.asarray(pos_m, float)[:, None])[:, 0]
 
     def at_each(self, pos_m: np.ndarray) -> np.ndarray:
         """Cost-to-go (N, M) of UAV i at each of pos_m[i] (N, M, 3), in its own field."""
         n, m = pos_m.shape[:2]
         lattice = ((np.asarray(pos_m, float).reshape(-1, 3) - self.low) / self.voxel - 0.5) * (self.voxel / self.spacing)
         uav = np.repeat(np.arange(n, dtype=float), m)[:, None]
-        coords = np.concatenate([uav, lattice], axis=1).T
+        coords = np.concatenate([uav, lattice], axis=1).T  # (4, N M): UAV index exact, position interpolated
         return ndimage.map_coordinates(self.fields, coords, order=1, mode="nearest").reshape(n, m)
 
 

@@ -312,7 +312,7 @@ class StallClock:
 
     def __init__(self, cfg: ReactiveConfig = ReactiveConfig()):  # the default teacher's clock
         self.stall_steps, self.progress, self.escape_steps = cfg.stall_steps, cfg.stall_progress_m, cfg.escape_steps
-        self.min_dist = 0.3  # no escape this near the target (ReactiveController._stall_escape)
+        self.min_dist = cfg.escape_min_dist_m
 
     def __call__(self, d: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """d (..., 1) the target distance now; state (..., 4) -> (features (..., 3), next state (..., 4))."""

@@ -69,6 +69,7 @@ class ReactiveConfig:
     escape_steps: int = 20
     escape_speed_m_s: float = 1.2
     escape_momentum: float = 0.3  # preference of the escape for the direction already flown
+    escape_min_dist_m: float = 0.3  # no stall escape this near the target
     velocity_gain_1_s: float = 8.0
     alternate_sides: bool = False  # side preference +1/-1 by UAV index; False: +1 for all (a function of the observation)
 
@@ -248,7 +249,7 @@ class ReactiveController:
         improved = dist < self.best_dist - cfg.stall_progress_m
         self.best_dist = np.where(improved, dist, self.best_dist)
         self.since_progress = np.where(improved, 0, self.since_progress + 1)
-        stalled = (self.since_progress >= cfg.stall_steps) & (self.escape_left == 0) & (dist > 0.3)
+        stalled = (self.since_progress >= cfg.stall_steps) & (self.escape_left == 0) & (dist > cfg.escape_min_dist_m)
         if stalled.any():
             self.escape_dir[stalled] = self._freest(offset, clearance, g_hat, v)[stalled]
             self.escape_left[stalled] = cfg.escape_steps

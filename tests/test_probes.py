@@ -52,3 +52,21 @@ def test_sb3_wrapper_steps_the_rung_and_marks_truncation_for_bootstrapping(load_
         env.close()
     with pytest.raises(ValueError, match="UAVs"):
         sb3.FlatRung("easy", num_envs=1, seed=0)
+
+
+def test_choice_probe_compares_a_students_escape_starts_with_either_teacher(load_tool, tmp_path):
+    """An untrained escape head against the reactive and the guided teacher on two hard scenes: the probe
+    finds escape starts, and each teacher's agreement is a share in [0, 1] (with an untrained head, not 1)."""
+    from flightgnn.checkpoint import save_checkpoint
+    from flightgnn.nets import ModelConfig, build_actor
+
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True,
+                      velocity_gain=8 / 3)
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "head.pt", {"algo": "ec-informappo", "model": cfg.to_dict(),
+                                                  "actor": build_actor(cfg).state_dict(), "step": 0})
+    probe = load_tool("choice_probe")
+    for teacher in ("reactive", "reactive-guided"):
+        out = probe.probe(path, 2, 5000, num_envs=2, teacher_name=teacher)
+        assert out["teacher"] == teacher and out["escape_starts"] > 0, out
+        assert 0.0 <= out["agree"] < 1.0 and -1.0 <= out["cosine_mean"] <= 1.0, out

@@ -4,7 +4,8 @@ Flies the student (nets.ModelConfig `escape_head`) on hard scenes with the react
 teacher's memory running along the flight actually flown. On every step where the student's stall clock
 starts an escape (the teacher's clock starts one on the same step: the same rule on the same flight), it
 compares the direction the student latched with the one the teacher would choose in that state
-(`ReactiveController.escape_choice`): the share that agree, and the cosine between them.
+(`ReactiveController.escape_choice`): the share that agree, and the cosine between them. `--teacher
+reactive-guided` compares with the privileged teacher's choice (flightgnn.guided) instead.
 
     python tools/choice_probe.py runs/rays/last.pt --episodes 100 --json results/experiments/distill_escape_rays/choice_probe.json
 
@@ -19,21 +20,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flightgnn import controllers
 from flightgnn.checkpoint import actor_from_payload, load_checkpoint
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import write_json
 from flightgnn.observation import OBSERVATION_KEYS
-from flightgnn.reactive import DIRECTIONS, ReactiveController
+from flightgnn.reactive import DIRECTIONS
 
 
 @torch.no_grad()
-def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50) -> dict:
+def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50, teacher_name: str = "reactive") -> dict:
     actor, _ = actor_from_payload(load_checkpoint(checkpoint), str(checkpoint))
     if getattr(actor, "escape_head", None) is None:
         raise SystemExit(f"{checkpoint}: its actor has no escape head ([model] escape_head)")
-    teacher, clock = ReactiveController(), actor.clock
+    teacher, clock = controllers.get_controller(teacher_name), actor.clock
+    if not hasattr(teacher, "escape_choice"):
+        raise SystemExit(f"--teacher {teacher_name}: it makes no stall escapes (use a reactive controller)")
     cosines, flown = [], 0
     with BatchedEnv("hard", num_envs=num_envs) as env:
+        if hasattr(teacher, "bind"):
+            teacher.bind(env)
         for start in range(seed, seed + episodes, num_envs):
             obs = env.reset(seed=start)
             flown += num_envs
@@ -50,7 +56,7 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50) -> dic
                     cosines.extend((mine * theirs).sum(-1))
                 obs = env.step(action.numpy())[0]
     cos = np.asarray(cosines)
-    return {"checkpoint": str(checkpoint), "scenario": "hard", "seed": seed, "episodes": flown,
+    return {"checkpoint": str(checkpoint), "teacher": teacher_name, "scenario": "hard", "seed": seed, "episodes": flown,
             "escape_starts": int(len(cos)), "agree": float(np.mean(cos > 1 - 1e-4)) if len(cos) else None,
             "cosine_mean": float(cos.mean()) if len(cos) else None,
             "cosine_below_0_5": float(np.mean(cos < 0.5)) if len(cos) else None}
@@ -61,9 +67,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=5000, help="first scene seed (default: the training range)")
+    parser.add_argument("--teacher", default="reactive", choices=("reactive", "reactive-guided"),
+                        help="whose choice to compare with (default: reactive)")
     parser.add_argument("--json", type=Path, help="write the figures here")
     args = parser.parse_args(argv)
-    out = probe(args.checkpoint, args.episodes, args.seed)
+    out = probe(args.checkpoint, args.episodes, args.seed, teacher_name=args.teacher)
     print(out)
     if args.json:
         write_json(args.json, out)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from flightgnn.cost_to_go import CostToGoCache
-from flightgnn.reactive import DIRECTIONS, ReactiveConfig, ReactiveController, free_distance
+from flightgnn.reactive import DIRECTIONS, ReactiveConfig, ReactiveController, free_distance, obstacle_points
 from flightgnn.config import WorldConfig
 
 
@@ -39,11 +39,20 @@ class GuidedEscapeController(ReactiveController):
         """Fly the scenes of `env` (a BatchedEnv): its positions and cost-to-go fields are read each step."""
         self.env = env
 
+    def escape_scores(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(B, N, D) how good an escape along each of DIRECTIONS would be in this state: minus the cost-to-go
+        (m) where it leads, 5 less where it has under 0.3 m of room; escape_choice is the argmax."""
+        offset, clearance, _, _ = obstacle_points(obs, self.world.uav.radius_m)
+        return self._scores(offset, clearance)
+
     def _freest_index(self, offset, clearance, g_hat, v) -> np.ndarray:
+        return np.argmax(self._scores(offset, clearance), axis=-1)
+
+    def _scores(self, offset, clearance) -> np.ndarray:
         if self.env is None:
             raise RuntimeError("GuidedEscapeController reads the scene: call bind(env) before flying it")
         env = self.env
         _, usable = free_distance(offset, clearance, self.world.uav.radius_m, self.cfg.margin_m)  # (B, N, D)
         ahead = env.pos[:, :, None, :] + np.clip(usable, 0.0, self.reach_m)[..., None] * DIRECTIONS  # (B, N, D, 3)
         cost = np.stack([field.at_each(p) for field, p in zip(self.costs.fields(env), ahead)])  # (B, N, D)
-        return np.argmax(-cost - 5.0 * (usable < 0.3), axis=-1)
+        return -cost - 5.0 * (usable < 0.3)

@@ -70,3 +70,5 @@ def test_choice_probe_compares_a_students_escape_starts_with_either_teacher(load
         out = probe.probe(path, 2, 5000, num_envs=2, teacher_name=teacher)
         assert out["teacher"] == teacher and out["escape_starts"] > 0, out
         assert 0.0 <= out["agree"] < 1.0 and -1.0 <= out["cosine_mean"] <= 1.0, out
+        assert ("regret_mean" in out) == (teacher == "reactive-guided")
+    assert out["regret_mean"] > 0.0 and out["regret_median"] >= 0.0, out

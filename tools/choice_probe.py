@@ -5,7 +5,9 @@ teacher's memory running along the flight actually flown. On every step where th
 starts an escape (the teacher's clock starts one on the same step: the same rule on the same flight), it
 compares the direction the student latched with the one the teacher would choose in that state
 (`ReactiveController.escape_choice`): the share that agree, and the cosine between them. `--teacher
-reactive-guided` compares with the privileged teacher's choice (flightgnn.guided) instead.
+reactive-guided` compares with the privileged teacher's choice (flightgnn.guided) instead, and reports
+the regret of the student's choice: the teacher's best score minus the score of the student's direction
+(metres of cost-to-go, +5 for a direction without room).
 
     python tools/choice_probe.py runs/rays/last.pt --episodes 100 --json results/experiments/distill_escape_rays/choice_probe.json
 
@@ -36,7 +38,8 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50, teache
     teacher, clock = controllers.get_controller(teacher_name), actor.clock
     if not hasattr(teacher, "escape_choice"):
         raise SystemExit(f"--teacher {teacher_name}: it makes no stall escapes (use a reactive controller)")
-    cosines, flown = [], 0
+    cosines, regrets, flown = [], [], 0
+    scores = getattr(teacher, "escape_scores", None)  # the guided teacher's: how much worse the student's choice is
     with BatchedEnv("hard", num_envs=num_envs) as env:
         if hasattr(teacher, "bind"):
             teacher.bind(env)
@@ -54,12 +57,18 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50, teache
                     mine = h[..., -3:].numpy()[started]
                     theirs = DIRECTIONS[teacher.escape_choice(obs)[started]]
                     cosines.extend((mine * theirs).sum(-1))
+                    if scores is not None:
+                        s = scores(obs)[started]  # (S, D)
+                        picked = np.argmax(mine @ DIRECTIONS.T, axis=-1)
+                        regrets.extend(s.max(-1) - s[np.arange(len(s)), picked])
                 obs = env.step(action.numpy())[0]
     cos = np.asarray(cosines)
     return {"checkpoint": str(checkpoint), "teacher": teacher_name, "scenario": "hard", "seed": seed, "episodes": flown,
             "escape_starts": int(len(cos)), "agree": float(np.mean(cos > 1 - 1e-4)) if len(cos) else None,
             "cosine_mean": float(cos.mean()) if len(cos) else None,
-            "cosine_below_0_5": float(np.mean(cos < 0.5)) if len(cos) else None}
+            "cosine_below_0_5": float(np.mean(cos < 0.5)) if len(cos) else None,
+            **({"regret_mean": float(np.mean(regrets)), "regret_median": float(np.median(regrets))}
+               if regrets else {})}
 
 
 def main(argv: list[str] | None = None) -> None:

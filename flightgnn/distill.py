@@ -197,14 +197,18 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
     as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` or
     `stall_clock` (and `escape_head`) may start from the same GRU actor without them (the weights on their inputs
-    start at zero, a new escape head at its initialisation), and one with `velocity_gain` from one without it (the same weights; its head's output is read as a velocity
-    command from then on, which DAgger's first rounds, flown mostly by the teacher, retrain).
+    start at zero, a new escape head at its initialisation), one with `escape_extents` from the same escape head
+    without them (zero weights on the new inputs), and one with `velocity_gain` from one without it (the same
+    weights; its head's output is read as a velocity command from then on, which DAgger's first rounds, flown
+    mostly by the teacher, retrain).
     """
     from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
+    extents = want.escape_extents
+    want = dataclasses.replace(want, escape_extents=False)  # the variants below without it, then with it
     allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head=False,
                                          velocity_gain=0.0)]
     for velocity_gain in {want.velocity_gain, 0.0}:
@@ -217,16 +221,20 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
                     continue  # no such network
                 allowed.append(dataclasses.replace(want, velocity_gain=velocity_gain, progress_steps=progress_steps,
                                                    stall_clock=stall_clock, escape_head=escape_head))
+    if extents:  # a head with the extents' inputs may start from one without them
+        allowed.append(dataclasses.replace(want, escape_extents=True))
     if source_cfg not in allowed:
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
-                              f"(apart from the GRU: memory, progress_steps, stall_clock, escape_head, velocity_gain)")
+                              f"(apart from the GRU: memory, progress_steps, stall_clock, escape_head, "
+                              f"escape_extents, velocity_gain)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
         for k, v in source.state_dict().items():
             if mine[k].shape == v.shape:
                 mine[k].copy_(v)
-            else:  # only input widths differ (head.0, and gru.weight_ih with progress): new columns start at 0
+            else:  # only input widths differ (head.0, gru.weight_ih, the escape head's first layers): new
+                # columns start at 0
                 mine[k].zero_()
                 mine[k][:, :v.shape[1]].copy_(v)
     return int(meta["step"])

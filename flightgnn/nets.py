@@ -76,6 +76,8 @@ class ModelConfig:
     # rule, run on the actor's own target distance — and the GRU and head read where it stands (StallClock)
     escape_head: bool = False  # (with stall_clock) a head (RayScorer) chooses the escape's direction among the
     # teacher's 26 (reactive.DIRECTIONS) when the clock starts an escape; the state holds it, the GRU and head read it
+    escape_extents: bool = False  # (with escape_head) the head also reads each slot's attribute (a box's
+    # half-extents: how far a face reaches) and the target's distance, which a privileged teacher's choice depends on
     velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
@@ -111,6 +113,8 @@ class ModelConfig:
         if self.escape_head and (not self.stall_clock or not self.velocity_gain):
             raise ValueError("escape_head chooses a direction when the stall clock starts an escape and is taught "
                              "a velocity command to fly it: it needs stall_clock = true and velocity_gain > 0")
+        if self.escape_extents and not self.escape_head:
+            raise ValueError("escape_extents widens the escape head's inputs: it needs escape_head = true")
         if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
             raise ValueError(f"velocity_gain must be >= 0 and is for the MAPPO graph actors (ec-informappo, "
                              f"informappo), got {self.velocity_gain!r} for {self.algo}")
@@ -346,29 +350,37 @@ class RayScorer(nn.Module):
     a shared MLP gives u's score. (ego, nodes, mask) -> (..., N, 26): a function of the observation now, as
     the teacher's choice is. The same weights score every direction, so what is learned about one applies
     to all. (An MLP on the encoder's output and the clock, tried first, agreed with the teacher's choice on
-    35 % of its escapes: README.)"""
+    35 % of its escapes: README.) With `extents`, each slot also brings its attribute (a box's half-extents)
+    and each direction the target's distance; those inputs come last, so a head without them loads into
+    this one with zero weights on them."""
 
-    def __init__(self, width: int, pos_scale_m: float, vel_scale_m_s: float):
+    def __init__(self, width: int, pos_scale_m: float, vel_scale_m_s: float, extents: bool = False):
         super().__init__()
-        self.pos_scale, self.vel_scale = pos_scale_m, vel_scale_m_s
+        self.pos_scale, self.vel_scale, self.extents = pos_scale_m, vel_scale_m_s, extents
         self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
-        self.pair = nn.Sequential(nn.Linear(2 + 4, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
-        self.score = nn.Sequential(nn.Linear(width + 3, width), nn.ReLU(), nn.Linear(width, 1))
+        # per slot: along, across, type (4) [, attribute (3)]; per direction: seen, the cosines, v·u [, distance]
+        self.pair = nn.Sequential(nn.Linear(2 + 4 + 3 * extents, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
+        self.score = nn.Sequential(nn.Linear(width + 3 + extents, width), nn.ReLU(), nn.Linear(width, 1))
 
     def forward(self, ego, nodes, mask) -> torch.Tensor:
         p = nodes[..., 4:7] / self.pos_scale  # (..., N, K, 3) the slots' offsets
         along = torch.einsum("...kc,dc->...dk", p, self.directions)  # (..., N, D, K)
         across = (p.pow(2).sum(-1).unsqueeze(-2) - along.pow(2)).clamp(min=1e-12).sqrt()
-        kind = nodes[..., :4].unsqueeze(-3).expand(along.shape + (4,))  # uav, box, wall, target
-        f = self.pair(torch.cat([along.unsqueeze(-1), across.unsqueeze(-1), kind], dim=-1))  # (..., N, D, K, w)
+        per_slot = [along.unsqueeze(-1), across.unsqueeze(-1), nodes[..., :4].unsqueeze(-3).expand(along.shape + (4,))]
+        if self.extents:  # the slot's attribute (a box's half-extents, another UAV's target offset), scaled
+            per_slot.append((nodes[..., 10:13] / self.pos_scale).unsqueeze(-3).expand(along.shape + (3,)))
+        f = self.pair(torch.cat(per_slot, dim=-1))  # (..., N, D, K, w)
         f = f * mask.unsqueeze(-2).unsqueeze(-1)  # ReLU features are >= 0: an empty slot adds nothing to the max
         seen = f.amax(dim=-2)  # (..., N, D, w)
         goal, v = ego[..., :3], ego[..., 3:6]
         goal_cos = (goal / goal.norm(dim=-1, keepdim=True).clamp(min=1e-9)) @ self.directions.T  # (..., N, D)
         v_cos = (v / v.norm(dim=-1, keepdim=True).clamp(min=1e-9)) @ self.directions.T
         v_along = (v / self.vel_scale) @ self.directions.T
-        x = torch.cat([seen, goal_cos.unsqueeze(-1), v_cos.unsqueeze(-1), v_along.unsqueeze(-1)], dim=-1)
-        return self.score(x).squeeze(-1)
+        per_direction = [seen, goal_cos.unsqueeze(-1), v_cos.unsqueeze(-1), v_along.unsqueeze(-1)]
+        if self.extents:
+            distance = (goal.norm(dim=-1, keepdim=True) / self.pos_scale).unsqueeze(-2).expand(goal_cos.shape + (1,))
+            per_direction.append(distance)
+        return self.score(torch.cat(per_direction, dim=-1)).squeeze(-1)
 
 
 class GraphActor(nn.Module):
@@ -408,7 +420,8 @@ class GraphActor(nn.Module):
         self.recurrent = cfg.memory > 0
         # inputs beside x: progress | clock features | latched direction x escaping
         extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0) + latch_width
-        self.escape_head = RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s) if cfg.escape_head else None
+        self.escape_head = (RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s, extents=cfg.escape_extents)
+                            if cfg.escape_head else None)
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
         self.sde = cfg.sde

@@ -304,8 +304,8 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
 
 
 def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialised_from(tmp_path):
-    """init_from a GRU actor into the same actor with progress_steps, the stall clock and/or the escape head:
-    the weights on their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
+    """init_from a GRU actor into the same actor with progress_steps, the stall clock and/or the escape head
+    (or an escape head into one that also reads the extents): the weights on their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
     from flightgnn.checkpoint import CheckpointError, save_checkpoint
     from flightgnn.distill import init_student
 
@@ -314,7 +314,9 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
     gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
     for source_cfg, extra in ((gru_cfg, {"progress_steps": 10}), (gru_cfg, {"stall_clock": True}),
                               (gru_cfg, {"progress_steps": 10, "stall_clock": True}),
-                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": True})):
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": True}),
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True),
+                               {"escape_extents": True})):
         torch.manual_seed(0)
         gru = build_actor(source_cfg)
         torch.nn.init.normal_(gru.head[2].weight, std=1.0)

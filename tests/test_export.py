@@ -38,6 +38,7 @@ PROGRESS_EC = {**RECURRENT_EC, "progress_steps": 10}  # the GRU state plus the l
 VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a velocity, the law tracks it
 CLOCK_EC = {**VELOCITY_EC, "stall_clock": True}  # ... and the teacher's stall clock in the state (4 more)
 ESCAPE_EC = {**CLOCK_EC, "escape_head": True}  # ... and the escape direction its escape head chose (3 more)
+EXTENTS_EC = {**ESCAPE_EC, "escape_extents": True}  # that head reading the boxes' extents and the target distance
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
@@ -147,8 +148,9 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
 
 @pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("ec-informappo", PROGRESS_EC),
                                          ("ec-informappo", VELOCITY_EC), ("ec-informappo", CLOCK_EC),
-                                         ("ec-informappo", ESCAPE_EC), ("rmappo", {})],
-                         ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "ec-gru-clock", "ec-gru-clock-escape", "rmappo"])
+                                         ("ec-informappo", ESCAPE_EC), ("ec-informappo", EXTENTS_EC), ("rmappo", {})],
+                         ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "ec-gru-clock", "ec-gru-clock-escape",
+                              "ec-gru-clock-escape-extents", "rmappo"])
 def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, algo, model):
     """Over a 40-step flight the ONNX policy (state carried inside OnnxPolicy) acts like the torch policy;
     the state matters (a stateless replay differs); reset([i]) restarts vehicle i's memory only."""

@@ -398,3 +398,5 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
     assert (taught[10:30] - own[10:30]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="escape_head"):
         ModelConfig(memory=16, escape_head=True)
+    with pytest.raises(ValueError, match="escape_extents"):
+        ModelConfig(memory=16, stall_clock=True, velocity_gain=8 / 3, escape_extents=True)

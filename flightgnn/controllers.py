@@ -22,7 +22,8 @@ from typing import Callable
 import numpy as np
 
 CONTROLLERS = ("greedy", "hover", "reactive", "reactive-arducopter", "reactive-guided", "planner")
-PRIVILEGED = ("reactive-guided", "planner")  # they read the scene: they need `bind(env)` before flying
+PRIVILEGED = ("reactive-guided", "planner")
+REACTIVE = ("reactive", "reactive-arducopter", "reactive-guided")  # ReactiveController and its kin: they take parameters  # they read the scene: they need `bind(env)` before flying
 
 
 def greedy(obs: dict[str, np.ndarray], kp: float = 1.5, kd: float = 0.6) -> np.ndarray:
@@ -38,23 +39,27 @@ def hover(obs: dict[str, np.ndarray]) -> np.ndarray:
 
 def get_controller(name: str, **params: float) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
     """The controller called `name` (a new object for the stateful ones). `params` change fields of the
-    reactive controllers' `ReactiveConfig` (e.g. velocity_gain_1_s=4.0); other controllers take none."""
-    if params and name not in ("reactive", "reactive-arducopter", "reactive-guided"):
+    reactive controllers' `ReactiveConfig` (e.g. velocity_gain_1_s=4.0), and `reactive-guided` also takes
+    `reach_m`; other controllers take none."""
+    if params and name not in REACTIVE:
         raise ValueError(f"controller {name!r} takes no parameters, got {sorted(params)}")
-    if name in ("reactive", "reactive-arducopter", "reactive-guided"):
+    if name in REACTIVE:
         import dataclasses
 
         from flightgnn.reactive import ARDUCOPTER, ReactiveConfig, ReactiveController
 
-        unknown = sorted(set(params) - {f.name for f in dataclasses.fields(ReactiveConfig)})
+        own = {"reach_m"} if name == "reactive-guided" else set()  # GuidedEscapeController's own parameter
+        unknown = sorted(set(params) - own - {f.name for f in dataclasses.fields(ReactiveConfig)})
         if unknown:
-            raise ValueError(f"{unknown[0]!r} is not a ReactiveConfig field (flightgnn/reactive.py)")
+            raise ValueError(f"{unknown[0]!r} is not a ReactiveConfig field (flightgnn/reactive.py)"
+                             + (" nor reach_m" if own else ""))
         base = ARDUCOPTER if name == "reactive-arducopter" else ReactiveConfig()
+        cfg = dataclasses.replace(base, **{k: v for k, v in params.items() if k not in own})
         if name == "reactive-guided":
             from flightgnn.guided import GuidedEscapeController
 
-            return GuidedEscapeController(dataclasses.replace(base, **params))
-        return ReactiveController(dataclasses.replace(base, **params))
+            return GuidedEscapeController(cfg, reach_m=params.get("reach_m", 0.8))
+        return ReactiveController(cfg)
     if name == "greedy":
         return greedy
     if name == "hover":

@@ -41,8 +41,9 @@ class CostToGo:
 
     def at_each(self, pos_m: np.ndarray) -> np.ndarray:
         """Cost-to-go (N, M) of UAV i at each of pos_m[i] (N, M, 3), in its own field."""
+        pos_m = np.asarray(pos_m, float)
         n, m = pos_m.shape[:2]
-        lattice = ((np.asarray(pos_m, float).reshape(-1, 3) - self.low) / self.voxel - 0.5) * (self.voxel / self.spacing)
+        lattice = ((pos_m.reshape(-1, 3) - self.low) / self.voxel - 0.5) * (self.voxel / self.spacing)
         uav = np.repeat(np.arange(n, dtype=float), m)[:, None]
         coords = np.concatenate([uav, lattice], axis=1).T  # (4, N M): UAV index exact, position interpolated
         return ndimage.map_coordinates(self.fields, coords, order=1, mode="nearest").reshape(n, m)
@@ -81,23 +82,25 @@ def cost_to_go(obstacle_center_m: np.ndarray, obstacle_half_m: np.ndarray, targe
 
 
 class CostToGoCache:
-    """Cost-to-go of every UAV of a `BatchedEnv`, fields kept per scene seed (least recently used out)."""
+    """Cost-to-go of every UAV of a `BatchedEnv`, fields kept per scene (least recently used out). A scene is
+    known by its content — boxes, walls and targets — so scenes without a seed (hand-made ones) are kept too,
+    and scenes of another scenario that share a seed are not confused with each other."""
 
     def __init__(self, world: WorldConfig, capacity: int = 512, cfg: PlannerConfig | None = None):
         self.world, self.capacity, self.cfg = world, capacity, cfg or PlannerConfig()
-        self._fields: OrderedDict[int, CostToGo] = OrderedDict()
+        self._fields: OrderedDict[tuple, CostToGo] = OrderedDict()
 
     def field(self, env, b: int) -> CostToGo:
-        seed = int(env.scene_seeds[b])
-        hit = self._fields.get(seed) if seed >= 0 else None
+        key = (int(env.scene_seeds[b]), env.obstacle_center[b].tobytes(), env.obstacle_half[b].tobytes(),
+               env.targets[b].tobytes())
+        hit = self._fields.get(key)
         if hit is not None:
-            self._fields.move_to_end(seed)
+            self._fields.move_to_end(key)
             return hit
         made = cost_to_go(env.obstacle_center[b], env.obstacle_half[b], env.targets[b], self.world, self.cfg)
-        if seed >= 0:
-            self._fields[seed] = made
-            while len(self._fields) > self.capacity:
-                self._fields.popitem(last=False)
+        self._fields[key] = made
+        while len(self._fields) > self.capacity:
+            self._fields.popitem(last=False)
         return made
 
     def fields(self, env) -> list[CostToGo]:

@@ -91,7 +91,8 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         if self.teacher not in controllers.CONTROLLERS or self.teacher in ("greedy", "hover"):
-            raise ValueError(f"distill: teacher must be 'reactive' or 'planner', got {self.teacher!r}")
+            raise ValueError(f"distill: teacher must be one of {[c for c in controllers.CONTROLLERS if c not in ('greedy', 'hover')]}, "
+                             f"got {self.teacher!r}")
         if self.teacher_params:  # names a bad entry before any flight
             controllers.get_controller(self.teacher, **self.teacher_params)
         if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.buffer_size < 1 or self.lr <= 0:

@@ -7,6 +7,7 @@ This controller keeps every other rule of `reactive` and changes one: an escape 
 cost-to-go (`flightgnn.cost_to_go`, the planner's weighted path length to the UAV's own target) is lowest
 after flying up to `reach_m` along the direction, as far as the observed points let the safety filter fly
 it; a direction with less than 0.3 m of room past the margin is a last resort, as in `reactive`.
+`reach_m` is a parameter of `get_controller("reactive-guided", reach_m=...)`.
 
 It reads the scene (the UAVs' positions and the boxes), so it is a teacher, not a deployable controller:
 an escape head trained on its choices (`distill`, nets.ModelConfig `escape_head`) learns which direction
@@ -19,9 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightgnn.cost_to_go import CostToGoCache
-from flightgnn.reactive import DIRECTIONS, ReactiveConfig, ReactiveController, free_distance, obstacle_points
 from flightgnn.config import WorldConfig
+from flightgnn.cost_to_go import CostToGoCache
+from flightgnn.reactive import (CRAMPED_M, CRAMPED_PENALTY, DIRECTIONS, ReactiveConfig, ReactiveController,
+                                free_distance, obstacle_points)
 
 
 class GuidedEscapeController(ReactiveController):
@@ -36,23 +38,43 @@ class GuidedEscapeController(ReactiveController):
         self.env = None
 
     def bind(self, env) -> None:
-        """Fly the scenes of `env` (a BatchedEnv): its positions and cost-to-go fields are read each step."""
+        """Fly the scenes of `env` (a BatchedEnv): its positions and cost-to-go fields are read each step, in
+        its world."""
+        if env.world != self.world:
+            self.world, self.costs = env.world, CostToGoCache(env.world)
         self.env = env
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self._bound_to(obs)
+        return super().__call__(obs)
 
     def escape_scores(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """(B, N, D) how good an escape along each of DIRECTIONS would be in this state: minus the cost-to-go
-        (m) where it leads, 5 less where it has under 0.3 m of room; escape_choice is the argmax."""
+        (m) where it leads, CRAMPED_PENALTY less where it has too little room; escape_choice is the argmax."""
+        self._bound_to(obs)
         offset, clearance, _, _ = obstacle_points(obs, self.world.uav.radius_m)
         return self._scores(offset, clearance)
+
+    def escape_choice(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self._bound_to(obs)
+        return super().escape_choice(obs)
+
+    def _bound_to(self, obs: dict[str, np.ndarray]) -> None:
+        """The scene is read from the bound env: obs must be its observation now."""
+        if self.env is None:
+            raise RuntimeError("GuidedEscapeController reads the scene: call bind(env) before flying it")
+        env = self.env
+        goal = obs["ego"][..., :3]
+        if goal.shape != env.pos.shape or not np.allclose(goal, env.targets - env.pos, atol=1e-3):
+            raise ValueError("GuidedEscapeController: the observation is not the bound env's state now (it reads "
+                             "the UAVs' positions from the env)")
 
     def _freest_index(self, offset, clearance, g_hat, v) -> np.ndarray:
         return np.argmax(self._scores(offset, clearance), axis=-1)
 
     def _scores(self, offset, clearance) -> np.ndarray:
-        if self.env is None:
-            raise RuntimeError("GuidedEscapeController reads the scene: call bind(env) before flying it")
         env = self.env
         _, usable = free_distance(offset, clearance, self.world.uav.radius_m, self.cfg.margin_m)  # (B, N, D)
         ahead = env.pos[:, :, None, :] + np.clip(usable, 0.0, self.reach_m)[..., None] * DIRECTIONS  # (B, N, D, 3)
         cost = np.stack([field.at_each(p) for field, p in zip(self.costs.fields(env), ahead)])  # (B, N, D)
-        return -cost - 5.0 * (usable < 0.3)
+        return -cost - CRAMPED_PENALTY * (usable < CRAMPED_M)

@@ -99,6 +99,8 @@ def _directions() -> np.ndarray:
 
 
 DIRECTIONS = _directions()  # the stall escape's choices
+CRAMPED_M = 0.3  # an escape direction with less flyable room than this past the margin is a last resort ...
+CRAMPED_PENALTY = 5.0  # ... by this much of its score
 
 
 def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -116,8 +118,8 @@ def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.nda
 
 def free_distance(offset: np.ndarray, clearance: np.ndarray, radius_m: float, margin_m: float
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Along each of DIRECTIONS, the distance to the first observed point within 0.25 m of the UAV's path
-    (at most 2 m, the sensing radius) and what of it the safety filter lets the UAV fly (less its radius
+    """Along each of DIRECTIONS, the distance to the first observed point that the UAV's body would pass within
+    0.25 m of (its centreline within r + 0.25; at most 2 m, the sensing radius) and what of it the safety filter lets the UAV fly (less its radius
     and the margin): both (B, N, D), from `obstacle_points`' offsets and clearances."""
     along = np.einsum("...kc,dc->...dk", offset, DIRECTIONS)  # (B, N, D, K) distance along each direction
     across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
@@ -291,7 +293,7 @@ class ReactiveController:
         v_hat, _ = _unit(v)
         along_v = np.einsum("...c,dc->...d", v_hat, DIRECTIONS)
         score = (np.minimum(free, 2.0) + 0.6 * goal_cos + self.cfg.escape_momentum * along_v - 1.5 * (goal_cos < -0.2)
-                 - 5.0 * (usable < 0.3))
+                 - CRAMPED_PENALTY * (usable < CRAMPED_M))
         return np.argmax(score, axis=-1)
 
     def _right_hand(self, obs, offset, is_uav, v) -> np.ndarray:

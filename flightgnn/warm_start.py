@@ -68,6 +68,8 @@ def fly_controller(env: BatchedEnv, controller: str, rounds: int, gamma: float,
     if np.any(env.t != 0):
         raise ValueError("fly_controller needs freshly reset scenes (so that its flights are whole episodes)")
     act_fn = controllers.get_controller(controller)
+    if hasattr(act_fn, "bind"):  # a privileged controller reads the scenes of this env
+        act_fn.bind(env)
     t_len = rounds * env.world.time.episode_steps
     store = {k: np.empty((t_len,) + obs[k].shape, obs[k].dtype) for k in OBSERVATION_KEYS}
     actions = np.empty((t_len, env.num_envs, env.num_uavs, 3), np.float32)

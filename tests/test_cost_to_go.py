@@ -48,7 +48,7 @@ def test_a_box_on_the_line_costs_the_way_round_and_the_short_side_is_cheaper(wor
     assert np.isfinite(f.at(inside)[0]) and f.at(inside)[0] > f.at(face)[0]  # it rises into the box
 
 
-def test_cache_keeps_fields_per_scene_seed_and_lookup_matches_each_slot(world):
+def test_cache_keeps_fields_per_scene_and_lookup_matches_each_slot(world):
     with BatchedEnv("easy", num_envs=3, nthread=1, num_uavs=2) as env:
         env.reset(seed=5)
         cache = CostToGoCache(world, capacity=4)
@@ -61,7 +61,12 @@ def test_cache_keeps_fields_per_scene_seed_and_lookup_matches_each_slot(world):
         for seed in range(10, 16):  # capacity 4: the oldest seeds go
             env.scene_seeds[0] = seed
             cache.field(env, 0)
-        assert len(cache._fields) == 4 and int(env.scene_seeds[1]) not in cache._fields
+        assert len(cache._fields) == 4 and all(key[0] >= 10 for key in cache._fields)  # slots 1, 2's seed 6, 7 went
+        env.scene_seeds[0] = -1  # a scene without a seed is kept too, by its content
+        kept = cache.field(env, 0)
+        assert cache.field(env, 0) is kept
+        env.obstacle_half[0, 0] += 0.1  # other boxes under the same seed: another scene
+        assert cache.field(env, 0) is not kept
 
 
 def test_trainer_feeds_the_critic_each_uavs_cost_to_go(tmp_path, world):

@@ -33,23 +33,39 @@ def test_at_a_wall_with_one_gap_the_escape_goes_for_the_gap(make_scene, hand_env
     assert field.at(env.pos[0] + reach * mine)[0] < field.at(env.pos[0] + reach * theirs)[0] - 0.5
 
 
-def test_at_each_is_at_for_every_column(world):
+def test_at_each_interpolates_each_uavs_field_at_every_point(world):
+    """Against scipy's trilinear interpolation of UAV i's own lattice, written out here."""
+    from scipy import ndimage
+
     field = cost_to_go(np.array([[0.0, 0.3, 2.0]]), np.array([[0.4, 0.6, 0.4]]),
                        np.array([[2.5, 0.0, 2.0], [-2.5, 1.0, 1.0]]), world)
     points = np.random.default_rng(0).uniform([-3, -3, 0.5], [3, 3, 3.5], size=(2, 7, 3))
     got = field.at_each(points)
-    for m in range(7):
-        np.testing.assert_allclose(got[:, m], field.at(points[:, m]), rtol=1e-6)
+    for i in range(2):
+        lattice = (points[i] - field.low) / field.spacing - 0.5 * field.voxel / field.spacing  # (7, 3)
+        want = ndimage.map_coordinates(field.fields[i], lattice.T, order=1, mode="nearest")
+        np.testing.assert_allclose(got[i], want, rtol=1e-5)
+    np.testing.assert_allclose(field.at(points[:, 3]), got[:, 3], rtol=1e-6)
 
 
-def test_it_refuses_to_choose_before_it_is_bound_and_is_a_registered_privileged_controller():
-    guided = controllers.get_controller("reactive-guided", escape_steps=15)
-    assert isinstance(guided, GuidedEscapeController) and guided.cfg.escape_steps == 15
+def test_it_refuses_to_fly_unbound_or_on_another_state_and_is_a_registered_privileged_controller():
+    guided = controllers.get_controller("reactive-guided", escape_steps=15, reach_m=0.5)
+    assert isinstance(guided, GuidedEscapeController) and guided.cfg.escape_steps == 15 and guided.reach_m == 0.5
     assert "reactive-guided" in controllers.PRIVILEGED
-    with BatchedEnv("hard", num_envs=1, nthread=1) as env, pytest.raises(RuntimeError, match="bind"):
-        guided.escape_choice(env.reset(seed=0))
+    with BatchedEnv("hard", num_envs=1, nthread=1) as env:
+        obs = env.reset(seed=0)
+        with pytest.raises(RuntimeError, match="bind"):
+            guided(obs)
+        guided.bind(env)
+        guided(obs)
+        stale = obs
+        env.step(np.ones((1, env.num_uavs, 3)))
+        with pytest.raises(ValueError, match="not the bound env's state"):
+            guided.escape_choice(stale)
     with pytest.raises(ValueError, match="reach_m"):
         GuidedEscapeController(reach_m=0.0)
+    with pytest.raises(ValueError, match="nor reach_m"):
+        controllers.get_controller("reactive-guided", reach=0.5)
 
 
 def test_hard_evaluation_scenes_without_collisions():
@@ -60,16 +76,25 @@ def test_hard_evaluation_scenes_without_collisions():
 
 
 def test_dagger_labels_a_students_escape_choice_with_the_guided_teacher():
-    """fly_round binds the privileged teacher to the env; the last label column is its choice, which is the
-    cost-to-go's where the two teachers disagree."""
+    """fly_round binds the privileged teacher to the env, and the last label column of every state is the
+    argmax of its cost-to-go scores in that state — which is not the observation-only choice."""
     cfg = DistillConfig(teacher="reactive-guided", rounds=1, choice_steps=1)
     actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
                                     escape_head=True, velocity_gain=8 / 3))
-    teacher = controllers.get_controller(cfg.teacher)
+
+    class Recording(GuidedEscapeController):
+        def escape_choice(self, obs):
+            self.best.append(np.argmax(self.escape_scores(obs), axis=-1))
+            return super().escape_choice(obs)
+
+    teacher = Recording()
+    teacher.best = []
     with BatchedEnv("hard", num_envs=2, nthread=1) as env:
-        obs = env.reset(seed=5000)
-        (data, labels, _), *_ = fly_round(env, obs, actor, teacher, 1.0, cfg, np.random.default_rng(0), 0.99)
-    assert teacher.env is env
-    guided = labels[..., -1].astype(int)  # (items, T)
+        (data, labels, _), *_ = fly_round(env, env.reset(seed=5000), actor, teacher, 1.0, cfg,
+                                          np.random.default_rng(0), 0.99)
+    best = np.stack(teacher.best)  # (T, B, N) -> per flight (B N, T), as the buffer keeps them
+    best = best.reshape(best.shape[0], -1).T
+    guided = labels[..., -1].astype(int)
+    np.testing.assert_array_equal(guided, best)
     reactive = ReactiveController().escape_choice(data)  # the observation-only choice in the same states
     assert (guided != reactive).mean() > 0.05, (guided != reactive).mean()

@@ -99,8 +99,8 @@ def test_evaluation_scenes_without_collisions():
     assert stats.arrived.mean() >= 0.8, stats.arrived
 
 
-def test_fly_cli_flies_both_controllers(tmp_path, capsys):
-    for name in ("reactive", "planner"):
+def test_fly_cli_flies_the_controllers(tmp_path, capsys):
+    for name in ("reactive", "reactive-guided", "planner"):
         out = tmp_path / f"{name}.json"
         assert main(["fly", "--controller", name, "--scenario", "easy", "--episodes", "2", "--json", str(out)]) == 0
         m = json.loads(out.read_text())

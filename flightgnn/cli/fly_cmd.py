@@ -14,7 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="easy", help=f"one of {list(SCENARIOS)} or a scenario .toml")
     p.add_argument("--controller", default="greedy", choices=CONTROLLERS,
                    help="scripted controller to fly (default: %(default)s); reactive reads the observation only, "
-                        "planner reads the scene (privileged)")
+                        "planner and reactive-guided read the scene (privileged)")
     p.add_argument("--checkpoint", type=Path, help="fly a trained policy instead of the controller")
     p.add_argument("--episodes", type=int, default=20, help="seeded episodes to fly (default: %(default)s)")
     p.add_argument("--seed", type=int, default=None, help="first scene seed (default: the evaluation seeds)")

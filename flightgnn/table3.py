@@ -92,7 +92,8 @@ REFERENCE_NOTES = {
     "greedy": "controller, trains nothing: flies straight at the target (the floor)",
     "reactive": "controller, trains nothing: observation only, with per-UAV memory",
     "planner": "controller, trains nothing: privileged, reads the scene",
-    DISTILLED_ROW: "DAgger from the reactive controller (given checkpoint)",
+    DISTILLED_ROW: ("DAgger from the reactive controller, its last rounds' escape choices from the privileged "
+                    "reactive-guided one (given checkpoint)"),
 }
 
 

@@ -22,8 +22,8 @@ from typing import Callable
 import numpy as np
 
 CONTROLLERS = ("greedy", "hover", "reactive", "reactive-arducopter", "reactive-guided", "planner")
-PRIVILEGED = ("reactive-guided", "planner")
-REACTIVE = ("reactive", "reactive-arducopter", "reactive-guided")  # ReactiveController and its kin: they take parameters  # they read the scene: they need `bind(env)` before flying
+PRIVILEGED = ("reactive-guided", "planner")  # they read the scene: they need `bind(env)` before flying
+REACTIVE = ("reactive", "reactive-arducopter", "reactive-guided")  # ReactiveController and its kin: they take parameters
 
 
 def greedy(obs: dict[str, np.ndarray], kp: float = 1.5, kd: float = 0.6) -> np.ndarray:

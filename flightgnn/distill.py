@@ -58,6 +58,7 @@ from flightgnn.reactive import obstacle_points
 from flightgnn.warm_start import bootstrapped_returns
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+TEACHERS = tuple(c for c in controllers.CONTROLLERS if c not in ("greedy", "hover"))  # those that avoid obstacles
 MEMORY_FEATURES = 5  # the width of a teacher's `memory_features` (reactive.ReactiveController.memory_features)
 
 
@@ -90,9 +91,8 @@ class DistillConfig:
     critic_epochs: int = 5
 
     def __post_init__(self) -> None:
-        if self.teacher not in controllers.CONTROLLERS or self.teacher in ("greedy", "hover"):
-            raise ValueError(f"distill: teacher must be one of {[c for c in controllers.CONTROLLERS if c not in ('greedy', 'hover')]}, "
-                             f"got {self.teacher!r}")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"distill: teacher must be one of {list(TEACHERS)}, got {self.teacher!r}")
         if self.teacher_params:  # names a bad entry before any flight
             controllers.get_controller(self.teacher, **self.teacher_params)
         if self.rounds < 1 or self.epochs < 1 or self.minibatch < 1 or self.buffer_size < 1 or self.lr <= 0:

@@ -366,7 +366,8 @@ class RayScorer(nn.Module):
         p = nodes[..., 4:7] / self.pos_scale  # (..., N, K, 3) the slots' offsets
         along = torch.einsum("...kc,dc->...dk", p, self.directions)  # (..., N, D, K)
         across = (p.pow(2).sum(-1).unsqueeze(-2) - along.pow(2)).clamp(min=1e-12).sqrt()
-        per_slot = [along.unsqueeze(-1), across.unsqueeze(-1), nodes[..., :4].unsqueeze(-3).expand(along.shape + (4,))]
+        kind = nodes[..., :4].unsqueeze(-3).expand(along.shape + (4,))  # uav, box, wall, target
+        per_slot = [along.unsqueeze(-1), across.unsqueeze(-1), kind]
         if self.extents:  # the slot's attribute (a box's half-extents, another UAV's target offset), scaled
             per_slot.append((nodes[..., 10:13] / self.pos_scale).unsqueeze(-3).expand(along.shape + (3,)))
         f = self.pair(torch.cat(per_slot, dim=-1))  # (..., N, D, K, w)

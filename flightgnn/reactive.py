@@ -118,9 +118,10 @@ def obstacle_points(obs: dict[str, np.ndarray], radius_m: float) -> tuple[np.nda
 
 def free_distance(offset: np.ndarray, clearance: np.ndarray, radius_m: float, margin_m: float
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Along each of DIRECTIONS, the distance to the first observed point that the UAV's body would pass within
-    0.25 m of (its centreline within r + 0.25; at most 2 m, the sensing radius) and what of it the safety filter lets the UAV fly (less its radius
-    and the margin): both (B, N, D), from `obstacle_points`' offsets and clearances."""
+    """Along each of DIRECTIONS, the distance to the first observed point that the UAV's body would pass
+    within 0.25 m of (its centreline within r + 0.25; at most 2 m, the sensing radius), and what of it the
+    safety filter lets the UAV fly (less its radius and the margin): both (B, N, D), from `obstacle_points`'
+    offsets and clearances."""
     along = np.einsum("...kc,dc->...dk", offset, DIRECTIONS)  # (B, N, D, K) distance along each direction
     across = np.sqrt(np.maximum(np.einsum("...kc,...kc->...k", offset, offset)[..., None, :] - along**2, 0.0))
     blocks = np.isfinite(clearance)[..., None, :] & (along > 0) & (across < radius_m + 0.25)

@@ -55,12 +55,14 @@ def probe(checkpoint: Path, episodes: int, seed: int, num_envs: int = 50, teache
                 started = (left == clock.escape_steps - 1).numpy() & teacher.escaping
                 if started.any():
                     mine = h[..., -3:].numpy()[started]
-                    theirs = DIRECTIONS[teacher.escape_choice(obs)[started]]
-                    cosines.extend((mine * theirs).sum(-1))
-                    if scores is not None:
+                    if scores is None:
+                        theirs = DIRECTIONS[teacher.escape_choice(obs)[started]]
+                    else:  # the guided teacher's choice is the argmax of its scores: computed once
                         s = scores(obs)[started]  # (S, D)
+                        theirs = DIRECTIONS[s.argmax(-1)]
                         picked = np.argmax(mine @ DIRECTIONS.T, axis=-1)
                         regrets.extend(s.max(-1) - s[np.arange(len(s)), picked])
+                    cosines.extend((mine * theirs).sum(-1))
                 obs = env.step(action.numpy())[0]
     cos = np.asarray(cosines)
     return {"checkpoint": str(checkpoint), "teacher": teacher_name, "scenario": "hard", "seed": seed, "episodes": flown,

@@ -28,7 +28,8 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    `memory_features`: a stall under way, an escape and its direction). A student with an escape head
    (nets.ModelConfig `escape_head`) learns two things apart: the head (its own weights) is fitted by
    cross-entropy to the direction the teacher's escape would take in every state (fit_choice,
-   reactive.ReactiveController.escape_choice), and during an escape the student is unrolled with the
+   reactive.ReactiveController.escape_choice) — or, with `choice_loss = "regret"` and a teacher that scores
+   every direction (reactive-guided), by the expected regret of its choice — and during an escape the student is unrolled with the
    direction it chose in flight and taught the teacher's command for an escape that way (escape_command):
    how to fly the escape it chose, which stays safe where the choice is poor.
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
@@ -54,12 +55,14 @@ from flightgnn.mappo import ValueNorm
 from flightgnn.nets import ModelConfig
 from flightgnn.metrics import EpisodeStats, summarize
 from flightgnn.observation import OBSERVATION_KEYS
-from flightgnn.reactive import obstacle_points
+from flightgnn.reactive import CRAMPED_PENALTY, DIRECTIONS, obstacle_points
 from flightgnn.warm_start import bootstrapped_returns
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TEACHERS = tuple(c for c in controllers.CONTROLLERS if c not in ("greedy", "hover"))  # those that avoid obstacles
 MEMORY_FEATURES = 5  # the width of a teacher's `memory_features` (reactive.ReactiveController.memory_features)
+CHOICE_LOSSES = ("cross_entropy", "regret")  # how fit_choice fits the escape head
+REGRET_CAP_M = 2 * CRAMPED_PENALTY  # a regret label is at most this (a direction into a box, off the field)
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,7 @@ class DistillConfig:
     choice_steps: int = 300  # student with an escape head: Adam steps on its choice after every round (fit_choice)
     choice_batch: int = 2048  # UAV-steps drawn from the buffer for each
     choice_lr: float = 1e-3
+    choice_loss: str = "cross_entropy"  # or "regret": the head's expected regret under the teacher's escape_scores
     takeover: float = 0.0  # P(a student-flown scene has the teacher fly its committed stall escapes), see fly_round
     target_clip: float = 0.95
     max_grad_norm: float | None = None  # clip the student's gradient norm (useful through 250-step BPTT)
@@ -108,6 +112,8 @@ class DistillConfig:
         if self.choice_steps < 0 or self.choice_batch < 1 or not self.choice_lr > 0:
             raise ValueError(f"distill: choice_steps must be >= 0, choice_batch >= 1 and choice_lr > 0, got "
                              f"{self.choice_steps}, {self.choice_batch}, {self.choice_lr}")
+        if self.choice_loss not in CHOICE_LOSSES:
+            raise ValueError(f"distill: choice_loss must be one of {list(CHOICE_LOSSES)}, got {self.choice_loss!r}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
@@ -296,9 +302,13 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
     if choosing and not hasattr(teacher, "escape_command"):
         raise ValueError(f"a student with an escape head needs a teacher with stall escapes (the reactive "
                          f"controllers), got {type(teacher).__name__}")
-    # action | teacher's memory (memory_weight) | the student's escape direction x its escaping, the teacher's
-    # choice now (escape head: the last 4 columns)
-    labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory + 4 * choosing), np.float32)
+    n_regret = len(DIRECTIONS) if choosing and cfg.choice_loss == "regret" else 0
+    if n_regret and not hasattr(teacher, "escape_scores"):
+        raise ValueError(f"distill: choice_loss 'regret' needs a teacher that scores every escape direction "
+                         f"(reactive-guided), got {type(teacher).__name__}")
+    # action | teacher's memory (memory_weight) | the regret of each escape direction (choice_loss "regret") |
+    # the student's escape direction x its escaping, the teacher's choice now (escape head: the last 4 columns)
+    labels = np.empty((t_len, b, env.num_uavs, 3 + n_memory + n_regret + 4 * choosing), np.float32)
     rewards = np.empty((t_len, b, env.num_uavs), np.float32)
     escaping = np.zeros((t_len, b, env.num_uavs), bool)
     commands = bool(getattr(actor, "velocity_gain", 0.0))  # the student is taught velocity commands
@@ -325,7 +335,12 @@ def fly_round(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, tea
         if choosing:
             chosen = h[..., -3:].numpy().astype(np.float64) * mine_escaping[..., None]  # its latched direction
             labels[t, ..., -4:-1] = chosen
-            labels[t, ..., -1] = teacher.escape_choice(obs)
+            if n_regret:  # the teacher's choice is the argmax of its scores: computed once
+                scores = teacher.escape_scores(obs)
+                labels[t, ..., -1] = np.argmax(scores, axis=-1)
+                labels[t, ..., -4 - n_regret:-4] = escape_regret(scores)
+            else:
+                labels[t, ..., -1] = teacher.escape_choice(obs)
             if n_memory:  # the memory it is asked to hold is the direction it flies
                 labels[t, ..., 4:7] = chosen
             if mine_escaping.any():  # the teacher's way to fly the escape the student chose
@@ -412,22 +427,43 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     return loss_sum / max(count, 1), (memory_sum / max(count, 1) if probe is not None else float("nan"))
 
 
+def escape_regret(scores: np.ndarray) -> np.ndarray:
+    """(..., D) the teacher's best score minus each direction's, in [0, REGRET_CAP_M] (0 everywhere where no
+    direction has a finite score): what choosing that direction costs, in metres of cost-to-go."""
+    best = scores.max(axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        regret = np.nan_to_num(best - scores, nan=REGRET_CAP_M, posinf=REGRET_CAP_M)
+    return np.where(np.isfinite(best), np.clip(regret, 0.0, REGRET_CAP_M), 0.0)
+
+
 def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
                gen: torch.Generator) -> float:
     """`choice_steps` Adam steps of the escape head (nets.RayScorer) on the teacher's choice in the buffer's
-    states: cross-entropy over `choice_batch` random UAV-steps each, weighted by their loss weights. The
-    choice is a function of the state now, so single steps serve; the head has its own weights (the
-    student's command does not depend on them through a gradient). Returns the mean of the last 50 steps."""
+    states, over `choice_batch` random UAV-steps each, weighted by their loss weights. The choice is a
+    function of the state now, so single steps serve; the head has its own weights (the student's command
+    does not depend on them through a gradient). Returns the mean of the last 50 steps.
+
+    `choice_loss` "cross_entropy": to the teacher's best direction. "regret": the expected regret
+    sum_u softmax(scores)_u regret_u, with the regrets the teacher's scores give (escape_regret). Where the
+    observation cannot tell which of several directions the teacher prefers, cross-entropy spreads the head
+    over them as often as each is best; the expected regret is least at the direction that costs least on
+    average over those states, which is what a choice from the observation alone should be."""
     n_steps = buffer.size * buffer.weights.shape[1]  # a recurrent student's items are (flight, T)
+    n_dir = len(DIRECTIONS)
     losses = []
     for _ in range(cfg.choice_steps):
         flat = torch.randint(0, n_steps, (cfg.choice_batch,), generator=gen).numpy()
         item, t = np.divmod(flat, buffer.weights.shape[1])
         ego, nodes, mask = (torch.from_numpy(buffer.obs[k][item, t]) for k in ("ego", "nodes", "mask"))
-        choice = torch.from_numpy(buffer.labels[item, t, -1]).long()  # the last label column
         w = torch.from_numpy(buffer.weights[item, t])
-        ce = nn.functional.cross_entropy(head(ego, nodes, mask), choice, reduction="none")
-        loss = (w * ce).sum() / w.sum()
+        logits = head(ego, nodes, mask)  # (S, D)
+        if cfg.choice_loss == "regret":
+            regret = torch.from_numpy(buffer.labels[item, t, -4 - n_dir:-4])  # (S, D)
+            per_step = (logits.softmax(-1) * regret).sum(-1)
+        else:
+            choice = torch.from_numpy(buffer.labels[item, t, -1]).long()  # the last label column
+            per_step = nn.functional.cross_entropy(logits, choice, reduction="none")
+        loss = (w * per_step).sum() / w.sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -519,7 +555,7 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
                  f"{row['student_collision']:.3f} on {row['student_episodes']} scenes" if stats is not None
                  else "teacher only")
         memory = f", memory MSE {memory_loss:.4f}" if probe is not None else ""
-        memory += f", choice cross-entropy {choice_loss:.4f}" if "choice_loss" in row else ""
+        memory += f", choice {cfg.choice_loss.replace('_', ' ')} {choice_loss:.4f}" if "choice_loss" in row else ""
         log(f"distill round {r}: beta {beta:.2f}, {flown}; buffer {row['buffer']:,} UAV-steps, weighted MSE {loss:.4f}"
             f"{memory}")
         if r == cfg.rounds - 1:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from flightgnn import controllers
 from flightgnn.cost_to_go import cost_to_go
@@ -98,3 +99,37 @@ def test_dagger_labels_a_students_escape_choice_with_the_guided_teacher():
     np.testing.assert_array_equal(guided, best)
     reactive = ReactiveController().escape_choice(data)  # the observation-only choice in the same states
     assert (guided != reactive).mean() > 0.05, (guided != reactive).mean()
+
+
+def test_regret_labels_and_the_expected_regret_fit():
+    """choice_loss "regret": fly_round puts the regret of every direction under the guided teacher's scores
+    before the escape columns (0 at its choice, in [0, REGRET_CAP_M]); fit_choice lowers the head's expected
+    regret on those states; a teacher without escape_scores, or an unknown loss, is a clear error."""
+    from flightgnn.distill import REGRET_CAP_M, Buffer, escape_regret, fit_choice
+    from flightgnn.reactive import DIRECTIONS
+
+    cfg = DistillConfig(teacher="reactive-guided", rounds=1, choice_loss="regret", choice_steps=25,
+                        choice_batch=256, choice_lr=3e-3)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
+                                    escape_head=True, velocity_gain=8 / 3))
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (data, labels, weights), *_ = fly_round(env, env.reset(seed=5000), actor, GuidedEscapeController(), 1.0,
+                                                cfg, np.random.default_rng(0), 0.99)
+        with pytest.raises(ValueError, match="regret"):
+            fly_round(env, env.reset(seed=5000), actor, ReactiveController(), 1.0, cfg, np.random.default_rng(0), 0.99)
+    d = len(DIRECTIONS)
+    assert labels.shape == (10, 250, 3 + d + 4)
+    regret, choice = labels[..., 3:3 + d], labels[..., -1].astype(int)
+    assert regret.min() >= 0 and regret.max() <= REGRET_CAP_M and regret.max() > 0.5
+    np.testing.assert_array_equal(np.take_along_axis(regret, choice[..., None], -1), 0.0)
+    np.testing.assert_array_equal(escape_regret(np.array([[-1.0, -3.0, -np.inf], [-np.inf] * 3])),
+                                  [[0.0, 2.0, REGRET_CAP_M], [0.0, 0.0, 0.0]])
+    buf = Buffer(capacity=10)
+    buf.add(data, labels, weights)
+    opt = torch.optim.Adam(actor.escape_head.parameters(), lr=cfg.choice_lr)
+    gen = torch.Generator().manual_seed(0)
+    losses = [fit_choice(actor.escape_head, buf, cfg, opt, gen) for _ in range(4)]  # 100 steps in all
+    assert losses[-1] < 0.7 * losses[0], losses
+    with pytest.raises(ValueError, match="choice_loss"):
+        DistillConfig(choice_loss="hinge")

@@ -1,5 +1,6 @@
-"""The learning diagnostics under tools/ (plateau_probe.py, sb3_reference.py): their helpers by hand, and the
-SB3 reference's VecEnv wrapper against the environment it wraps."""
+"""The learning diagnostics under tools/ (plateau_probe.py, sb3_reference.py, the escape-choice probes): their
+helpers by hand, the SB3 reference's VecEnv wrapper against the environment it wraps, and the choice probes
+on an untrained escape head."""
 
 import sys
 from pathlib import Path
@@ -72,3 +73,41 @@ def test_choice_probe_compares_a_students_escape_starts_with_either_teacher(load
         assert 0.0 <= out["agree"] < 1.0 and -1.0 <= out["cosine_mean"] <= 1.0, out
         assert ("regret_mean" in out) == (teacher == "reactive-guided")
     assert out["regret_mean"] > 0.0 and out["regret_median"] >= 0.0, out
+
+
+def _untrained_escape_head(tmp_path):
+    from flightgnn.checkpoint import save_checkpoint
+    from flightgnn.nets import ModelConfig, build_actor
+
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True,
+                      velocity_gain=8 / 3)
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path / "head.pt", {"algo": "ec-informappo", "model": cfg.to_dict(),
+                                                  "actor": build_actor(cfg).state_dict(), "step": 0})
+
+
+def test_choice_oracle_flies_the_student_with_another_chooser(load_tool, tmp_path):
+    """`own` is the student's plain evaluation on the same scenes; handing the choice to the guided teacher
+    changes the flights (an untrained head does not choose as it does)."""
+    from flightgnn.evaluate import run_episodes
+    from flightgnn.metrics import summarize
+    from flightgnn.policy import load_policy
+
+    path = _untrained_escape_head(tmp_path)
+    oracle = load_tool("choice_oracle")
+    own = oracle.fly(path, "own", 2, 5000, num_envs=2)
+    plain = summarize(run_episodes(load_policy(path), "hard", 2, seed=5000, num_envs=2)[0])
+    assert own["avg_reward"] == pytest.approx(plain["avg_reward"]) and own["uav_flights"] == 10
+    guided = oracle.fly(path, "reactive-guided", 2, 5000, num_envs=2)
+    assert guided["avg_reward"] != pytest.approx(own["avg_reward"]), (own, guided)
+    assert guided["not_arrived"] + guided["collided"] <= guided["uav_flights"]
+
+
+def test_choice_fit_compares_both_losses_on_held_out_states(load_tool, tmp_path):
+    """Two batches of two scenes, one held out: each loss gets its rows, regrets are metres >= 0."""
+    fit = load_tool("choice_fit")
+    out = fit.compare(_untrained_escape_head(tmp_path), batches=2, num_envs=2, seed=9000, steps=5, fits=1,
+                      batch=64, lr=1e-3)
+    for key in ("before", "cross_entropy", "regret"):
+        row = out[key] if key == "before" else out[key][-1]
+        assert row["regret_weighted"] >= 0.0 and 0.0 <= row["agree"] <= 1.0 and row["states"] == 10 * 250, row

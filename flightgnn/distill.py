@@ -204,18 +204,18 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
     initialisation and the head's weights on the GRU output start at zero, so the student first acts exactly
     as the loaded actor and learns what memory adds from there. Likewise a student with `progress_steps` or
     `stall_clock` (and `escape_head`) may start from the same GRU actor without them (the weights on their inputs
-    start at zero, a new escape head at its initialisation), one with `escape_extents` from the same escape head
-    without them (zero weights on the new inputs), and one with `velocity_gain` from one without it (the same
-    weights; its head's output is read as a velocity command from then on, which DAgger's first rounds, flown
-    mostly by the teacher, retrain).
+    start at zero, a new escape head at its initialisation), one with `escape_extents` or `escape_memory` from
+    the same escape head without them (zero weights on the new inputs), and one with `velocity_gain` from one
+    without it (the same weights; its head's output is read as a velocity command from then on, which DAgger's
+    first rounds, flown mostly by the teacher, retrain).
     """
     from flightgnn.checkpoint import CheckpointError, actor_from_payload, load_checkpoint, saved_model_config
 
     payload = load_checkpoint(path)
     source_cfg = saved_model_config(payload, str(path))
     want = dataclasses.replace(model_cfg, log_std_init=source_cfg.log_std_init)
-    extents = want.escape_extents
-    want = dataclasses.replace(want, escape_extents=False)  # the variants below without it, then with it
+    extents, recall = want.escape_extents, want.escape_memory
+    want = dataclasses.replace(want, escape_extents=False, escape_memory=False)  # the variants below without them
     allowed = [want, dataclasses.replace(want, memory=0, progress_steps=0, stall_clock=False, escape_head=False,
                                          velocity_gain=0.0)]
     for velocity_gain in {want.velocity_gain, 0.0}:
@@ -228,12 +228,14 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
                     continue  # no such network
                 allowed.append(dataclasses.replace(want, velocity_gain=velocity_gain, progress_steps=progress_steps,
                                                    stall_clock=stall_clock, escape_head=escape_head))
-    if extents:  # a head with the extents' inputs may start from one without them
-        allowed.append(dataclasses.replace(want, escape_extents=True))
+    # a head with the extents' inputs, or the GRU's, may start from one without them (the new inputs come last:
+    # a head with both from one with the extents only, not from one with the GRU's only)
+    for with_extents, with_recall in {(extents, False), (extents, recall)} - {(False, False)}:
+        allowed.append(dataclasses.replace(want, escape_extents=with_extents, escape_memory=with_recall))
     if source_cfg not in allowed:
         raise CheckpointError(f"[distill] init_from {path}: its network {source_cfg} is not this student's {model_cfg} "
                               f"(apart from the GRU: memory, progress_steps, stall_clock, escape_head, "
-                              f"escape_extents, velocity_gain)")
+                              f"escape_extents, escape_memory, velocity_gain)")
     source, meta = actor_from_payload(payload, str(path))
     mine = actor.state_dict()  # tensors sharing the student's parameters: copied into in place
     with torch.no_grad():
@@ -436,8 +438,23 @@ def escape_regret(scores: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(best), np.clip(regret, 0.0, REGRET_CAP_M), 0.0)
 
 
+@torch.no_grad()
+def recalled(actor: nn.Module, buffer: Buffer, chunk: int = 64) -> np.ndarray:
+    """(items, T, memory) float16: the GRU's output of the step before each of a recurrent student's buffer
+    steps (zero at the first), its flights unrolled with the escape directions it chose in them — what an
+    escape head with `escape_memory` reads when it chooses (GraphActor.step)."""
+    out = np.zeros(buffer.weights.shape + (actor.gru.hidden_size,), np.float16)
+    for start in range(0, buffer.size, chunk):
+        idx = np.arange(start, min(start + chunk, buffer.size))
+        o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]).transpose(0, 1) for k in OBSERVATION_KEYS]
+        flown = torch.from_numpy(buffer.labels[idx][..., -4:-1]).transpose(0, 1).unsqueeze(-2)
+        _, y = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)  # (T, S, 1, memory)
+        out[idx, 1:] = y[..., 0, :].transpose(0, 1)[:, :-1].numpy()
+    return out
+
+
 def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
-               gen: torch.Generator) -> float:
+               gen: torch.Generator, recall: np.ndarray | None = None) -> float:
     """`choice_steps` Adam steps of the escape head (nets.RayScorer) on the teacher's choice in the buffer's
     states, over `choice_batch` random UAV-steps each, weighted by their loss weights. The choice is a
     function of the state now, so single steps serve; the head has its own weights (the student's command
@@ -447,7 +464,11 @@ def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     sum_u softmax(scores)_u regret_u, with the regrets the teacher's scores give (escape_regret). Where the
     observation cannot tell which of several directions the teacher prefers, cross-entropy spreads the head
     over them as often as each is best; the expected regret is least at the direction that costs least on
-    average over those states, which is what a choice from the observation alone should be."""
+    average over those states, which is what a choice from the observation alone should be.
+
+    A head with `escape_memory` also reads `recall` (recalled: the GRU's outputs along the buffer's flights)."""
+    if getattr(head, "memory", 0) and recall is None:
+        raise ValueError("fit_choice: this escape head reads the GRU's output (escape_memory): pass recall")
     n_steps = buffer.size * buffer.weights.shape[1]  # a recurrent student's items are (flight, T)
     n_dir = len(DIRECTIONS)
     losses = []
@@ -456,7 +477,8 @@ def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
         item, t = np.divmod(flat, buffer.weights.shape[1])
         ego, nodes, mask = (torch.from_numpy(buffer.obs[k][item, t]) for k in ("ego", "nodes", "mask"))
         w = torch.from_numpy(buffer.weights[item, t])
-        logits = head(ego, nodes, mask)  # (S, D)
+        memory = torch.from_numpy(recall[item, t]).float() if getattr(head, "memory", 0) else None
+        logits = head(ego, nodes, mask, memory)  # (S, D)
         if cfg.choice_loss == "regret":
             regret = torch.from_numpy(buffer.labels[item, t, -4 - n_dir:-4])  # (S, D)
             per_step = (logits.softmax(-1) * regret).sum(-1)
@@ -537,7 +559,9 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         data, stats, returns, store, obs = fly_round(env, obs, actor, teacher, beta, cfg, rng, gamma)
         buffer.add(*data)
         loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
-        choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen) if head is not None else float("nan")
+        choice_loss = float("nan")
+        if head is not None:
+            choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen, recalled(actor, buffer) if head.memory else None)
         if cfg.average_from is not None and r >= cfg.average_from:
             average.update(actor)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,

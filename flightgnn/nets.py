@@ -78,6 +78,8 @@ class ModelConfig:
     # teacher's 26 (reactive.DIRECTIONS) when the clock starts an escape; the state holds it, the GRU and head read it
     escape_extents: bool = False  # (with escape_head) the head also reads each slot's attribute (a box's
     # half-extents: how far a face reaches) and the target's distance, which a privileged teacher's choice depends on
+    escape_memory: bool = False  # (with escape_head) the head also reads the GRU's output of the step before: what
+    # the UAV has seen and done on its way, where the observation now shows only the nearest slots
     velocity_gain: float = 0.0  # > 0 (graph actors): the head gives a velocity command v_c = vel_scale * tanh(.)
     # and the action is the tracking law clip(v_c / vel_scale + velocity_gain * (v_c - v)) — drag compensation
     # plus a proportional term, velocity_gain = g / a_max (the reactive controller's: 8 / 3); see GraphActor
@@ -115,6 +117,8 @@ class ModelConfig:
                              "a velocity command to fly it: it needs stall_clock = true and velocity_gain > 0")
         if self.escape_extents and not self.escape_head:
             raise ValueError("escape_extents widens the escape head's inputs: it needs escape_head = true")
+        if self.escape_memory and not self.escape_head:
+            raise ValueError("escape_memory widens the escape head's inputs: it needs escape_head = true")
         if self.velocity_gain < 0 or (self.velocity_gain and self.algo not in ("ec-informappo", "informappo")):
             raise ValueError(f"velocity_gain must be >= 0 and is for the MAPPO graph actors (ec-informappo, "
                              f"informappo), got {self.velocity_gain!r} for {self.algo}")
@@ -352,17 +356,24 @@ class RayScorer(nn.Module):
     to all. (An MLP on the encoder's output and the clock, tried first, agreed with the teacher's choice on
     35 % of its escapes: README.) With `extents`, each slot also brings its attribute (a box's half-extents)
     and each direction the target's distance; those inputs come last, so a head without them loads into
-    this one with zero weights on them."""
+    this one with zero weights on them. With `memory` (the GRU's width) every direction's score also reads
+    RECALL features of the GRU's output, forward(..., recall (..., N, memory)); they come last too."""
 
-    def __init__(self, width: int, pos_scale_m: float, vel_scale_m_s: float, extents: bool = False):
+    RECALL = 8  # features of the GRU's output beside each direction's own
+
+    def __init__(self, width: int, pos_scale_m: float, vel_scale_m_s: float, extents: bool = False,
+                 memory: int = 0):
         super().__init__()
-        self.pos_scale, self.vel_scale, self.extents = pos_scale_m, vel_scale_m_s, extents
+        self.pos_scale, self.vel_scale, self.extents, self.memory = pos_scale_m, vel_scale_m_s, extents, memory
         self.register_buffer("directions", torch.tensor(DIRECTIONS, dtype=torch.float32), persistent=False)
         # per slot: along, across, type (4) [, attribute (3)]; per direction: seen, the cosines, v·u [, distance]
+        # [, recall]
         self.pair = nn.Sequential(nn.Linear(2 + 4 + 3 * extents, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
-        self.score = nn.Sequential(nn.Linear(width + 3 + extents, width), nn.ReLU(), nn.Linear(width, 1))
+        self.recall = nn.Linear(memory, self.RECALL) if memory else None
+        self.score = nn.Sequential(nn.Linear(width + 3 + extents + (self.RECALL if memory else 0), width), nn.ReLU(),
+                                   nn.Linear(width, 1))
 
-    def forward(self, ego, nodes, mask) -> torch.Tensor:
+    def forward(self, ego, nodes, mask, recall: torch.Tensor | None = None) -> torch.Tensor:
         p = nodes[..., 4:7] / self.pos_scale  # (..., N, K, 3) the slots' offsets
         along = torch.einsum("...kc,dc->...dk", p, self.directions)  # (..., N, D, K)
         across = (p.pow(2).sum(-1).unsqueeze(-2) - along.pow(2)).clamp(min=1e-12).sqrt()
@@ -381,6 +392,10 @@ class RayScorer(nn.Module):
         if self.extents:
             distance = (goal.norm(dim=-1, keepdim=True) / self.pos_scale).unsqueeze(-2).expand(goal_cos.shape + (1,))
             per_direction.append(distance)
+        if self.memory:
+            if recall is None:
+                raise ValueError("this escape head reads the GRU's output (escape_memory): pass recall")
+            per_direction.append(self.recall(recall).unsqueeze(-2).expand(goal_cos.shape + (self.RECALL,)))
         return self.score(torch.cat(per_direction, dim=-1)).squeeze(-1)
 
 
@@ -406,7 +421,8 @@ class GraphActor(nn.Module):
     best-scored direction is latched in the state, and the GRU and the head read it (times "escaping")
     for the escape's 20 steps. The teacher's escape direction is an argmax over these directions, so a
     squared-error fit of the command averages the ways out where their scores are close; a choice does
-    not. Training (unroll with escape_dirs) feeds the directions chosen in flight (distill.fit_actor).
+    not. Training (unroll with escape_dirs) feeds the directions chosen in flight (distill.fit_actor). With
+    `escape_memory` the head also reads the GRU's output of the step before (RayScorer's recall).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -421,7 +437,8 @@ class GraphActor(nn.Module):
         self.recurrent = cfg.memory > 0
         # inputs beside x: progress | clock features | latched direction x escaping
         extra = (1 if cfg.progress_steps else 0) + (StallClock.FEATURES if cfg.stall_clock else 0) + latch_width
-        self.escape_head = (RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s, extents=cfg.escape_extents)
+        self.escape_head = (RayScorer(32, cfg.pos_scale_m, cfg.vel_scale_m_s, extents=cfg.escape_extents,
+                                      memory=cfg.memory if cfg.escape_memory else 0)
                             if cfg.escape_head else None)
         self.gru = nn.GRU(self.encoder.out_dim + extra, cfg.memory) if self.recurrent else None
         self.head = _mlp(self.encoder.out_dim + cfg.memory + extra, cfg.hidden, ACTION_DIM, out_gain=0.01)
@@ -495,7 +512,8 @@ class GraphActor(nn.Module):
             extra.append(features)
             rest.append(clock)
             if self.escape_head is not None:
-                chosen = self.escape_head.directions[self.escape_head(ego, nodes, mask).argmax(dim=-1)]  # (..., N, 3)
+                recall = h_gru if self.escape_head.memory else None  # the GRU's output of the step before
+                chosen = self.escape_head.directions[self.escape_head(ego, nodes, mask, recall).argmax(dim=-1)]  # (..., N, 3)
                 latched = torch.where(self.clock.started(features, clock), chosen, latched)
                 extra.append(latched * features[..., :1])
                 rest.append(latched)
@@ -511,7 +529,12 @@ class GraphActor(nn.Module):
         (means, the GRU's outputs (T, ..., N, memory)); command: the head's outputs instead of the actions
         (with velocity_gain, the velocity commands over vel_scale). With escape_head, the direction read
         during an escape is the actor's own latched choice, as in step(), or, given escape_dirs (T, ..., N, 3),
-        those (the directions flown, times escaping)."""
+        those (the directions flown, times escaping). A head that reads the GRU (escape_memory) chooses step by
+        step, so without escape_dirs its actor is unrolled through step()."""
+        if escape_dirs is None and self.escape_head is not None and self.escape_head.memory:
+            if command:
+                raise ValueError("unroll(command=True) of an escape head that reads the GRU needs escape_dirs")
+            return self._unroll_by_steps(ego, nodes, edges, mask, with_memory)
         x = self.encoder(ego, nodes, edges, mask)  # (T, ..., N, d)
         lead, m = x.shape[:-1], self.gru.hidden_size
         extra = []
@@ -545,6 +568,16 @@ class GraphActor(nn.Module):
         if not command:
             means = self.action_of(means, ego)
         return (means, y) if with_memory else means
+
+    def _unroll_by_steps(self, ego, nodes, edges, mask, with_memory: bool):
+        h = self.initial_state(*ego.shape[1:-1])
+        means, outputs = [], []
+        for t in range(ego.shape[0]):
+            mean, h = self.step(ego[t], nodes[t], edges[t], mask[t], h)
+            means.append(mean)
+            outputs.append(h[..., :self.gru.hidden_size])
+        means = torch.stack(means)
+        return (means, torch.stack(outputs)) if with_memory else means
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
         """The deterministic action in [-1, 1] (feed-forward actors)."""

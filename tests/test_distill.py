@@ -305,7 +305,8 @@ def test_a_student_with_memory_starts_as_the_feed_forward_actor_it_is_initialise
 
 def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialised_from(tmp_path):
     """init_from a GRU actor into the same actor with progress_steps, the stall clock and/or the escape head
-    (or an escape head into one that also reads the extents): the weights on their inputs start at zero, so over a flight the student acts exactly as the loaded actor."""
+    (or an escape head into one that also reads the extents or the GRU): the weights on their inputs start at
+    zero, so over a flight the student acts exactly as the loaded actor."""
     from flightgnn.checkpoint import CheckpointError, save_checkpoint
     from flightgnn.distill import init_student
 
@@ -316,7 +317,11 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
                               (gru_cfg, {"progress_steps": 10, "stall_clock": True}),
                               (dataclasses.replace(gru_cfg, velocity_gain=8 / 3), {"stall_clock": True, "escape_head": True}),
                               (dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True),
-                               {"escape_extents": True})):
+                               {"escape_extents": True}),
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True),
+                               {"escape_memory": True}),
+                              (dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True,
+                                                   escape_extents=True), {"escape_memory": True})):
         torch.manual_seed(0)
         gru = build_actor(source_cfg)
         torch.nn.init.normal_(gru.head[2].weight, std=1.0)
@@ -328,13 +333,19 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
         with torch.no_grad():
             want = gru.unroll(*obs)
             assert want.abs().max() > 0.3
-            torch.testing.assert_close(student.unroll(*obs), want, atol=1e-6, rtol=0)
+            torch.testing.assert_close(student.unroll(*obs), want, atol=1e-5, rtol=0)  # a GRU-reading head: step by step
     clock_cfg = dataclasses.replace(gru_cfg, stall_clock=True)  # its clock columns would land on the progress input
     clock_path = save_checkpoint(tmp_path / "clock.pt", {"algo": "ec-informappo", "model": clock_cfg.to_dict(),
                                                          "actor": build_actor(clock_cfg).state_dict(), "step": 1})
     both = dataclasses.replace(clock_cfg, progress_steps=10)
     with pytest.raises(CheckpointError, match="is not this student's"):
         init_student(build_actor(both), both, clock_path)
+    recall_cfg = dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True, escape_memory=True)
+    recall_path = save_checkpoint(tmp_path / "recall.pt", {"algo": "ec-informappo", "model": recall_cfg.to_dict(),
+                                                           "actor": build_actor(recall_cfg).state_dict(), "step": 1})
+    wider = dataclasses.replace(recall_cfg, escape_extents=True)  # the GRU's columns would land on the extents'
+    with pytest.raises(CheckpointError, match="is not this student's"):
+        init_student(build_actor(wider), wider, recall_path)
 
 
 def test_states_on_the_teachers_stall_escape_weigh_more():
@@ -648,3 +659,33 @@ def test_action_weight_adds_the_mse_of_the_actions_the_law_makes_of_both_command
     assert losses[2.0] == pytest.approx(float((w * (cmd_err + 2.0 * act_err)).sum() / w.sum()), rel=1e-5)
     with pytest.raises(ValueError, match="action_weight"):
         DistillConfig(action_weight=-1.0)
+
+
+def test_an_escape_head_that_reads_the_gru_is_fitted_on_the_outputs_of_the_flights_flown():
+    """escape_memory: recalled() gives every buffer step the GRU's output of the step before, as the flight
+    was flown (zero at the first step); fit_choice refuses to fit such a head without it, and with it the
+    cross-entropy falls."""
+    from flightgnn.distill import _UAV_AXIS, recalled
+    from flightgnn.observation import OBSERVATION_KEYS
+
+    cfg = DistillConfig(rounds=1, choice_steps=25, choice_batch=256, choice_lr=3e-3)
+    torch.manual_seed(0)
+    actor = build_actor(ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True,
+                                    escape_head=True, escape_memory=True, velocity_gain=8 / 3))
+    with BatchedEnv("hard", num_envs=2, nthread=1) as env:
+        (data, labels, weights), *_ = fly_round(env, env.reset(seed=1_000_003), actor, ReactiveController(), 0.0,
+                                                cfg, np.random.default_rng(1), 0.99)
+    buf = Buffer(capacity=10)
+    buf.add(data, labels, weights)
+    recall = recalled(actor, buf, chunk=4)
+    assert recall.shape == (10, 250, 16) and np.all(recall[:, 0] == 0) and np.abs(recall).max() > 0.05
+    o = [torch.from_numpy(data[k][:1]).unsqueeze(_UAV_AXIS[k]).transpose(0, 1) for k in OBSERVATION_KEYS]
+    with torch.no_grad():
+        _, y = actor.unroll(*o, with_memory=True)  # the student's own choices: the directions it flew
+    np.testing.assert_allclose(recall[0, 1:], y[:-1, 0, 0].numpy(), atol=2e-3)  # float16
+    opt = torch.optim.Adam(actor.escape_head.parameters(), lr=cfg.choice_lr)
+    gen = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="recall"):
+        fit_choice(actor.escape_head, buf, cfg, opt, gen)
+    losses = [fit_choice(actor.escape_head, buf, cfg, opt, gen, recall) for _ in range(4)]
+    assert losses[-1] < 0.7 * losses[0], losses

@@ -400,3 +400,38 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
         ModelConfig(memory=16, escape_head=True)
     with pytest.raises(ValueError, match="escape_extents"):
         ModelConfig(memory=16, stall_clock=True, velocity_gain=8 / 3, escape_extents=True)
+
+
+def test_an_escape_head_that_reads_the_gru_chooses_from_its_output_of_the_step_before():
+    """escape_memory: the head's scores depend on the recall it is given; step() hands it the GRU's output
+    of the step before, so unroll() (through step) and a replay of the steps agree, and a choice made with
+    the recall zeroed differs; unroll(command=True) without the directions flown is refused."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True,
+                      escape_memory=True, velocity_gain=8 / 3)
+    actor = build_actor(cfg)
+    head = actor.escape_head
+    assert head.memory == 16 and head.score[0].in_features == 32 + 3 + head.RECALL
+    t, b, n = 45, 2, 5
+    ego, nodes, edges, mask = _random_sequence(t, b, n)
+    still = ego[:1].expand(t, b, n, 6).contiguous()  # no progress: escapes start on steps 10 and 39
+    with torch.no_grad():
+        torch.nn.init.normal_(head.recall.weight, std=3.0)
+        means, outputs = actor.unroll(still, nodes, edges, mask, with_memory=True)
+        h = actor.initial_state(b, n)
+        for i in range(40):
+            before = h[..., :16]
+            m, h = actor.step(still[i], nodes[i], edges[i], mask[i], h)
+            torch.testing.assert_close(m, means[i], atol=1e-6, rtol=0)
+        # the choice latched on step 39 is the argmax of the head's scores with the GRU's output of step 38
+        scores = head(still[39], nodes[39], mask[39], before)
+        torch.testing.assert_close(h[..., -3:], head.directions[scores.argmax(-1)])
+        blind = head(still[39], nodes[39], mask[39], torch.zeros_like(before))
+        assert (blind.argmax(-1) != scores.argmax(-1)).any()
+        torch.testing.assert_close(outputs[38], before)
+    with pytest.raises(ValueError, match="escape_dirs"):
+        actor.unroll(still, nodes, edges, mask, command=True)
+    with pytest.raises(ValueError, match="recall"):
+        head(still[0], nodes[0], mask[0])
+    with pytest.raises(ValueError, match="escape_memory"):
+        ModelConfig(memory=16, stall_clock=True, velocity_gain=8 / 3, escape_memory=True)

@@ -52,6 +52,8 @@ def compare(checkpoint: Path, batches: int, num_envs: int, seed: int, steps: int
     actor, _ = actor_from_payload(load_checkpoint(checkpoint), str(checkpoint))
     if getattr(actor, "escape_head", None) is None:
         raise SystemExit(f"{checkpoint}: its actor has no escape head ([model] escape_head)")
+    if actor.escape_head.memory:
+        raise SystemExit(f"{checkpoint}: its escape head reads the GRU (escape_memory), which this comparison does not")
     if batches < 2:
         raise SystemExit("--batches must be >= 2: the last one is held out")
     cfg = DistillConfig(teacher="reactive-guided", choice_loss="regret", choice_steps=steps, choice_batch=batch,

@@ -37,10 +37,10 @@ class GivenScores(nn.Module):
 
     def __init__(self, directions: torch.Tensor):
         super().__init__()
-        self.directions = directions
+        self.directions, self.memory = directions, 0  # reads no GRU output
         self.scores: np.ndarray | None = None  # (B, N, D)
 
-    def forward(self, ego, nodes, mask) -> torch.Tensor:
+    def forward(self, ego, nodes, mask, recall=None) -> torch.Tensor:
         return torch.from_numpy(self.scores).float().reshape(ego.shape[:-1] + (len(DIRECTIONS),))
 
 

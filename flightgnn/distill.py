@@ -29,9 +29,9 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    (nets.ModelConfig `escape_head`) learns two things apart: the head (its own weights) is fitted by
    cross-entropy to the direction the teacher's escape would take in every state (fit_choice,
    reactive.ReactiveController.escape_choice) — or, with `choice_loss = "regret"` and a teacher that scores
-   every direction (reactive-guided), by the expected regret of its choice — and during an escape the student is unrolled with the
-   direction it chose in flight and taught the teacher's command for an escape that way (escape_command):
-   how to fly the escape it chose, which stays safe where the choice is poor.
+   every direction (reactive-guided), by the expected regret of its choice — and during an escape the
+   student is unrolled with the direction it chose in flight and taught the teacher's command for an escape
+   that way (escape_command): how to fly the escape it chose, which stays safe where the choice is poor.
 Why memory: the reactive teacher escapes stalls with per-UAV memory (no progress for ~30 steps -> a
 committed detour); a feed-forward student cannot represent that and plateaus at ~88 % on hard, in stalls.
 Every flight is environment steps: the trainer adds them to its budget. After the last round the critic is
@@ -62,7 +62,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 TEACHERS = tuple(c for c in controllers.CONTROLLERS if c not in ("greedy", "hover"))  # those that avoid obstacles
 MEMORY_FEATURES = 5  # the width of a teacher's `memory_features` (reactive.ReactiveController.memory_features)
 CHOICE_LOSSES = ("cross_entropy", "regret")  # how fit_choice fits the escape head
-REGRET_CAP_M = 2 * CRAMPED_PENALTY  # a regret label is at most this (a direction into a box, off the field)
+REGRET_CAP_M = 2 * CRAMPED_PENALTY  # regret labels are capped at this (also a direction into a box, off the field)
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,9 @@ class DistillConfig:
             raise ValueError(f"distill: choice_loss must be one of {list(CHOICE_LOSSES)}, got {self.choice_loss!r}")
         if not 0.0 <= self.takeover <= 1.0:
             raise ValueError(f"distill: takeover must be in [0, 1], got {self.takeover}")
+        if self.choice_loss == "regret" and self.teacher != "reactive-guided":
+            raise ValueError(f"distill: choice_loss 'regret' needs a teacher that scores every escape direction "
+                             f"(reactive-guided), got {self.teacher!r}")
         if self.takeover > 0 and not self.teacher.startswith("reactive"):
             raise ValueError(f"distill: takeover needs a teacher with stall escapes (reactive), got {self.teacher!r}")
         if not 0 < self.target_clip < 1:
@@ -390,7 +393,7 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     latch does not depend on weights that have moved since); the head itself is fitted by fit_choice."""
     recurrent = getattr(actor, "recurrent", False)
     choosing = getattr(actor, "escape_head", None) is not None
-    n_memory = MEMORY_FEATURES if probe is not None else 0  # label columns: action | memory | escape (4)
+    n_memory = MEMORY_FEATURES if probe is not None else 0  # label columns: action | memory | [regret] | escape (4)
     per_item = buffer.labels.shape[1] if recurrent else 1  # UAV-steps in one item
     batch = max(1, cfg.minibatch // per_item)
     for _ in range(cfg.epochs):
@@ -455,16 +458,16 @@ def recalled(actor: nn.Module, buffer: Buffer, chunk: int = 64) -> np.ndarray:
 
 def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.optim.Optimizer,
                gen: torch.Generator, recall: np.ndarray | None = None) -> float:
-    """`choice_steps` Adam steps of the escape head (nets.RayScorer) on the teacher's choice in the buffer's
-    states, over `choice_batch` random UAV-steps each, weighted by their loss weights. The choice is a
-    function of the state now, so single steps serve; the head has its own weights (the student's command
-    does not depend on them through a gradient). Returns the mean of the last 50 steps.
+    """`choice_steps` Adam steps of the escape head (nets.RayScorer) on the teacher's choice in the buffer's states,
+    over `choice_batch` random UAV-steps each, weighted by their loss weights. The choice is a function of the state
+    now (and of the recall), so single steps serve; the head has its own weights (the student's command does not
+    depend on them through a gradient). Returns the mean of the last 50 steps.
 
-    `choice_loss` "cross_entropy": to the teacher's best direction. "regret": the expected regret
-    sum_u softmax(scores)_u regret_u, with the regrets the teacher's scores give (escape_regret). Where the
-    observation cannot tell which of several directions the teacher prefers, cross-entropy spreads the head
-    over them as often as each is best; the expected regret is least at the direction that costs least on
-    average over those states, which is what a choice from the observation alone should be.
+    `choice_loss` "cross_entropy": to the teacher's best direction. "regret": the expected regret sum_u
+    softmax(scores)_u regret_u, with the regrets the teacher's scores give (escape_regret). Where the observation
+    cannot tell which of several directions the teacher prefers, cross-entropy spreads the head over them as often
+    as each is best; the expected regret is least at the direction that costs least on average over those states.
+    (Measured on hard: it lowers the regret, and not the UAVs lost: README.)
 
     A head with `escape_memory` also reads `recall` (recalled: the GRU's outputs along the buffer's flights)."""
     if getattr(head, "memory", 0) and recall is None:
@@ -560,8 +563,9 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
         buffer.add(*data)
         loss, memory_loss = fit_actor(actor, buffer, cfg, opt, gen, probe)
         choice_loss = float("nan")
-        if head is not None:
-            choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen, recalled(actor, buffer) if head.memory else None)
+        if head is not None and cfg.choice_steps:
+            recall = recalled(actor, buffer) if head.memory else None
+            choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen, recall)
         if cfg.average_from is not None and r >= cfg.average_from:
             average.update(actor)
         row = {"round": r, "beta": beta, "env_steps": round_steps, "buffer": buffer.size * steps_per_item,
@@ -586,6 +590,9 @@ def distill(env: BatchedEnv, obs: dict[str, np.ndarray], actor: nn.Module, criti
             if cfg.average_from is not None:
                 average.copy_to(actor)
                 log(f"distill: the policy is the mean of the student's weights over its last {average.count} rounds")
+                if head is not None and head.memory and cfg.choice_steps:  # its inputs are the mean GRU's now
+                    choice_loss = fit_choice(head, buffer, cfg, choice_opt, gen, recalled(actor, buffer))
+                    log(f"distill: the escape head refitted on the mean GRU's outputs, choice {choice_loss:.4f}")
             finish(actor, critic, value_norm, cfg, store, returns, gen, log)
         if on_round is not None:
             on_round(r, round_steps, obs, row)

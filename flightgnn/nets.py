@@ -348,16 +348,16 @@ class StallClock:
 
 
 class RayScorer(nn.Module):
-    """Scores the 26 escape directions u (reactive.DIRECTIONS) from what is seen along each: every observed
-    slot j as (p_j·u, |p_j × u|) over the sensing radius with its type, through a shared MLP and a max over
-    the slots; then with the goal's and the own velocity's cosines with u and v·u over the terminal speed,
-    a shared MLP gives u's score. (ego, nodes, mask) -> (..., N, 26): a function of the observation now, as
-    the teacher's choice is. The same weights score every direction, so what is learned about one applies
-    to all. (An MLP on the encoder's output and the clock, tried first, agreed with the teacher's choice on
-    35 % of its escapes: README.) With `extents`, each slot also brings its attribute (a box's half-extents)
-    and each direction the target's distance; those inputs come last, so a head without them loads into
-    this one with zero weights on them. With `memory` (the GRU's width) every direction's score also reads
-    RECALL features of the GRU's output, forward(..., recall (..., N, memory)); they come last too."""
+    """Scores the 26 escape directions u (reactive.DIRECTIONS) from what is seen along each: every observed slot j
+    as (p_j·u, |p_j × u|) over the sensing radius with its type, through a shared MLP and a max over the slots; then
+    with the goal's and the own velocity's cosines with u and v·u over the terminal speed, a shared MLP gives u's
+    score. (ego, nodes, mask) -> (..., N, 26): a function of the observation now, as the teacher's choice is (with
+    `memory`, also of the recall). The same weights score every direction, so what is learned about one applies to
+    all. (An MLP on the encoder's output and the clock, tried first, agreed with the teacher's choice on 35 % of its
+    escapes: README.) With `extents`, each slot also brings its attribute (a box's half-extents) and each direction
+    the target's distance; those inputs come last, so a head without them loads into this one with zero weights on
+    them. With `memory` (the GRU's width) every direction's score also reads RECALL features of the GRU's output,
+    forward(..., recall (..., N, memory)); they come last too."""
 
     RECALL = 8  # features of the GRU's output beside each direction's own
 
@@ -513,7 +513,8 @@ class GraphActor(nn.Module):
             rest.append(clock)
             if self.escape_head is not None:
                 recall = h_gru if self.escape_head.memory else None  # the GRU's output of the step before
-                chosen = self.escape_head.directions[self.escape_head(ego, nodes, mask, recall).argmax(dim=-1)]  # (..., N, 3)
+                scores = self.escape_head(ego, nodes, mask, recall)  # (..., N, 26)
+                chosen = self.escape_head.directions[scores.argmax(dim=-1)]  # (..., N, 3)
                 latched = torch.where(self.clock.started(features, clock), chosen, latched)
                 extra.append(latched * features[..., :1])
                 rest.append(latched)

@@ -311,6 +311,7 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
     from flightgnn.distill import init_student
 
     t, b, n, k = 12, 3, 5, 13
+    torch.manual_seed(1)
     obs = (torch.randn(t, b, n, 6), torch.randn(t, b, n, k, 14), torch.randn(t, b, n, k, 7), torch.rand(t, b, n, k) < 0.6)
     gru_cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16)
     for source_cfg, extra in ((gru_cfg, {"progress_steps": 10}), (gru_cfg, {"stall_clock": True}),
@@ -333,14 +334,20 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
         with torch.no_grad():
             want = gru.unroll(*obs)
             assert want.abs().max() > 0.3
-            torch.testing.assert_close(student.unroll(*obs), want, atol=1e-5, rtol=0)  # a GRU-reading head: step by step
+            torch.testing.assert_close(student.unroll(*obs), want, atol=1e-5, rtol=0)  # step by step: 1e-5
+            if source_cfg.escape_head:  # the head itself: the same scores whatever the new inputs are
+                ego, nodes, _, mask = (x[0] for x in obs)
+                recall = torch.randn(b, n, 16) if student_cfg.escape_memory else None
+                torch.testing.assert_close(student.escape_head(ego, nodes, mask, recall),
+                                           gru.escape_head(ego, nodes, mask), atol=1e-6, rtol=0)
     clock_cfg = dataclasses.replace(gru_cfg, stall_clock=True)  # its clock columns would land on the progress input
     clock_path = save_checkpoint(tmp_path / "clock.pt", {"algo": "ec-informappo", "model": clock_cfg.to_dict(),
                                                          "actor": build_actor(clock_cfg).state_dict(), "step": 1})
     both = dataclasses.replace(clock_cfg, progress_steps=10)
     with pytest.raises(CheckpointError, match="is not this student's"):
         init_student(build_actor(both), both, clock_path)
-    recall_cfg = dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True, escape_memory=True)
+    recall_cfg = dataclasses.replace(gru_cfg, velocity_gain=8 / 3, stall_clock=True, escape_head=True,
+                                     escape_memory=True)
     recall_path = save_checkpoint(tmp_path / "recall.pt", {"algo": "ec-informappo", "model": recall_cfg.to_dict(),
                                                            "actor": build_actor(recall_cfg).state_dict(), "step": 1})
     wider = dataclasses.replace(recall_cfg, escape_extents=True)  # the GRU's columns would land on the extents'

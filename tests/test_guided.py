@@ -133,3 +133,5 @@ def test_regret_labels_and_the_expected_regret_fit():
     assert losses[-1] < 0.7 * losses[0], losses
     with pytest.raises(ValueError, match="choice_loss"):
         DistillConfig(choice_loss="hinge")
+    with pytest.raises(ValueError, match="reactive-guided"):
+        DistillConfig(choice_loss="regret")  # the reactive teacher scores no directions

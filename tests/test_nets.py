@@ -403,9 +403,10 @@ def test_the_escape_head_latches_its_choice_when_the_clock_starts_an_escape():
 
 
 def test_an_escape_head_that_reads_the_gru_chooses_from_its_output_of_the_step_before():
-    """escape_memory: the head's scores depend on the recall it is given; step() hands it the GRU's output
-    of the step before, so unroll() (through step) and a replay of the steps agree, and a choice made with
-    the recall zeroed differs; unroll(command=True) without the directions flown is refused."""
+    """escape_memory: step() hands the head the GRU's output of the step before, and the choice it latches
+    is the argmax of the head's scores on it (one made with the recall zeroed differs); unroll() given the
+    directions flown (as distill.recalled unrolls the buffer) gives step()'s GRU outputs and actions;
+    unroll(command=True) without the directions flown is refused."""
     torch.manual_seed(0)
     cfg = ModelConfig(hidden=32, entity_mlp=32, head_ego=True, memory=16, stall_clock=True, escape_head=True,
                       escape_memory=True, velocity_gain=8 / 3)
@@ -417,18 +418,25 @@ def test_an_escape_head_that_reads_the_gru_chooses_from_its_output_of_the_step_b
     still = ego[:1].expand(t, b, n, 6).contiguous()  # no progress: escapes start on steps 10 and 39
     with torch.no_grad():
         torch.nn.init.normal_(head.recall.weight, std=3.0)
-        means, outputs = actor.unroll(still, nodes, edges, mask, with_memory=True)
-        h = actor.initial_state(b, n)
-        for i in range(40):
+        h, clock = actor.initial_state(b, n), torch.zeros(b, n, 4)
+        means, outputs, flown = [], [], []
+        for i in range(t):
             before = h[..., :16]
             m, h = actor.step(still[i], nodes[i], edges[i], mask[i], h)
-            torch.testing.assert_close(m, means[i], atol=1e-6, rtol=0)
-        # the choice latched on step 39 is the argmax of the head's scores with the GRU's output of step 38
-        scores = head(still[39], nodes[39], mask[39], before)
-        torch.testing.assert_close(h[..., -3:], head.directions[scores.argmax(-1)])
-        blind = head(still[39], nodes[39], mask[39], torch.zeros_like(before))
-        assert (blind.argmax(-1) != scores.argmax(-1)).any()
-        torch.testing.assert_close(outputs[38], before)
+            features, clock = actor.clock(still[i, ..., :3].norm(dim=-1, keepdim=True), clock)
+            means.append(m)
+            outputs.append(h[..., :16])
+            flown.append(h[..., -3:] * features[..., :1])  # the latched direction x escaping, as DAgger labels it
+            if i == 39:  # an escape starts: the choice is the argmax of the scores on the GRU's output of step 38
+                scores = head(still[i], nodes[i], mask[i], before)
+                torch.testing.assert_close(h[..., -3:], head.directions[scores.argmax(-1)])
+                blind = head(still[i], nodes[i], mask[i], torch.zeros_like(before))
+                assert (blind.argmax(-1) != scores.argmax(-1)).any()
+        flown = torch.stack(flown)
+        assert flown[10:30].abs().sum() > 0 and torch.all(flown[:10] == 0)
+        unrolled, y = actor.unroll(still, nodes, edges, mask, with_memory=True, escape_dirs=flown)
+    torch.testing.assert_close(y, torch.stack(outputs), atol=1e-6, rtol=0)
+    torch.testing.assert_close(unrolled, torch.stack(means), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="escape_dirs"):
         actor.unroll(still, nodes, edges, mask, command=True)
     with pytest.raises(ValueError, match="recall"):

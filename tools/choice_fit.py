@@ -9,7 +9,8 @@ metres of cost-to-go: what the choice costs against the teacher's best), weighte
 states, unweighted, and on the states where the student was on an escape, and how often it agrees with the
 teacher's best direction.
 
-    python tools/choice_fit.py models/policies/ec_informappo_distilled.pt --json results/experiments/distill_guided_regret/choice_fit.json
+    python tools/choice_fit.py models/policies/ec_informappo_distilled.pt \
+        --json results/experiments/distill_guided_regret/choice_fit.json
 
 Scene seeds 9000 + k by default, away from the validation scenes (5000 + k) and the evaluation seeds.
 """
@@ -43,12 +44,15 @@ def held_out_regret(head: torch.nn.Module, data: tuple) -> dict:
     regret = labels[:, -4 - d:-4][np.arange(len(pick)), pick]
     escaping = np.linalg.norm(labels[:, -4:-1], axis=-1) > 0.5  # the student's latched direction, times escaping
     return {"regret_weighted": float((w * regret).sum() / w.sum()), "regret": float(regret.mean()),
-            "regret_escaping": float(regret[escaping].mean()), "agree": float((pick == labels[:, -1]).mean()),
+            "regret_escaping": float(regret[escaping].mean()) if escaping.any() else None,
+            "agree": float((pick == labels[:, -1]).mean()),
             "states": int(len(pick)), "escaping_states": int(escaping.sum())}
 
 
 def compare(checkpoint: Path, batches: int, num_envs: int, seed: int, steps: int, fits: int,
             batch: int, lr: float) -> dict:
+    """Fly and label `batches` x `num_envs` scenes, fit a copy of the head with each loss on all but the last
+    batch, and measure every `steps` steps on the last (see the module docstring)."""
     actor, _ = actor_from_payload(load_checkpoint(checkpoint), str(checkpoint))
     if getattr(actor, "escape_head", None) is None:
         raise SystemExit(f"{checkpoint}: its actor has no escape head ([model] escape_head)")

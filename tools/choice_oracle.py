@@ -45,11 +45,14 @@ class GivenScores(nn.Module):
 
 
 def fly(checkpoint: Path, chooser: str, episodes: int, seed: int, num_envs: int = 50) -> dict:
+    """The student's metrics on `episodes` hard scenes from `seed` with `chooser` choosing its escapes."""
+    if episodes % num_envs:
+        raise SystemExit(f"--episodes {episodes} must be a multiple of the {num_envs} scenes flown at once")
     stats = []
     with BatchedEnv("hard", num_envs=num_envs) as env:
         for start in range(seed, seed + episodes, num_envs):
             obs = env.reset(seed=start)
-            policy = load_policy(checkpoint)
+            policy = load_policy(checkpoint)  # afresh each batch: its escape head may be replaced below
             if getattr(policy.actor, "escape_head", None) is None:
                 raise SystemExit(f"{checkpoint}: its actor has no escape head ([model] escape_head)")
             policy.reset(num_envs)
@@ -62,7 +65,7 @@ def fly(checkpoint: Path, chooser: str, episodes: int, seed: int, num_envs: int 
                     teacher.bind(env)
             for _ in range(env.world.time.episode_steps):
                 if chooser == "reactive-guided":
-                    given.scores = np.nan_to_num(teacher.escape_scores(obs), neginf=-1e9)
+                    given.scores = np.nan_to_num(teacher.escape_scores(obs), nan=-1e9, neginf=-1e9)
                 elif chooser == "reactive":
                     given.scores = np.eye(len(DIRECTIONS))[teacher.escape_choice(obs)]
                 obs, _, _, info = env.step(policy(obs))

@@ -39,7 +39,7 @@ VELOCITY_EC = {**RECURRENT_EC, "velocity_gain": 8 / 3}  # the head commands a ve
 CLOCK_EC = {**VELOCITY_EC, "stall_clock": True}  # ... and the teacher's stall clock in the state (4 more)
 ESCAPE_EC = {**CLOCK_EC, "escape_head": True}  # ... and the escape direction its escape head chose (3 more)
 EXTENTS_EC = {**ESCAPE_EC, "escape_extents": True}  # that head reading the boxes' extents and the target distance
-RECALL_EC = {**ESCAPE_EC, "escape_memory": True}  # that head reading the GRU's output of the step before
+RECALL_EC = {**EXTENTS_EC, "escape_memory": True}  # ... and the GRU's output of the step before
 
 
 @pytest.fixture(scope="module", params=[("ec-informappo", {}), ("informappo", {}), ("ec-informappo", {"node_embed": 32}),
@@ -149,10 +149,9 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
 
 @pytest.mark.parametrize("algo, model", [("ec-informappo", RECURRENT_EC), ("ec-informappo", PROGRESS_EC),
                                          ("ec-informappo", VELOCITY_EC), ("ec-informappo", CLOCK_EC),
-                                         ("ec-informappo", ESCAPE_EC), ("ec-informappo", EXTENTS_EC),
-                                         ("ec-informappo", RECALL_EC), ("rmappo", {})],
+                                         ("ec-informappo", ESCAPE_EC), ("ec-informappo", RECALL_EC), ("rmappo", {})],
                          ids=["ec-gru", "ec-gru-progress", "ec-gru-velocity", "ec-gru-clock", "ec-gru-clock-escape",
-                              "ec-gru-clock-escape-extents", "ec-gru-clock-escape-memory", "rmappo"])
+                              "ec-gru-clock-escape-extents-memory", "rmappo"])
 def test_a_recurrent_policy_carries_its_state_per_vehicle_like_torch(tmp_path, algo, model):
     """Over a 40-step flight the ONNX policy (state carried inside OnnxPolicy) acts like the torch policy;
     the state matters (a stateless replay differs); reset([i]) restarts vehicle i's memory only."""

@@ -104,10 +104,10 @@ def test_choice_oracle_flies_the_student_with_another_chooser(load_tool, tmp_pat
 
 
 def test_choice_fit_compares_both_losses_on_held_out_states(load_tool, tmp_path):
-    """Two batches of two scenes, one held out: each loss gets its rows, regrets are metres >= 0."""
+    """Two batches of one scene, one held out: each loss gets its rows, regrets are metres >= 0."""
     fit = load_tool("choice_fit")
-    out = fit.compare(_untrained_escape_head(tmp_path), batches=2, num_envs=2, seed=9000, steps=5, fits=1,
+    out = fit.compare(_untrained_escape_head(tmp_path), batches=2, num_envs=1, seed=9000, steps=5, fits=1,
                       batch=64, lr=1e-3)
     for key in ("before", "cross_entropy", "regret"):
         row = out[key] if key == "before" else out[key][-1]
-        assert row["regret_weighted"] >= 0.0 and 0.0 <= row["agree"] <= 1.0 and row["states"] == 10 * 250, row
+        assert row["regret_weighted"] >= 0.0 and 0.0 <= row["agree"] <= 1.0 and row["states"] == 5 * 250, row

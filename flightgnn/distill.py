@@ -401,21 +401,17 @@ def fit_actor(actor: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
         loss_sum, memory_sum, count = 0.0, 0.0, 0
         for start in range(0, buffer.size, batch):
             idx = np.sort(perm[start:start + batch])
-            # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
-            o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]) for k in OBSERVATION_KEYS]
             labels = torch.from_numpy(buffer.labels[idx])
             target = labels[..., :3].clamp(-cfg.target_clip, cfg.target_clip)
             w = torch.from_numpy(buffer.weights[idx])
-            if recurrent:  # items (S, T, ...) -> time-major (T, S, 1, ...)
-                o = [x.transpose(0, 1) for x in o]
-                flown = labels[..., -4:-1].transpose(0, 1).unsqueeze(-2) if choosing else None
-                pred, memory = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)
-                pred, memory = pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)  # (S, T, .)
-            else:
-                pred = actor.mean(*o)[:, 0]
+            if recurrent:
+                pred, memory = unroll_flights(actor, buffer, idx, choosing)
+            else:  # every item becomes one "scene" of a single UAV: a UAV axis of 1 for the networks' shapes
+                pred = actor.mean(*[torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k])
+                                    for k in OBSERVATION_KEYS])[:, 0]
             err = (pred - target).pow(2).sum(-1)
             if cfg.action_weight and getattr(actor, "velocity_gain", 0.0):  # the law on both commands
-                ego = o[0][..., 0, :].transpose(0, 1) if recurrent else o[0][:, 0]  # (S, T, 6) or (S, 6)
+                ego = torch.from_numpy(buffer.obs["ego"][idx])  # (S, T, 6) or (S, 6)
                 err = err + cfg.action_weight * (actor.action_of(pred, ego) - actor.action_of(target, ego)).pow(2).sum(-1)
             loss = (w * err).sum() / w.sum()
             loss_sum += loss.item()
@@ -441,6 +437,18 @@ def escape_regret(scores: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(best), np.clip(regret, 0.0, REGRET_CAP_M), 0.0)
 
 
+def unroll_flights(actor: nn.Module, buffer: Buffer, idx: np.ndarray, choosing: bool = True
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A recurrent student along the buffer's flights idx, from a zero state, each as a scene of one UAV:
+    (its commands, its GRU's outputs), (S, T, .) each. With `choosing` (an escape head) it flies the escape
+    directions it chose in flight (labels, so the latch does not depend on weights that have moved since)."""
+    o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]).transpose(0, 1)  # time-major (T, S, 1, ...)
+         for k in OBSERVATION_KEYS]
+    flown = torch.from_numpy(buffer.labels[idx][..., -4:-1]).transpose(0, 1).unsqueeze(-2) if choosing else None
+    pred, memory = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)
+    return pred[..., 0, :].transpose(0, 1), memory[..., 0, :].transpose(0, 1)
+
+
 @torch.no_grad()
 def recalled(actor: nn.Module, buffer: Buffer, chunk: int = 64) -> np.ndarray:
     """(items, T, memory) float16: the GRU's output of the step before each of a recurrent student's buffer
@@ -449,10 +457,7 @@ def recalled(actor: nn.Module, buffer: Buffer, chunk: int = 64) -> np.ndarray:
     out = np.zeros(buffer.weights.shape + (actor.gru.hidden_size,), np.float16)
     for start in range(0, buffer.size, chunk):
         idx = np.arange(start, min(start + chunk, buffer.size))
-        o = [torch.from_numpy(buffer.obs[k][idx]).unsqueeze(_UAV_AXIS[k]).transpose(0, 1) for k in OBSERVATION_KEYS]
-        flown = torch.from_numpy(buffer.labels[idx][..., -4:-1]).transpose(0, 1).unsqueeze(-2)
-        _, y = actor.unroll(*o, with_memory=True, command=True, escape_dirs=flown)  # (T, S, 1, memory)
-        out[idx, 1:] = y[..., 0, :].transpose(0, 1)[:, :-1].numpy()
+        out[idx, 1:] = unroll_flights(actor, buffer, idx)[1][:, :-1].numpy()
     return out
 
 
@@ -470,7 +475,7 @@ def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
     (Measured on hard: it lowers the regret, and not the UAVs lost: README.)
 
     A head with `escape_memory` also reads `recall` (recalled: the GRU's outputs along the buffer's flights)."""
-    if getattr(head, "memory", 0) and recall is None:
+    if head.memory and recall is None:
         raise ValueError("fit_choice: this escape head reads the GRU's output (escape_memory): pass recall")
     n_steps = buffer.size * buffer.weights.shape[1]  # a recurrent student's items are (flight, T)
     n_dir = len(DIRECTIONS)
@@ -480,7 +485,7 @@ def fit_choice(head: nn.Module, buffer: Buffer, cfg: DistillConfig, opt: torch.o
         item, t = np.divmod(flat, buffer.weights.shape[1])
         ego, nodes, mask = (torch.from_numpy(buffer.obs[k][item, t]) for k in ("ego", "nodes", "mask"))
         w = torch.from_numpy(buffer.weights[item, t])
-        memory = torch.from_numpy(recall[item, t]).float() if getattr(head, "memory", 0) else None
+        memory = torch.from_numpy(recall[item, t]).float() if head.memory else None
         logits = head(ego, nodes, mask, memory)  # (S, D)
         if cfg.choice_loss == "regret":
             regret = torch.from_numpy(buffer.labels[item, t, -4 - n_dir:-4])  # (S, D)

@@ -111,3 +111,39 @@ def test_choice_fit_compares_both_losses_on_held_out_states(load_tool, tmp_path)
     for key in ("before", "cross_entropy", "regret"):
         row = out[key] if key == "before" else out[key][-1]
         assert row["regret_weighted"] >= 0.0 and 0.0 <= row["agree"] <= 1.0 and row["states"] == 5 * 250, row
+
+
+def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, tmp_path):
+    """The filter leaves an action alone where nothing is observed, slows a command straight at the nearest
+    box, and the probe's unfiltered flight is the student's plain evaluation."""
+    from flightgnn.env import BatchedEnv
+    from flightgnn.evaluate import run_episodes
+    from flightgnn.metrics import summarize
+    from flightgnn.policy import load_policy
+    from flightgnn.reactive import _REL_POS, ReactiveController, obstacle_points
+
+    probe, teacher = load_tool("filter_probe"), ReactiveController()
+    gain, v_term = 8 / 3, 2.0
+    with BatchedEnv("hard", num_envs=2) as env:
+        obs = env.reset(seed=5000)
+    offset, clearance, _, _ = obstacle_points(obs, 0.1)
+    nearest = np.take_along_axis(offset, clearance.argmin(-1)[..., None, None], -2)[..., 0, :]
+    dist = np.linalg.norm(nearest, axis=-1, keepdims=True)
+    nodes = obs["nodes"].copy()  # every observed point pulled in: the nearest 0.13 m away (the margin is 0.12 m)
+    nodes[..., _REL_POS] *= ((0.1 + 0.13) / dist)[..., None, :].astype(np.float32)
+    close = dict(obs, nodes=nodes)
+    v = obs["ego"][..., 3:6].astype(np.float64)
+    v_c = 0.3 * nearest / dist  # 0.3 m/s at it: an action inside [-1, 1], so the law's inverse is exact
+    action = (v_c / v_term + gain * (v_c - v)).astype(np.float32)
+    assert np.abs(action).max() < 1.0
+    out = probe.filtered(close, action, gain, v_term, teacher)
+    implied = (out + gain * v) / (1.0 / v_term + gain)
+    assert np.all((implied * nearest / dist).sum(-1) < 0.25)  # the braking limit there is ~0.17 m/s
+    free = dict(obs, mask=np.zeros_like(obs["mask"]))
+    assert np.array_equal(probe.filtered(free, action, gain, v_term, teacher), action)
+
+    path = _untrained_escape_head(tmp_path)
+    plain = summarize(run_episodes(load_policy(path), "hard", 1, seed=5000, num_envs=1)[0])
+    off = probe.fly(path, False, 1, 5000, num_envs=1)
+    assert off["avg_reward"] == pytest.approx(plain["avg_reward"]) and off["uav_flights"] == 5
+    assert len(off["collision_events"]) >= off["collided"]

@@ -1,0 +1,109 @@
+"""Would the reactive controller's safety filter on a velocity-commanding student's commands close its
+collision gap? (issue 11, diagnostics)
+
+Flies the student on hard scenes of the training range twice: as it is, and with every velocity command
+v_c projected by `reactive.safety_filter` (the braking limits to every observed box, wall and UAV that make
+the reactive controller collision-free) before the tracking law turns it into the action. The command is
+read back from the action by inverting the law, v_c = (a + g v) / (1 / v_term + g); where the action was
+clipped that inverse is not the head's command, so the filter replaces an action only where it changes the
+inverted command. Also lists each flight's collision events: the step, whether the nearest observed point
+was a UAV, its clearance and the UAV's speed before the step, and whether the reactive teacher (its memory
+running along the flight flown) was on a stall escape there.
+
+    python tools/filter_probe.py models/policies/ec_informappo_distilled.pt --episodes 600 \
+        --json results/experiments/filter_probe/filter_probe_shipped.json
+
+Scenes of the training range by default (seeds 5000 + k), so that the evaluation seeds stay untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flightgnn.env import BatchedEnv
+from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
+from flightgnn.policy import load_policy
+from flightgnn.reactive import ReactiveController, obstacle_points, safety_filter
+
+
+def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_term: float,
+             teacher: ReactiveController) -> np.ndarray:
+    """The action (B, N, 3) with its velocity command projected by the teacher's safety filter."""
+    v = obs["ego"][..., 3:6].astype(np.float64)
+    v_c = (action + gain * v) / (1.0 / v_term + gain)
+    v_f = safety_filter(obs, v_c, teacher.cfg, teacher.world)
+    changed = np.linalg.norm(v_f - v_c, axis=-1, keepdims=True) > 1e-6
+    return np.where(changed, np.clip(v_f / v_term + gain * (v_f - v), -1.0, 1.0), action).astype(np.float32)
+
+
+def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: int = 50) -> dict:
+    """The student's metrics on `episodes` hard scenes from `seed`, and its collision events."""
+    if episodes % num_envs:
+        raise SystemExit(f"--episodes {episodes} must be a multiple of the {num_envs} scenes flown at once")
+    policy, teacher = load_policy(checkpoint), ReactiveController()
+    gain = float(getattr(policy.actor, "velocity_gain", 0.0))
+    if not gain:
+        raise SystemExit(f"{checkpoint}: its actor does not command a velocity ([model] velocity_gain)")
+    world = teacher.world
+    v_term, radius = world.uav.accel_max_m_s2 / world.uav.drag_1_s, world.uav.radius_m
+    stats, events = [], []
+    with BatchedEnv("hard", num_envs=num_envs) as env:
+        for start in range(seed, seed + episodes, num_envs):
+            obs = env.reset(seed=start)
+            policy.reset(num_envs)
+            teacher.reset(num_envs)
+            for t in range(world.time.episode_steps):
+                action = policy(obs)
+                teacher(obs)  # advances its memory (stall clock, escapes) along the flight flown
+                if use_filter:
+                    action = filtered(obs, action, gain, v_term, teacher)
+                _, clearance, is_uav, _ = obstacle_points(obs, radius)
+                nearest = clearance.argmin(-1)[..., None]
+                speed = np.linalg.norm(obs["ego"][..., 3:6], axis=-1)
+                escaping = teacher.escaping
+                obs, _, _, info = env.step(action)
+                for b, i in zip(*np.nonzero(info.collision_events)):
+                    events.append({"scene_seed": start + int(b), "uav": int(i), "step": t,
+                                   "nearest_is_uav": bool(np.take_along_axis(is_uav, nearest, -1)[b, i, 0]),
+                                   "clearance_before_m": float(np.take_along_axis(clearance, nearest, -1)[b, i, 0]),
+                                   "speed_m_s": float(speed[b, i]), "teacher_escaping": bool(escaping[b, i])})
+            ep = info.episodes
+            stats.append(EpisodeStats(ep.returns, ep.collisions, ep.arrived, ep.scene_seeds))
+    merged = concat_stats(stats)
+    m = summarize(merged)
+    arrived, collided = merged.arrived, merged.collisions > 0
+    return {"filter": use_filter, "success_rate": m["success_rate"], "collision_rate": m["collision_rate"],
+            "avg_reward": m["avg_reward"], "uav_flights": int(arrived.size),
+            "not_arrived": int((~arrived & ~collided).sum()), "collided": int(collided.sum()),
+            "collision_events": events}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--episodes", type=int, default=600)
+    ap.add_argument("--seed", type=int, default=5000, help="first scene seed (default: the training range)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    out = {"checkpoint": str(args.checkpoint), "scenario": "hard", "seed": args.seed, "episodes": args.episodes,
+           "runs": []}
+    for use_filter in (False, True):
+        row = fly(args.checkpoint, use_filter, args.episodes, args.seed)
+        print(f"filter {'on ' if use_filter else 'off'} success {row['success_rate']:.4f}, collisions "
+              f"{row['collision_rate']:.4f} ({row['not_arrived']} not arrived, {row['collided']} collided of "
+              f"{row['uav_flights']})", flush=True)
+        out["runs"].append(row)
+    for e in out["runs"][0]["collision_events"]:
+        print("collision", e)
+    if args.json:
+        write_json(args.json, out)
+
+
+if __name__ == "__main__":
+    main()

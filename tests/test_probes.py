@@ -114,8 +114,9 @@ def test_choice_fit_compares_both_losses_on_held_out_states(load_tool, tmp_path)
 
 
 def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, tmp_path):
-    """The filter leaves an action alone where nothing is observed, slows a command straight at the nearest
-    box, and the probe's unfiltered flight is the student's plain evaluation."""
+    """The filter leaves an action alone where nothing is observed and slows a command straight at the nearest
+    observed point (with the UAV already moving); the probe's unfiltered flight is the student's plain
+    evaluation, with one event per collision."""
     from flightgnn.env import BatchedEnv
     from flightgnn.evaluate import run_episodes
     from flightgnn.metrics import summarize
@@ -123,7 +124,9 @@ def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, t
     from flightgnn.reactive import _REL_POS, ReactiveController, obstacle_points
 
     probe, teacher = load_tool("filter_probe"), ReactiveController()
-    gain, v_term = 8 / 3, 2.0
+    path = _untrained_escape_head(tmp_path)
+    actor = load_policy(path).actor
+    gain, v_scale = float(actor.velocity_gain), float(actor.vel_scale)
     with BatchedEnv("hard", num_envs=2) as env:
         obs = env.reset(seed=5000)
     offset, clearance, _, _ = obstacle_points(obs, 0.1)
@@ -131,19 +134,21 @@ def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, t
     dist = np.linalg.norm(nearest, axis=-1, keepdims=True)
     nodes = obs["nodes"].copy()  # every observed point pulled in: the nearest 0.13 m away (the margin is 0.12 m)
     nodes[..., _REL_POS] *= ((0.1 + 0.13) / dist)[..., None, :].astype(np.float32)
-    close = dict(obs, nodes=nodes)
-    v = obs["ego"][..., 3:6].astype(np.float64)
+    ego = obs["ego"].copy()
+    ego[..., 3:6] = 0.25 * nearest / dist  # already flying at it, 0.25 m/s
+    close = dict(obs, nodes=nodes, ego=ego)
     v_c = 0.3 * nearest / dist  # 0.3 m/s at it: an action inside [-1, 1], so the law's inverse is exact
-    action = (v_c / v_term + gain * (v_c - v)).astype(np.float32)
+    action = actor.action_of(torch.from_numpy(v_c / v_scale).float(), torch.from_numpy(ego)).numpy()
     assert np.abs(action).max() < 1.0
-    out = probe.filtered(close, action, gain, v_term, teacher)
-    implied = (out + gain * v) / (1.0 / v_term + gain)
+    out = probe.filtered(close, action, gain, v_scale, teacher)
+    implied = (out + gain * ego[..., 3:6]) / (1.0 / v_scale + gain)
     assert np.all((implied * nearest / dist).sum(-1) < 0.25)  # the braking limit there is ~0.17 m/s
-    free = dict(obs, mask=np.zeros_like(obs["mask"]))
-    assert np.array_equal(probe.filtered(free, action, gain, v_term, teacher), action)
+    free = dict(close, mask=np.zeros_like(obs["mask"]))
+    assert np.array_equal(probe.filtered(free, action, gain, v_scale, teacher), action)
 
-    path = _untrained_escape_head(tmp_path)
     plain = summarize(run_episodes(load_policy(path), "hard", 1, seed=5000, num_envs=1)[0])
     off = probe.fly(path, False, 1, 5000, num_envs=1)
     assert off["avg_reward"] == pytest.approx(plain["avg_reward"]) and off["uav_flights"] == 5
-    assert len(off["collision_events"]) >= off["collided"]
+    assert len(off["collision_events"]) == round(plain["avg_collision_count"])  # one episode: its events
+    on = probe.fly(path, True, 1, 5000, num_envs=1)  # an untrained head hardly moves: only the plumbing
+    assert on["uav_flights"] == 5 and on["not_arrived"] + on["collided"] <= 5

@@ -2,13 +2,13 @@
 collision gap? (issue 11, diagnostics)
 
 Flies the student on hard scenes of the training range twice: as it is, and with every velocity command
-v_c projected by `reactive.safety_filter` (the braking limits to every observed box, wall and UAV that make
-the reactive controller collision-free) before the tracking law turns it into the action. The command is
-read back from the action by inverting the law, v_c = (a + g v) / (1 / v_term + g); where the action was
-clipped that inverse is not the head's command, so the filter replaces an action only where it changes the
-inverted command. Also lists each flight's collision events: the step, whether the nearest observed point
-was a UAV, its clearance and the UAV's speed before the step, and whether the reactive teacher (its memory
-running along the flight flown) was on a stall escape there.
+v_c projected by `reactive.safety_filter` (the braking limits to every observed box, wall and UAV that keep
+the reactive controller's collisions at 1 UAV in 5,000) before the tracking law turns it into the action.
+The command is read back from the action by inverting the law, v_c = (a + g v) / (1 / v_scale + g) (for a
+clipped action, the command it tracks), and an action the filter does not change stays as it was, bit for
+bit. Also lists each flight's collision events: the step, whether the nearest observed point was a UAV, its
+clearance and the UAV's speed before the step, and whether the reactive teacher (its memory running along
+the flight flown) was on a stall escape there.
 
     python tools/filter_probe.py models/policies/ec_informappo_distilled.pt --episodes 600 \
         --json results/experiments/filter_probe/filter_probe_shipped.json
@@ -30,14 +30,16 @@ from flightgnn.policy import load_policy
 from flightgnn.reactive import ReactiveController, obstacle_points, safety_filter
 
 
-def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_term: float,
-             teacher: ReactiveController) -> np.ndarray:
-    """The action (B, N, 3) with its velocity command projected by the teacher's safety filter."""
+def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_scale: float,
+             teacher: ReactiveController, points: tuple | None = None) -> np.ndarray:
+    """The action (B, N, 3) with its velocity command projected by the teacher's safety filter
+    (`points`: `obstacle_points(obs, r)` when the caller has it)."""
     v = obs["ego"][..., 3:6].astype(np.float64)
-    v_c = (action + gain * v) / (1.0 / v_term + gain)
-    v_f = safety_filter(obs, v_c, teacher.cfg, teacher.world)
+    v_c = (action + gain * v) / (1.0 / v_scale + gain)
+    v_f = safety_filter(obs, v_c, teacher.cfg, teacher.world, points)
     changed = np.linalg.norm(v_f - v_c, axis=-1, keepdims=True) > 1e-6
-    return np.where(changed, np.clip(v_f / v_term + gain * (v_f - v), -1.0, 1.0), action).astype(np.float32)
+    law = np.clip(v_f / v_scale + gain * (v_f - v), -1.0, 1.0)
+    return np.where(changed, law, action).astype(np.float32)
 
 
 def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: int = 50) -> dict:
@@ -48,8 +50,7 @@ def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: 
     gain = float(getattr(policy.actor, "velocity_gain", 0.0))
     if not gain:
         raise SystemExit(f"{checkpoint}: its actor does not command a velocity ([model] velocity_gain)")
-    world = teacher.world
-    v_term, radius = world.uav.accel_max_m_s2 / world.uav.drag_1_s, world.uav.radius_m
+    world, v_scale = teacher.world, float(policy.actor.vel_scale)
     stats, events = [], []
     with BatchedEnv("hard", num_envs=num_envs) as env:
         for start in range(seed, seed + episodes, num_envs):
@@ -59,17 +60,19 @@ def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: 
             for t in range(world.time.episode_steps):
                 action = policy(obs)
                 teacher(obs)  # advances its memory (stall clock, escapes) along the flight flown
+                points = obstacle_points(obs, world.uav.radius_m)
                 if use_filter:
-                    action = filtered(obs, action, gain, v_term, teacher)
-                _, clearance, is_uav, _ = obstacle_points(obs, radius)
+                    action = filtered(obs, action, gain, v_scale, teacher, points)
+                _, clearance, is_uav, _ = points
                 nearest = clearance.argmin(-1)[..., None]
                 speed = np.linalg.norm(obs["ego"][..., 3:6], axis=-1)
                 escaping = teacher.escaping
                 obs, _, _, info = env.step(action)
                 for b, i in zip(*np.nonzero(info.collision_events)):
+                    c = float(np.take_along_axis(clearance, nearest, -1)[b, i, 0])
                     events.append({"scene_seed": start + int(b), "uav": int(i), "step": t,
                                    "nearest_is_uav": bool(np.take_along_axis(is_uav, nearest, -1)[b, i, 0]),
-                                   "clearance_before_m": float(np.take_along_axis(clearance, nearest, -1)[b, i, 0]),
+                                   "clearance_before_m": c if np.isfinite(c) else None,
                                    "speed_m_s": float(speed[b, i]), "teacher_escaping": bool(escaping[b, i])})
             ep = info.episodes
             stats.append(EpisodeStats(ep.returns, ep.collisions, ep.arrived, ep.scene_seeds))

@@ -83,6 +83,16 @@ def summarize(stats: EpisodeStats) -> dict:
     }
 
 
+
+def outcome_counts(stats: EpisodeStats) -> dict:
+    """What a probe compares between two ways of flying the same scenes: success and collision rates, the mean
+    reward, and the UAV-flights flown, not arrived (without a collision) and collided."""
+    m = summarize(stats)
+    arrived, collided = stats.arrived, stats.collisions > 0
+    return {"success_rate": m["success_rate"], "collision_rate": m["collision_rate"], "avg_reward": m["avg_reward"],
+            "uav_flights": int(arrived.size), "not_arrived": int((~arrived & ~collided).sum()),
+            "collided": int(collided.sum())}
+
 SMALL_SAMPLE_EPISODES = 10  # below this many episodes a rate is also shown as k/n
 
 

@@ -24,7 +24,7 @@ from torch import nn
 
 from flightgnn.env import BatchedEnv
 from flightgnn.guided import GuidedEscapeController
-from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
+from flightgnn.metrics import EpisodeStats, concat_stats, outcome_counts, write_json
 from flightgnn.policy import load_policy
 from flightgnn.reactive import DIRECTIONS, ReactiveController
 
@@ -71,12 +71,7 @@ def fly(checkpoint: Path, chooser: str, episodes: int, seed: int, num_envs: int 
                 obs, _, _, info = env.step(policy(obs))
             ep = info.episodes
             stats.append(EpisodeStats(ep.returns, ep.collisions, ep.arrived, ep.scene_seeds))
-    merged = concat_stats(stats)
-    m = summarize(merged)
-    arrived, collided = merged.arrived, merged.collisions > 0
-    return {"chooser": chooser, "success_rate": m["success_rate"], "collision_rate": m["collision_rate"],
-            "avg_reward": m["avg_reward"], "uav_flights": int(arrived.size),
-            "not_arrived": int((~arrived & ~collided).sum()), "collided": int(collided.sum())}
+    return {"chooser": chooser, **outcome_counts(concat_stats(stats))}
 
 
 def main() -> None:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from flightgnn.env import BatchedEnv
-from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
+from flightgnn.metrics import EpisodeStats, concat_stats, outcome_counts, write_json
 from flightgnn.policy import load_policy
 from flightgnn.reactive import ReactiveController, obstacle_points, safety_filter
 
@@ -76,13 +76,7 @@ def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: 
                                    "speed_m_s": float(speed[b, i]), "teacher_escaping": bool(escaping[b, i])})
             ep = info.episodes
             stats.append(EpisodeStats(ep.returns, ep.collisions, ep.arrived, ep.scene_seeds))
-    merged = concat_stats(stats)
-    m = summarize(merged)
-    arrived, collided = merged.arrived, merged.collisions > 0
-    return {"filter": use_filter, "success_rate": m["success_rate"], "collision_rate": m["collision_rate"],
-            "avg_reward": m["avg_reward"], "uav_flights": int(arrived.size),
-            "not_arrived": int((~arrived & ~collided).sum()), "collided": int(collided.sum()),
-            "collision_events": events}
+    return {"filter": use_filter, **outcome_counts(concat_stats(stats)), "collision_events": events}
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 helpers by hand, the SB3 reference's VecEnv wrapper against the environment it wraps, and the choice probes
 on an untrained escape head."""
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -145,6 +146,8 @@ def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, t
     assert np.all((implied * nearest / dist).sum(-1) < 0.25)  # the braking limit there is ~0.17 m/s
     free = dict(close, mask=np.zeros_like(obs["mask"]))
     assert np.array_equal(probe.filtered(free, action, gain, v_scale, teacher), action)
+    light = ReactiveController(dataclasses.replace(teacher.cfg, margin_m=0.04, uav_margin_m=0.04))
+    assert np.array_equal(probe.filtered(close, action, gain, v_scale, light), action)  # its limit: ~0.5 m/s
 
     plain = summarize(run_episodes(load_policy(path), "hard", 1, seed=5000, num_envs=1)[0])
     off = probe.fly(path, False, 1, 5000, num_envs=1)

@@ -12,6 +12,8 @@ the flight flown) was on a stall escape there.
 
     python tools/filter_probe.py models/policies/ec_informappo_distilled.pt --episodes 600 \
         --json results/experiments/filter_probe/filter_probe_shipped.json
+    python tools/filter_probe.py models/policies/ec_informappo_distilled.pt --episodes 1000 \
+        --filter-param margin_m=0.08 --filter-param uav_margin_m=0.15 --json ...   # a lighter filter
 
 Scenes of the training range by default (seeds 5000 + k), so that the evaluation seeds stay untouched.
 """
@@ -19,6 +21,7 @@ Scenes of the training range by default (seeds 5000 + k), so that the evaluation
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,7 @@ import torch
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, outcome_counts, write_json
 from flightgnn.policy import load_policy
-from flightgnn.reactive import ReactiveController, obstacle_points, safety_filter
+from flightgnn.reactive import ReactiveConfig, ReactiveController, obstacle_points, safety_filter
 
 
 def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_scale: float,
@@ -42,11 +45,14 @@ def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_scal
     return np.where(changed, law, action).astype(np.float32)
 
 
-def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: int = 50) -> dict:
-    """The student's metrics on `episodes` hard scenes from `seed`, and its collision events."""
+def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: int = 50,
+        filter_params: dict | None = None) -> dict:
+    """The student's metrics on `episodes` hard scenes from `seed`, and its collision events; the filter is
+    the reactive controller's with `filter_params` (ReactiveConfig fields) changed."""
     if episodes % num_envs:
         raise SystemExit(f"--episodes {episodes} must be a multiple of the {num_envs} scenes flown at once")
     policy, teacher = load_policy(checkpoint), ReactiveController()
+    shield = ReactiveController(dataclasses.replace(teacher.cfg, **(filter_params or {})))
     gain = float(getattr(policy.actor, "velocity_gain", 0.0))
     if not gain:
         raise SystemExit(f"{checkpoint}: its actor does not command a velocity ([model] velocity_gain)")
@@ -62,7 +68,7 @@ def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: 
                 teacher(obs)  # advances its memory (stall clock, escapes) along the flight flown
                 points = obstacle_points(obs, world.uav.radius_m)
                 if use_filter:
-                    action = filtered(obs, action, gain, v_scale, teacher, points)
+                    action = filtered(obs, action, gain, v_scale, shield, points)
                 _, clearance, is_uav, _ = points
                 nearest = clearance.argmin(-1)[..., None]
                 speed = np.linalg.norm(obs["ego"][..., 3:6], axis=-1)
@@ -85,19 +91,30 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=600)
     ap.add_argument("--seed", type=int, default=5000, help="first scene seed (default: the training range)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--filter-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a ReactiveConfig field of the filter, e.g. margin_m=0.04 (repeatable)")
+    ap.add_argument("--modes", nargs="+", choices=("off", "on"), default=["off", "on"])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    params = {}
+    for item in args.filter_param:
+        name, sep, value = item.partition("=")
+        if not sep or name not in {f.name for f in dataclasses.fields(ReactiveConfig)}:
+            raise SystemExit(f"--filter-param {item!r}: expected NAME=VALUE with NAME a ReactiveConfig field")
+        kind = type(getattr(ReactiveConfig(), name))
+        params[name] = value.lower() in ("1", "true") if kind is bool else kind(value)
     torch.set_num_threads(args.threads)
     out = {"checkpoint": str(args.checkpoint), "scenario": "hard", "seed": args.seed, "episodes": args.episodes,
-           "runs": []}
-    for use_filter in (False, True):
-        row = fly(args.checkpoint, use_filter, args.episodes, args.seed)
+           "filter_params": params, "runs": []}
+    for use_filter in (mode == "on" for mode in args.modes):
+        row = fly(args.checkpoint, use_filter, args.episodes, args.seed, filter_params=params)
         print(f"filter {'on ' if use_filter else 'off'} success {row['success_rate']:.4f}, collisions "
               f"{row['collision_rate']:.4f} ({row['not_arrived']} not arrived, {row['collided']} collided of "
               f"{row['uav_flights']})", flush=True)
         out["runs"].append(row)
-    for e in out["runs"][0]["collision_events"]:
-        print("collision", e)
+    for row in out["runs"]:
+        for e in row["collision_events"]:
+            print(f"collision (filter {'on' if row['filter'] else 'off'})", e)
     if args.json:
         write_json(args.json, out)
 

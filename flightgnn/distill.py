@@ -18,8 +18,9 @@ Loop, for round r = 0 .. rounds-1, on the trainer's training scenes (one whole e
    `memory`) keeps whole UAV-episodes, its memory running along the flight it flew;
 3. the student's mean is fitted to the labels (clipped to +-target_clip, so tanh is not driven into
    saturation) by weighted MSE, `epochs` passes over the buffer; weight 1 + near_weight where the nearest
-   observed obstacle or UAV is closer than near_m (surface clearance), + escape_weight where the teacher is on
-   a committed stall escape (~6 % of the states, where a feed-forward student's error is ~10x the rest's:
+   observed obstacle or UAV is closer than near_m (surface clearance), + up to contact_weight as that
+   clearance falls inside contact_m (where the student grazes boxes it should keep clear of), + escape_weight
+   where the teacher is on a committed stall escape (~6 % of the states, where a feed-forward student's error is ~10x the rest's:
    every UAV it lost on hard had stalled). With `fail_weight`, every step of a flight the student lost (the UAV
    did not arrive, or collided) counts 1 + fail_weight times: the few flights that fail are where it has
    the most to learn, and at ~97 % success they are ~1 % of the data. A recurrent student is unrolled over
@@ -78,6 +79,8 @@ class DistillConfig:
     lr_final: float | None = None  # the learning rate falls linearly to this over the rounds (None: constant)
     near_weight: float = 4.0
     near_m: float = 0.5
+    contact_weight: float = 0.0  # + up to this as the clearance falls from contact_m to 0 (linear)
+    contact_m: float = 0.12  # the reactive teacher's margin to boxes and walls
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
@@ -103,6 +106,9 @@ class DistillConfig:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):
             raise ValueError(f"distill: every beta must be in [0, 1], got {self.beta}")
+        if self.contact_weight < 0 or not self.contact_m > 0:
+            raise ValueError(f"distill: contact_weight must be >= 0 and contact_m > 0, got "
+                             f"{self.contact_weight}, {self.contact_m}")
         if self.fail_weight < 0:
             raise ValueError(f"distill: fail_weight must be >= 0, got {self.fail_weight}")
         if self.memory_weight < 0:
@@ -253,9 +259,11 @@ def init_student(actor: nn.Module, model_cfg: ModelConfig, path: str | Path) -> 
 
 
 def near_weights(obs: dict[str, np.ndarray], cfg: DistillConfig, radius_m: float) -> np.ndarray:
-    """1 + near_weight where the nearest observed obstacle or UAV is within near_m: (..., N)."""
+    """1 + near_weight where the nearest observed obstacle or UAV is within near_m, + contact_weight x
+    (1 - c / contact_m) where its clearance c is under contact_m: (..., N)."""
     _, clearance, _, _ = obstacle_points(obs, radius_m)
-    return 1.0 + cfg.near_weight * (clearance.min(axis=-1) < cfg.near_m)
+    c = clearance.min(axis=-1)
+    return 1.0 + cfg.near_weight * (c < cfg.near_m) + cfg.contact_weight * np.clip(1.0 - c / cfg.contact_m, 0.0, 1.0)
 
 
 def _per_uav(x: np.ndarray) -> np.ndarray:

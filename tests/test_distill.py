@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from flightgnn.config import PRESET_DIR, ConfigError
-from flightgnn.distill import MEMORY_FEATURES, Buffer, DistillConfig, distill, fit_actor, fit_choice, fly_round
+from flightgnn.distill import MEMORY_FEATURES, Buffer, DistillConfig, distill, fit_actor, fit_choice, fly_round, near_weights
 from flightgnn.env import BatchedEnv
 from flightgnn.nets import ModelConfig, build_actor
 from flightgnn.reactive import ReactiveController
@@ -353,6 +353,24 @@ def test_a_student_with_progress_memory_starts_as_the_gru_actor_it_is_initialise
     wider = dataclasses.replace(recall_cfg, escape_extents=True)  # the GRU's columns would land on the extents'
     with pytest.raises(CheckpointError, match="is not this student's"):
         init_student(build_actor(wider), wider, recall_path)
+
+
+def test_the_contact_weight_grows_as_the_clearance_falls_inside_its_margin():
+    """near_weights: 1 far away, + near_weight within near_m, + contact_weight x (1 - c / contact_m) inside
+    contact_m, measured on the nearest of a box and a UAV placed at known clearances."""
+    r = 0.1
+    box_c = np.array([1.0, 0.3, 0.12, 0.06, 0.0])  # one scene, five UAVs: a box this far from each
+    nodes = np.zeros((1, 5, 13, 14), np.float32)
+    mask = np.zeros((1, 5, 13), bool)
+    nodes[0, :, 0, 1], nodes[0, :, 0, 4], mask[0, :, 0] = 1.0, box_c + r, True  # a box's closest point along x
+    nodes[0, :, 1, 0], nodes[0, :, 1, 5], mask[0, :, 1] = 1.0, 0.9 + 2 * r, True  # a UAV 0.9 m away along y
+    obs = {"nodes": nodes, "mask": mask}
+    cfg = DistillConfig(near_weight=4.0, near_m=0.5, contact_weight=20.0, contact_m=0.12)
+    w = near_weights(obs, cfg, r)[0]
+    np.testing.assert_allclose(w, [1.0, 5.0, 5.0, 15.0, 25.0], atol=1e-5)
+    np.testing.assert_allclose(near_weights(obs, DistillConfig(), r)[0], [1.0, 5.0, 5.0, 5.0, 5.0])
+    with pytest.raises(ValueError, match="contact_weight"):
+        DistillConfig(contact_weight=-1.0)
 
 
 def test_states_on_the_teachers_stall_escape_weigh_more():

@@ -80,7 +80,7 @@ class DistillConfig:
     near_weight: float = 4.0
     near_m: float = 0.5
     contact_weight: float = 0.0  # + up to this as the clearance falls from contact_m to 0 (linear)
-    contact_m: float = 0.12  # the reactive teacher's margin to boxes and walls
+    contact_m: float = 0.12  # the reactive teacher's margin to boxes and walls (to UAVs as well here)
     escape_weight: float = 0.0  # + this where the teacher is on a committed stall escape (reactive teacher)
     fail_weight: float = 0.0  # every weight x (1 + this) on the flight of a UAV that failed in a student-flown scene
     memory_weight: float = 0.0  # > 0: a GRU student's memory is also fitted to the teacher's (see fit_actor)
@@ -106,7 +106,7 @@ class DistillConfig:
             raise ValueError(f"distill: rounds, epochs, minibatch, buffer_size must be >= 1 and lr > 0, got {self}")
         if any(not 0.0 <= b <= 1.0 for b in self.beta):
             raise ValueError(f"distill: every beta must be in [0, 1], got {self.beta}")
-        if self.contact_weight < 0 or not self.contact_m > 0:
+        if not self.contact_weight >= 0 or not self.contact_m > 0:
             raise ValueError(f"distill: contact_weight must be >= 0 and contact_m > 0, got "
                              f"{self.contact_weight}, {self.contact_m}")
         if self.fail_weight < 0:

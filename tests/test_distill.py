@@ -369,8 +369,11 @@ def test_the_contact_weight_grows_as_the_clearance_falls_inside_its_margin():
     w = near_weights(obs, cfg, r)[0]
     np.testing.assert_allclose(w, [1.0, 5.0, 5.0, 15.0, 25.0], atol=1e-5)
     np.testing.assert_allclose(near_weights(obs, DistillConfig(), r)[0], [1.0, 5.0, 5.0, 5.0, 5.0])
-    with pytest.raises(ValueError, match="contact_weight"):
-        DistillConfig(contact_weight=-1.0)
+    wider = dataclasses.replace(cfg, contact_m=0.24)  # 0.12 m is half-way in
+    np.testing.assert_allclose(near_weights(obs, wider, r)[0], [1.0, 5.0, 15.0, 20.0, 25.0], atol=1e-5)
+    for bad in ({"contact_weight": -1.0}, {"contact_weight": float("nan")}, {"contact_m": 0.0}):
+        with pytest.raises(ValueError, match="contact_weight"):
+            DistillConfig(**bad)
 
 
 def test_states_on_the_teachers_stall_escape_weigh_more():

@@ -148,6 +148,14 @@ def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, t
     assert np.array_equal(probe.filtered(free, action, gain, v_scale, teacher), action)
     light = ReactiveController(dataclasses.replace(teacher.cfg, margin_m=0.04, uav_margin_m=0.04))
     assert np.array_equal(probe.filtered(close, action, gain, v_scale, light), action)  # its limit: ~0.5 m/s
+    assert probe.parse_filter_params(["margin_m=0.04", "alternate_sides=false", "filter_passes=2"]) == {
+        "margin_m": 0.04, "alternate_sides": False, "filter_passes": 2}
+    for bad in (["margin=0.04"], ["margin_m"], ["filter_passes=2.5"], ["alternate_sides=yes"],
+                ["margin_m=0.04", "margin_m=0.05"]):
+        with pytest.raises(SystemExit, match="filter-param"):
+            probe.parse_filter_params(bad)
+    with pytest.raises(TypeError, match="no_such_field"):  # fly builds its filter from filter_params
+        probe.fly(path, True, 1, 5000, num_envs=1, filter_params={"no_such_field": 1.0})
 
     plain = summarize(run_episodes(load_policy(path), "hard", 1, seed=5000, num_envs=1)[0])
     off = probe.fly(path, False, 1, 5000, num_envs=1)

@@ -1,9 +1,10 @@
 """Would the reactive controller's safety filter on a velocity-commanding student's commands close its
 collision gap? (issue 11, diagnostics)
 
-Flies the student on hard scenes of the training range twice: as it is, and with every velocity command
-v_c projected by `reactive.safety_filter` (the braking limits to every observed box, wall and UAV that keep
-the reactive controller's collisions at 1 UAV in 5,000) before the tracking law turns it into the action.
+Flies the student on hard scenes of the training range as it is (`--modes off`) and with every velocity
+command v_c projected by `reactive.safety_filter` (`on`: the braking limits to every observed box, wall and
+UAV that keep the reactive controller's collisions at 1 UAV in 5,000, or with `--filter-param` a filter of
+other margins or braking) before the tracking law turns it into the action.
 The command is read back from the action by inverting the law, v_c = (a + g v) / (1 / v_scale + g) (for a
 clipped action, the command it tracks), and an action the filter does not change stays as it was, bit for
 bit. Also lists each flight's collision events: the step, whether the nearest observed point was a UAV, its
@@ -34,15 +35,35 @@ from flightgnn.reactive import ReactiveConfig, ReactiveController, obstacle_poin
 
 
 def filtered(obs: dict[str, np.ndarray], action: np.ndarray, gain: float, v_scale: float,
-             teacher: ReactiveController, points: tuple | None = None) -> np.ndarray:
-    """The action (B, N, 3) with its velocity command projected by the teacher's safety filter
+             shield: ReactiveController, points: tuple | None = None) -> np.ndarray:
+    """The action (B, N, 3) with its velocity command projected by `shield`'s safety filter
     (`points`: `obstacle_points(obs, r)` when the caller has it)."""
     v = obs["ego"][..., 3:6].astype(np.float64)
     v_c = (action + gain * v) / (1.0 / v_scale + gain)
-    v_f = safety_filter(obs, v_c, teacher.cfg, teacher.world, points)
+    v_f = safety_filter(obs, v_c, shield.cfg, shield.world, points)
     changed = np.linalg.norm(v_f - v_c, axis=-1, keepdims=True) > 1e-6
     law = np.clip(v_f / v_scale + gain * (v_f - v), -1.0, 1.0)
     return np.where(changed, law, action).astype(np.float32)
+
+
+def parse_filter_params(items: list[str]) -> dict:
+    """`NAME=VALUE` strings -> {ReactiveConfig field: value of the field's type}; a clear error for a bad one."""
+    fields, params = {f.name for f in dataclasses.fields(ReactiveConfig)}, {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"--filter-param {item!r}: expected NAME=VALUE with NAME a ReactiveConfig field")
+        if name in params:
+            raise SystemExit(f"--filter-param {name} given twice")
+        kind = type(getattr(ReactiveConfig(), name))
+        try:
+            if kind is bool:
+                params[name] = {"true": True, "1": True, "false": False, "0": False}[value.lower()]
+            else:
+                params[name] = kind(value)
+        except (KeyError, ValueError):
+            raise SystemExit(f"--filter-param {item!r}: {value!r} is not a {kind.__name__}") from None
+    return params
 
 
 def fly(checkpoint: Path, use_filter: bool, episodes: int, seed: int, num_envs: int = 50,
@@ -96,16 +117,10 @@ def main() -> None:
     ap.add_argument("--modes", nargs="+", choices=("off", "on"), default=["off", "on"])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    params = {}
-    for item in args.filter_param:
-        name, sep, value = item.partition("=")
-        if not sep or name not in {f.name for f in dataclasses.fields(ReactiveConfig)}:
-            raise SystemExit(f"--filter-param {item!r}: expected NAME=VALUE with NAME a ReactiveConfig field")
-        kind = type(getattr(ReactiveConfig(), name))
-        params[name] = value.lower() in ("1", "true") if kind is bool else kind(value)
+    params = parse_filter_params(args.filter_param)
     torch.set_num_threads(args.threads)
     out = {"checkpoint": str(args.checkpoint), "scenario": "hard", "seed": args.seed, "episodes": args.episodes,
-           "filter_params": params, "runs": []}
+           "filter_params": params if "on" in args.modes else {}, "runs": []}
     for use_filter in (mode == "on" for mode in args.modes):
         row = fly(args.checkpoint, use_filter, args.episodes, args.seed, filter_params=params)
         print(f"filter {'on ' if use_filter else 'off'} success {row['success_rate']:.4f}, collisions "

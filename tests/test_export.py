@@ -137,7 +137,9 @@ def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
 
     x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 4])
     y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 4])
-    relu = onnx.helper.make_model(onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y]))
+    graph = onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y])
+    # an opset onnxruntime has released: onnx's default can run ahead of it (onnx 1.24 stamps 29, ORT 1.32 loads <= 28)
+    relu = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)])
     onnx.save(relu, str(tmp_path / "relu.onnx"))
     with pytest.raises(PolicyModelError, match="not a flightgnn policy"):
         OnnxPolicy(tmp_path / "relu.onnx")

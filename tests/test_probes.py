@@ -163,3 +163,60 @@ def test_filter_probe_projects_commands_and_leaves_free_space_alone(load_tool, t
     assert len(off["collision_events"]) == round(plain["avg_collision_count"])  # one episode: its events
     on = probe.fly(path, True, 1, 5000, num_envs=1)  # an untrained head hardly moves: only the plumbing
     assert on["uav_flights"] == 5 and on["not_arrived"] + on["collided"] <= 5
+
+
+def test_failure_overlap_counts_by_hand(load_tool):
+    tool = load_tool("failure_overlap")
+    a = np.array([[True, False, False], [False, True, False]])
+    b = np.array([[True, True, False], [False, False, False]])
+    c = np.array([[True, False, False], [False, False, True]])
+    got = tool.overlap({"a": a, "b": b, "c": c})
+    assert got["pairs"][0] == {"a": "a", "b": "b", "both_fail": 1, "either_fails": 3}
+    assert got["pairs"][2] == {"a": "b", "b": "c", "both_fail": 1, "either_fails": 3}
+    assert got["uav_flights_failed_by_k"] == [2, 3, 0, 1]  # 6 UAV-flights: 2 by none, 3 by one, 1 by all three
+
+
+def test_failure_overlap_mean_action_averages_members_and_resets_each(load_tool):
+    tool = load_tool("failure_overlap")
+
+    class Fixed:
+        def __init__(self, value):
+            self.value, self.resets = value, 0
+
+        def reset(self, num_envs=None):
+            self.resets += 1
+
+        def __call__(self, obs):
+            return np.full(obs["ego"].shape[:-1] + (3,), self.value)
+
+    members = [Fixed(1.0), Fixed(-0.5), Fixed(0.0)]
+    mean = tool.MeanAction(members)
+    mean.reset(4)
+    assert [m.resets for m in members] == [1, 1, 1]
+    np.testing.assert_allclose(mean({"ego": np.zeros((4, 5, 6))}), np.full((4, 5, 3), 1 / 6))
+
+
+def test_failure_overlap_refuses_an_unknown_policy_before_flying(load_tool, tmp_path):
+    tool = load_tool("failure_overlap")
+    with pytest.raises(SystemExit, match="neither a controller"):
+        tool.make_policy(str(tmp_path / "missing.pt"))
+    with pytest.raises(SystemExit, match="privileged"):
+        tool.make_policy("planner")
+    assert callable(tool.make_policy("reactive"))
+
+
+def test_ladder_resume_goes_on_in_the_runs_own_folder_and_extend_copies(load_tool, tmp_path):
+    ladder = load_tool("ladder")
+    out = tmp_path / "rmatd3__easy__graph__3000k"
+    with pytest.raises(SystemExit, match="no last.pt"):
+        ladder._start(out, None, resume=True)
+    out.mkdir()
+    (out / "last.pt").write_bytes(b"stopped at 2.6M")
+    with pytest.raises(SystemExit, match="not both"):
+        ladder._start(out, tmp_path / "shorter", resume=True)
+    assert ladder._start(out, None, resume=True) and (out / "last.pt").read_bytes() == b"stopped at 2.6M"
+    shorter = tmp_path / "rmatd3__easy__graph__2000k"
+    shorter.mkdir()
+    (shorter / "last.pt").write_bytes(b"2M")
+    assert ladder._start(out, shorter) and (out / "last.pt").read_bytes() == b"2M"  # --extend replaces the folder
+    assert not ladder._start(tmp_path / "fresh", None)

@@ -72,7 +72,9 @@ options apply to the graph networks only; for RMAPPO the "encoder" variants chan
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
 preset) and "graph" (the encoder's EC graph actor, feed-forward, in place of their flat MLP + GRU): learners
 whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
-`--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M).
+`--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M). A run
+checkpoints every `--checkpoint-every` steps (250k; the off-policy learners without their replay, which is
+refilled on resuming); one that was stopped (a session's end) goes on with the same command and `--resume`.
 Each (rung, variant) trains `--steps` environment steps with one seed, then flies the deterministic policy
 over `--episodes` evaluation seeds of its rung; the result (and the run's last training row) goes to
 results/ladder/<rung>__<variant>__<steps>.json. Runs are cached: an existing JSON is not rerun (--force reruns).
@@ -164,8 +166,15 @@ def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo"
     return f"{prefix}{rung}__{variant}__{steps // 1000}k{suffix}"
 
 
-def _start(out: Path, extend: Path | None) -> bool:
-    """Copy the run folder `extend` (a shorter run of the same rung and variant) to `out`; True: resume it."""
+def _start(out: Path, extend: Path | None, resume: bool = False) -> bool:
+    """Copy the run folder `extend` (a shorter run of the same rung and variant) to `out`, or with `resume` go on
+    in `out` itself from its last checkpoint (a run that was stopped); True: resume."""
+    if resume:
+        if extend is not None:
+            raise SystemExit("--resume goes on in the run's own folder: give --extend or --resume, not both")
+        if not (out / "last.pt").exists():
+            raise SystemExit(f"--resume: {out} has no last.pt to go on from")
+        return True
     if extend is None:
         return False
     if not (extend / "last.pt").exists():
@@ -176,12 +185,15 @@ def _start(out: Path, extend: Path | None) -> bool:
 
 
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
-             threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None) -> dict:
-    """Train one (rung, variant) from scratch (or on from the shorter run `extend`) and evaluate it."""
+             threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None, resume: bool = False,
+             checkpoint_every: int = 250_000) -> dict:
+    """Train one (rung, variant) from scratch (or on from the shorter run `extend`, or with `resume` on from its
+    own last checkpoint) and evaluate it; checkpoints every `checkpoint_every` steps."""
     scenario, overrides = RUNGS[rung]
     out = runs_dir / result_name(rung, variant, steps, algo, seed)
     if algo in OFFPOLICY:
-        return _run_offpolicy(rung, variant, steps, episodes, out, seed, threads, algo, extend)
+        return _run_offpolicy(rung, variant, steps, episodes, out, seed, threads, algo, extend, resume,
+                              checkpoint_every)
     if variant not in VARIANTS:
         raise SystemExit(f"variant {variant!r} is one of the off-policy learners' (--algo rmaddpg / rmatd3)")
     over = dict(VARIANTS[variant])
@@ -190,8 +202,8 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     if algo == "rmappo":
         over.pop("model", None)  # the encoder options are the graph networks'
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
-                            scenario_overrides=overrides, checkpoint_every_steps=10**12, **over)
-    resume = _start(out, extend)
+                            scenario_overrides=overrides, checkpoint_every_steps=checkpoint_every, **over)
+    resume = _start(out, extend, resume)
     result = _train_and_score(Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
                               resume, out, rung, episodes, cfg.action_repeat,
                               ("step", "success_rate", "collision_rate", "entropy", "action_std"))
@@ -205,7 +217,8 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
 
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
-                   algo: str, extend: Path | None = None) -> dict:
+                   algo: str, extend: Path | None = None, resume: bool = False,
+                   checkpoint_every: int = 250_000) -> dict:
     """RMADDPG / RMATD3 from presets/offpolicy.toml on a rung: variant "paper" (the preset) or "graph" (the
     encoder variant's EC graph actor, feed-forward, in place of the flat MLP + GRU; critics unchanged)."""
     from flightgnn.offpolicy import OffPolicyTrainer, load_offpolicy_config
@@ -214,9 +227,9 @@ def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path
         raise SystemExit(f"--algo {algo} runs the variants {list(OFFPOLICY_VARIANTS)}, not {variant!r}")
     scenario, overrides = RUNGS[rung]
     cfg = load_offpolicy_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
-                                scenario_overrides=overrides, checkpoint_every_steps=10**12, save_replay=False,
-                                **OFFPOLICY_VARIANTS[variant])
-    resume = _start(out, extend)  # without its replay buffer (not saved here): refilled before updates resume
+                                scenario_overrides=overrides, checkpoint_every_steps=checkpoint_every,
+                                save_replay=False, **OFFPOLICY_VARIANTS[variant])
+    resume = _start(out, extend, resume)  # without its replay buffer (not saved here): refilled before updates resume
     result = _train_and_score(OffPolicyTrainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
                               resume, out, rung, episodes, 1, ("step", "success_rate", "collision_rate"))
     return {"algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
@@ -343,6 +356,10 @@ def main() -> None:
     ap.add_argument("--force", action="store_true", help="rerun results that exist")
     ap.add_argument("--extend", type=Path, help="train on from this shorter run's folder (one rung and variant); "
                     "train_s is then the extension's time")
+    ap.add_argument("--resume", action="store_true", help="go on with a stopped run in its own folder from its last "
+                    "checkpoint (train_s is then this part's time)")
+    ap.add_argument("--checkpoint-every", default="250k",
+                    help="environment steps between checkpoints, so a stopped run can --resume (default: %(default)s)")
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
     ap.add_argument("--references", action="store_true",
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
@@ -363,7 +380,7 @@ def main() -> None:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
                 result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo,
-                                  args.extend)
+                                  args.extend, args.resume, parse_steps(args.checkpoint_every))
                 write_json(path, result)
                 print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)

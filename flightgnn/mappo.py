@@ -6,6 +6,7 @@ are pooled. Episodes here end by truncation only (DESIGN §3), so a finished epi
 value of its final observation instead of zero — `gae` takes that value explicitly as `next_values`.
 
 - `gae`: generalised advantage estimation with explicit next-state values and episode ends.
+- `n_step_returns`: n-step bootstrapped returns on the same inputs (the targets of train.py's Q, ppo.q_gradient).
 - `gaussian_log_prob` / `gaussian_entropy`: the diagonal Gaussian policy over 3 acceleration ratios.
 - `ppo_loss`: the clipped surrogate, clipped value loss, entropy bonus, and diagnostics.
 - `ValueNorm`: MAPPO's running normalisation of value targets (debiased EMA of mean and mean square).
@@ -43,6 +44,25 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, 
         running = deltas[t] + gamma * lam * (1.0 - ends[t]) * running
         adv[t] = running
     return adv, adv + values
+
+
+def n_step_returns(rewards: torch.Tensor, next_values: torch.Tensor, episode_ends: torch.Tensor, gamma: float,
+                   n: int) -> torch.Tensor:
+    """G_t = r_t + gamma r_{t+1} + ... + gamma^(n-1) r_{t+n-1} + gamma^n V(s_{t+n}), [T, B, N]: cut short at an
+    episode end or the rollout's end, where the step's own next_values (V of the state it led to) bootstrap.
+
+        G^1_t = r_t + gamma V(s_{t+1}),   G^k_t = r_t + gamma (V(s_{t+1}) if end_t or t = T-1 else G^(k-1)_{t+1}).
+    """
+    ends = episode_ends.to(rewards.dtype)
+    if ends.dim() == rewards.dim() - 1:
+        ends = ends.unsqueeze(-1)
+    stop = ends.clone()
+    stop[-1] = 1.0
+    g = rewards + gamma * next_values
+    for _ in range(n - 1):
+        later = torch.cat([g[1:], g[-1:]])  # G^(k-1)_{t+1}; the last row is never used (stop there)
+        g = rewards + gamma * (stop * next_values + (1.0 - stop) * later)
+    return g
 
 
 def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:

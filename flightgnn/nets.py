@@ -613,6 +613,32 @@ class GraphCritic(nn.Module):
         return v.squeeze(-1) if self.heads == 1 else v
 
 
+class ActionCritic(nn.Module):
+    """Q_i(S, a_i) = MLP(mean_n x'_n || x'_i || a_i): the graph critic's inputs with UAV i's own action beside
+    them, (ego, nodes, edges, mask, action (..., N, 3)) -> (..., N). Two tanh layers, so that dQ/da depends on
+    the state. train.py's ppo.q_gradient fits it to the lambda-returns of the sampled actions and moves the
+    actor's mean up its action gradient."""
+
+    recurrent = False
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.encoder = GraphEncoder(cfg)
+        width = 2 * cfg.hidden
+        self.head = nn.Sequential(nn.Linear(2 * self.encoder.out_dim + ACTION_DIM, width), nn.Tanh(),
+                                  nn.Linear(width, width), nn.Tanh(), nn.Linear(width, 1))
+        for lin in (self.head[0], self.head[2]):
+            nn.init.orthogonal_(lin.weight, math.sqrt(2))
+            nn.init.zeros_(lin.bias)
+        nn.init.orthogonal_(self.head[4].weight, 1.0)
+        nn.init.zeros_(self.head[4].bias)
+
+    def forward(self, ego, nodes, edges, mask, action) -> torch.Tensor:
+        x = self.encoder(ego, nodes, edges, mask)  # (..., N, d)
+        pooled = x.mean(dim=-2, keepdim=True).expand_as(x)
+        return self.head(torch.cat([pooled, x, action], dim=-1)).squeeze(-1)
+
+
 # ---------------------------------------------------------------------------------------------- RMAPPO
 class FlatEncoder(nn.Module):
     """flatten_observation in torch, scaled: ego | nodes | mask -> (..., N, 6 + K * 15)."""

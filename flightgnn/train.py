@@ -43,7 +43,7 @@ from flightgnn.cost_to_go import CostToGoCache, lookup
 from flightgnn.distill import DistillConfig, WeightAverage, distill, init_student, resolve_init
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
-from flightgnn.nets import ALGOS, ModelConfig, build_actor, build_critic
+from flightgnn.nets import ALGOS, ActionCritic, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
 from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
 from flightgnn.vehicle_model import vehicle_options_problem
@@ -76,6 +76,11 @@ class PPOConfig:
     cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
     # cost-to-go through the scene (flightgnn.cost_to_go; potential-based shaping, Ng et al. 1999, so the
     # optimal policy is the Table 1 reward's); the flights' reward and the evaluation metrics stay the world's
+    q_gradient: float = 0.0  # eta > 0: a graph Q(s, a_i) (nets.ActionCritic) is fitted to the q_steps-step returns
+    # of the sampled actions, bootstrapped on the critic's V, and the actor's loss gains -eta Q(s, mean(s)): its mean
+    # also climbs dQ/da (an interpolated policy gradient, Gu et al. 2017), where the likelihood ratio alone has to
+    # find that direction in sampled returns
+    q_steps: int = 1  # n of Q's targets r_t + ... + gamma^n V(s_{t+n}) (mappo.n_step_returns); 0: the lambda-returns
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
@@ -160,6 +165,18 @@ class TrainConfig:
                                             or self.action_repeat > 1 or self.ppo.collision_terminal):
             raise ConfigError("ppo.cost_to_go_shaping is for PPO from scratch with action_repeat = 1 (not [distill], "
                               "[warm_start] or collision_terminal, whose cut return would keep the crash's potential)")
+        if not self.ppo.q_gradient >= 0.0:
+            raise ConfigError(f"ppo.q_gradient must be >= 0, got {self.ppo.q_gradient!r}")
+        if isinstance(self.ppo.q_steps, bool) or not isinstance(self.ppo.q_steps, int) or self.ppo.q_steps < 0:
+            raise ConfigError(f"ppo.q_steps must be an integer >= 0 (0: the lambda-returns), got {self.ppo.q_steps!r}")
+        if self.ppo.q_gradient and (self.algo == "rmappo" or self.model.get("memory", 0) or self.model.get("sde")
+                                    or self.model.get("velocity_gain", 0) or self.model.get("critic_cost_to_go")
+                                    or self.distill is not None or self.warm_start is not None
+                                    or self.action_repeat > 1 or self.ppo.value_split or self.ppo.collision_terminal
+                                    or self.ppo.cost_to_go_shaping):
+            raise ConfigError("ppo.q_gradient is for the feed-forward graph actors trained by PPO from scratch, with "
+                              "the Table 1 reward as it is (not rmappo, memory, sde, velocity_gain, critic_cost_to_go, "
+                              "[distill], [warm_start], action_repeat > 1, value_split, collision_terminal or shaping)")
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")
@@ -341,6 +358,8 @@ class Trainer:
         self.value_norm = mappo.ValueNorm(heads=len(self.value_split) + 1 if self.value_split else 0)
         self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
                                           lr=cfg.ppo.lr, eps=1e-5)
+        self.q = ActionCritic(self.model_cfg) if cfg.ppo.q_gradient else None  # ppo.q_gradient's Q(s, a_i)
+        self.q_optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.ppo.lr, eps=1e-5) if self.q else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.recurrent = bool(self.actor.recurrent)  # RMAPPO's actor, or a graph actor with a GRU (memory)
         self.critic_recurrent = bool(self.critic.recurrent)  # RMAPPO's critic; the graph critic is feed-forward
@@ -544,7 +563,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):
-        """(new log-prob, entropy, normalised value) for a minibatch: `idx` indexes [T*B] (feed-forward)
+        """(new log-prob, entropy, normalised value, mean) for a minibatch: `idx` indexes [T*B] (feed-forward)
         or B (recurrent: whole sequences)."""
         log_std = self.actor.log_std
         if not self.recurrent:
@@ -569,7 +588,21 @@ class Trainer:
             else:  # a feed-forward critic on all T steps at once
                 v = self._critic(ro.obs, (slice(None), idx))
             a = ro.actions[:, idx]
-        return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v
+        return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v, mean
+
+    def _q_terms(self, obs: dict, actions: torch.Tensor, mean: torch.Tensor, returns_n: torch.Tensor,
+                 warming: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """ppo.q_gradient on a feed-forward minibatch: (Q's fit loss 1/2 (Q(s, a) - R)^2 on the sampled actions, the
+        actor's term -eta Q(s, mean)), R the normalised q_steps-step returns; Q's weights are frozen in the actor's term,
+        so the gradient reaches the actor's mean through dQ/da only."""
+        o = [obs[k] for k in OBSERVATION_KEYS]
+        fit = 0.5 * (self.q(*o, actions.clamp(-1.0, 1.0)) - returns_n).pow(2).mean()
+        if warming:
+            return fit, torch.zeros(())
+        self.q.requires_grad_(False)
+        climb = -self.cfg.ppo.q_gradient * self.q(*o, mean.clamp(-1.0, 1.0)).mean()
+        self.q.requires_grad_(True)
+        return fit, climb
 
     def advantages(self, ro: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
         """GAE advantages [T, B, N] and returns (raw units, [T, B, N] or per reward group [T, B, N, G]): with
@@ -599,8 +632,11 @@ class Trainer:
             flat = lambda x: x.reshape((t_len * b,) + x.shape[2:])  # noqa: E731
             count, pick = t_len * b, lambda x, i: x[i]  # noqa: E731
         obs = {k: flat(v) for k, v in ro.obs.items()}
-        data = {k: flat(v) for k, v in dict(actions=ro.actions, logp=ro.log_probs, adv=adv, ret=ret_n,
-                                             old_v=old_v_n).items()}
+        data = dict(actions=ro.actions, logp=ro.log_probs, adv=adv, ret=ret_n, old_v=old_v_n)
+        if self.q is not None:  # Q's targets, on the critic's normalised scale
+            data["q_ret"] = ret_n if p.q_steps == 0 else self.value_norm.normalize(mappo.n_step_returns(
+                ro.rewards, ro.next_values, ro.ends, p.gamma, p.q_steps))
+        data = {k: flat(v) for k, v in data.items()}
         size = math.ceil(count / p.minibatches)
         warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
         sums: dict[str, float] = {}
@@ -610,23 +646,33 @@ class Trainer:
             epoch_kl, epoch_mb = 0.0, 0
             for start in range(0, count, size):
                 idx = perm[start:start + size]
-                logp, ent, v = self._evaluate_actions(ro, obs, data["actions"], idx)
+                logp, ent, v, mean = self._evaluate_actions(ro, obs, data["actions"], idx)
                 parts = mappo.ppo_loss(logp, pick(data["logp"], idx), pick(data["adv"], idx), v,
                                        pick(data["old_v"], idx), pick(data["ret"], idx), ent, clip=p.clip,
                                        value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                                        huber_delta=p.huber_delta)
+                loss = p.vf_coef * parts.value if warming else parts.total
+                if self.q is not None:
+                    q_fit, q_climb = self._q_terms({k: x[idx] for k, x in obs.items()}, data["actions"][idx], mean,
+                                                   data["q_ret"][idx], warming)
+                    loss = loss + q_climb + q_fit  # q_fit's gradient reaches Q alone, q_climb's the actor alone
+                    self.q_optimizer.zero_grad(set_to_none=True)
+                    sums["q_loss"] = sums.get("q_loss", 0.0) + q_fit.item()
                 self.optimizer.zero_grad(set_to_none=True)
-                (p.vf_coef * parts.value if warming else parts.total).backward()
+                loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.parameters(), p.max_grad_norm)
                 self.optimizer.step()
+                if self.q is not None:
+                    torch.nn.utils.clip_grad_norm_(self.q.parameters(), p.max_grad_norm)
+                    self.q_optimizer.step()
                 for name in ("policy", "value", "entropy", "approx_kl", "clip_fraction"):
                     sums[name] = sums.get(name, 0.0) + getattr(parts, name).item()
                 n_mb += 1
                 epoch_kl, epoch_mb = epoch_kl + parts.approx_kl.item(), epoch_mb + 1
             if p.target_kl is not None and epoch_kl / epoch_mb > p.target_kl:
                 break  # the policy moved far enough for this rollout (after CleanRL's target_kl, per epoch mean)
-        out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
+        out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}  # + q_loss
         out["explained_variance"] = explained
         out["action_std"] = self.rollout_std
         return out
@@ -642,6 +688,7 @@ class Trainer:
             "train_config": self.cfg.to_dict(), "wall_s": self.wall_s,
             "rng": {"torch": self.gen.get_state()}, "env": _scene_source_state(self.env),
             "distill_round": self.distill_round, "distill_average": self.distill_average.state_dict(),
+            **({"q": self.q.state_dict(), "q_optimizer": self.q_optimizer.state_dict()} if self.q else {}),
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -665,6 +712,13 @@ class Trainer:
         if saved_lr != self.cfg.ppo.lr:
             self.log(f"resume: [ppo] lr {self.cfg.ppo.lr:g} from the run's config (the checkpoint's optimiser had {saved_lr:g})")
         self.value_norm.load_state_dict(ck["value_norm"])
+        if self.q is not None:
+            if "q" not in ck:
+                raise CheckpointError(f"{path} has no Q critic (ppo.q_gradient): it was trained without one")
+            self.q.load_state_dict(ck["q"])
+            self.q_optimizer.load_state_dict(ck["q_optimizer"])
+            for group in self.q_optimizer.param_groups:
+                group["lr"] = self.cfg.ppo.lr
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.update, self.wall_s = int(ck["step"]), int(ck["update"]), float(ck.get("wall_s", 0.0))
         st = ck["stage"]

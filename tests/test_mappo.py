@@ -116,3 +116,17 @@ def test_value_norm_with_heads_keeps_one_statistic_per_last_axis_entry():
     assert abs(float(z[..., 0].mean())) < 1e-3 and abs(float(z[..., 1].mean())) < 0.05
     assert 0.8 < float(z[..., 1].std()) < 1.2  # each head on its own scale
     torch.testing.assert_close(norm.denormalize(z), x, rtol=1e-4, atol=1e-3)
+
+
+def test_n_step_returns_by_hand_stop_at_episode_and_rollout_ends():
+    from flightgnn.mappo import n_step_returns
+
+    r = torch.tensor([1.0, 2.0, 3.0]).reshape(3, 1, 1)
+    v_next = torch.tensor([10.0, 20.0, 30.0]).reshape(3, 1, 1)
+    open_ends = torch.zeros(3, 1, dtype=torch.bool)
+    got = lambda ends, n: n_step_returns(r, v_next, ends, 0.5, n).flatten().tolist()  # noqa: E731
+    assert got(open_ends, 1) == [6.0, 12.0, 18.0]
+    assert got(open_ends, 2) == [7.0, 11.0, 18.0]
+    assert got(open_ends, 3) == [6.5, 11.0, 18.0]  # 1 + .5*2 + .25*3 + .125*30: the rollout's last V
+    ended = torch.tensor([[False], [True], [False]])
+    assert got(ended, 3) == [7.0, 12.0, 18.0]  # the episode ends after step 1: its final V bootstraps

@@ -220,3 +220,19 @@ def test_ladder_resume_goes_on_in_the_runs_own_folder_and_extend_copies(load_too
     (shorter / "last.pt").write_bytes(b"2M")
     assert ladder._start(out, shorter) and (out / "last.pt").read_bytes() == b"2M"  # --extend replaces the folder
     assert not ladder._start(tmp_path / "fresh", None)
+
+
+def test_q_probe_cosine_is_taken_against_the_nearest_box_or_wall_point(load_tool):
+    probe = load_tool("q_probe")
+    from flightgnn.observation import F_NODE, NODE_TYPES
+
+    nodes = np.zeros((1, 1, 3, F_NODE))
+    mask = np.array([[[True, True, True]]])
+    nodes[0, 0, 0, NODE_TYPES.index("box")], nodes[0, 0, 0, 4:7], nodes[0, 0, 0, 13] = 1, [0.3, 0, 0], 0.3
+    nodes[0, 0, 1, NODE_TYPES.index("wall")], nodes[0, 0, 1, 4:7], nodes[0, 0, 1, 13] = 1, [0, 0, -0.8], 0.8
+    nodes[0, 0, 2, NODE_TYPES.index("uav")], nodes[0, 0, 2, 4:7], nodes[0, 0, 2, 13] = 1, [0, 0.1, 0], 0.1  # not solid
+    cos, dist = probe.away_cosines(np.array([[[-2.0, 0.0, 0.0]]]), nodes, mask)
+    assert cos[0, 0] == pytest.approx(1.0) and dist[0, 0] == pytest.approx(0.3)  # away from the box at +x
+    mask[0, 0, 0] = False  # the box slot empty: the wall below is the nearest
+    cos, dist = probe.away_cosines(np.array([[[-2.0, 0.0, 0.0]]]), nodes, mask)
+    assert cos[0, 0] == pytest.approx(0.0) and dist[0, 0] == pytest.approx(0.8)

@@ -407,3 +407,49 @@ def test_step_counts_read_decimal_multiples_exactly_and_refuse_what_is_not_a_cou
     for bad in ("1.5", "-1k", "nan", "inf", "x", "3Q"):
         with pytest.raises(ConfigError):
             parse_steps(bad)
+
+
+def test_q_gradient_fits_q_and_moves_the_actor_through_dq_da_only(tmp_path):
+    """ppo.q_gradient: Q's fit loss reaches Q's weights only, the climb term the actor's only; Q resumes exactly."""
+    cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000, ppo_q_gradient=0.5,
+               model={"entity_mlp": 32, "head_ego": True})
+    t = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        t._open_env(0)
+        obs = {k: v[None] for k, v in t.obs.items()}  # one step of the 4 scenes as a batch
+        mean, _ = t.actor.dist(*[obs[k] for k in ("ego", "nodes", "edges", "mask")])
+        actions = mean.detach() + 0.3
+        fit, climb = t._q_terms(obs, actions, mean, torch.ones(mean.shape[:-1]), warming=False)
+        fit.backward(retain_graph=True)
+        assert all(p.grad is None for p in t.actor.parameters())
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in t.q.parameters())
+        t.q.zero_grad(set_to_none=True)
+        climb.backward()
+        assert all(p.grad is None for p in t.q.parameters())
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in t.actor.parameters())
+        assert t._q_terms(obs, actions, mean, torch.ones(mean.shape[:-1]), warming=True)[1] == 0
+        t.actor.zero_grad(set_to_none=True)
+        t.run(max_updates=6)
+        expected = torch.cat([p.detach().flatten() for p in t.q.parameters()])
+    finally:
+        t.close()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
+    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        b.run(resume=True, max_updates=1)
+        torch.testing.assert_close(torch.cat([p.detach().flatten() for p in b.q.parameters()]), expected,
+                                   rtol=0, atol=0)
+    finally:
+        b.close()
+
+
+def test_q_gradient_is_refused_where_it_does_not_apply():
+    from flightgnn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="q_gradient must be >= 0"):
+        _cfg(ppo_q_gradient=-1.0)
+    with pytest.raises(ConfigError, match="feed-forward graph actors"):
+        _cfg(ppo_q_gradient=0.5, model={"memory": 16})
+    with pytest.raises(ConfigError, match="feed-forward graph actors"):
+        load_train_config("rmappo", (Stage("easy"),), ppo_q_gradient=0.5)

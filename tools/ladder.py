@@ -67,6 +67,11 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     crash-end  encoder, and a UAV's collision event ends its return in the learner (GAE and bootstrap stop
              there; the flight goes on): a crash then costs -100 and everything the flight would still have
              earned, as in navigation tasks that end an episode on a crash; from-distilled(-lr3e-5)-crash-end likewise
+    qgrad-lambda  encoder, and ppo.q_gradient = 1: a graph Q(s, a_i) fitted to the lambda-returns of the sampled
+             actions (q_steps = 0), and the actor's mean also climbs dQ/da (an interpolated policy gradient): the
+             action gradient that makes RMATD3's graph actor learn, beside PPO's clipped likelihood ratio
+    qgrad, qgrad1  the same with Q fitted to 5-step / 1-step returns bootstrapped on the critic's V (less noise
+             than the lambda-returns, so dQ/da can show an action's own effect) and eta = 10; qgrad-eta1: 5-step, eta = 1
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -151,6 +156,10 @@ VARIANTS = {
     "shape100": {"model": ENCODER, "ppo_cost_to_go_shaping": 100.0},
     "velocity": {"model": {**ENCODER, "velocity_gain": 1.0, "log_std_init": -1.6}},
     "velocity-g8": {"model": {**ENCODER, "velocity_gain": 8 / 3, "log_std_init": -2.3}},
+    "qgrad-lambda": {"model": ENCODER, "ppo_q_gradient": 1.0, "ppo_q_steps": 0},
+    "qgrad": {"model": ENCODER, "ppo_q_gradient": 10.0, "ppo_q_steps": 5},
+    "qgrad1": {"model": ENCODER, "ppo_q_gradient": 10.0, "ppo_q_steps": 1},
+    "qgrad-eta1": {"model": ENCODER, "ppo_q_gradient": 1.0, "ppo_q_steps": 5},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

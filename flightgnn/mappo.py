@@ -53,6 +53,8 @@ def n_step_returns(rewards: torch.Tensor, next_values: torch.Tensor, episode_end
 
         G^1_t = r_t + gamma V(s_{t+1}),   G^k_t = r_t + gamma (V(s_{t+1}) if end_t or t = T-1 else G^(k-1)_{t+1}).
     """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
     ends = episode_ends.to(rewards.dtype)
     if ends.dim() == rewards.dim() - 1:
         ends = ends.unsqueeze(-1)

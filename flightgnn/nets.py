@@ -615,9 +615,9 @@ class GraphCritic(nn.Module):
 
 class ActionCritic(nn.Module):
     """Q_i(S, a_i) = MLP(mean_n x'_n || x'_i || a_i): the graph critic's inputs with UAV i's own action beside
-    them, (ego, nodes, edges, mask, action (..., N, 3)) -> (..., N). Two tanh layers, so that dQ/da depends on
-    the state. train.py's ppo.q_gradient fits it to the lambda-returns of the sampled actions and moves the
-    actor's mean up its action gradient."""
+    them, (ego, nodes, edges, mask, action (..., N, 3)) -> (..., N), two tanh layers of twice the width.
+    train.py's ppo.q_gradient fits it to returns of the sampled actions and moves the actor's mean up its
+    action gradient."""
 
     recurrent = False
 

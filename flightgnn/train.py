@@ -165,8 +165,8 @@ class TrainConfig:
                                             or self.action_repeat > 1 or self.ppo.collision_terminal):
             raise ConfigError("ppo.cost_to_go_shaping is for PPO from scratch with action_repeat = 1 (not [distill], "
                               "[warm_start] or collision_terminal, whose cut return would keep the crash's potential)")
-        if not self.ppo.q_gradient >= 0.0:
-            raise ConfigError(f"ppo.q_gradient must be >= 0, got {self.ppo.q_gradient!r}")
+        if not (self.ppo.q_gradient >= 0.0 and math.isfinite(self.ppo.q_gradient)):
+            raise ConfigError(f"ppo.q_gradient must be a finite number >= 0, got {self.ppo.q_gradient!r}")
         if isinstance(self.ppo.q_steps, bool) or not isinstance(self.ppo.q_steps, int) or self.ppo.q_steps < 0:
             raise ConfigError(f"ppo.q_steps must be an integer >= 0 (0: the lambda-returns), got {self.ppo.q_steps!r}")
         if self.ppo.q_gradient and (self.algo == "rmappo" or self.model.get("memory", 0) or self.model.get("sde")
@@ -594,7 +594,8 @@ class Trainer:
                  warming: bool) -> tuple[torch.Tensor, torch.Tensor]:
         """ppo.q_gradient on a feed-forward minibatch: (Q's fit loss 1/2 (Q(s, a) - R)^2 on the sampled actions, the
         actor's term -eta Q(s, mean)), R the normalised q_steps-step returns; Q's weights are frozen in the actor's term,
-        so the gradient reaches the actor's mean through dQ/da only."""
+        so the gradient reaches the actor's mean through dQ/da only. The mean is clipped to [-1, 1] as the flown action
+        is (with the default tanh squash it never leaves that range)."""
         o = [obs[k] for k in OBSERVATION_KEYS]
         fit = 0.5 * (self.q(*o, actions.clamp(-1.0, 1.0)) - returns_n).pow(2).mean()
         if warming:
@@ -633,9 +634,9 @@ class Trainer:
             count, pick = t_len * b, lambda x, i: x[i]  # noqa: E731
         obs = {k: flat(v) for k, v in ro.obs.items()}
         data = dict(actions=ro.actions, logp=ro.log_probs, adv=adv, ret=ret_n, old_v=old_v_n)
-        if self.q is not None:  # Q's targets, on the critic's normalised scale
+        if self.q is not None:  # Q's targets, on the critic's normalised scale (action_repeat is 1 here)
             data["q_ret"] = ret_n if p.q_steps == 0 else self.value_norm.normalize(mappo.n_step_returns(
-                ro.rewards, ro.next_values, ro.ends, p.gamma, p.q_steps))
+                ro.rewards, ro.next_values, ro.ends, p.gamma ** self.cfg.action_repeat, p.q_steps))
         data = {k: flat(v) for k, v in data.items()}
         size = math.ceil(count / p.minibatches)
         warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
@@ -657,7 +658,6 @@ class Trainer:
                                                    data["q_ret"][idx], warming)
                     loss = loss + q_climb + q_fit  # q_fit's gradient reaches Q alone, q_climb's the actor alone
                     self.q_optimizer.zero_grad(set_to_none=True)
-                    sums["q_loss"] = sums.get("q_loss", 0.0) + q_fit.item()
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)
@@ -672,7 +672,7 @@ class Trainer:
                 epoch_kl, epoch_mb = epoch_kl + parts.approx_kl.item(), epoch_mb + 1
             if p.target_kl is not None and epoch_kl / epoch_mb > p.target_kl:
                 break  # the policy moved far enough for this rollout (after CleanRL's target_kl, per epoch mean)
-        out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}  # + q_loss
+        out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
         out["action_std"] = self.rollout_std
         return out

@@ -130,3 +130,16 @@ def test_n_step_returns_by_hand_stop_at_episode_and_rollout_ends():
     assert got(open_ends, 3) == [6.5, 11.0, 18.0]  # 1 + .5*2 + .25*3 + .125*30: the rollout's last V
     ended = torch.tensor([[False], [True], [False]])
     assert got(ended, 3) == [7.0, 12.0, 18.0]  # the episode ends after step 1: its final V bootstraps
+
+
+def test_n_step_returns_without_episode_ends_equal_the_off_policy_n_step_targets():
+    from flightgnn.mappo import n_step_returns
+    from flightgnn.offpolicy import n_step_targets
+
+    g = torch.Generator().manual_seed(0)
+    r, v_next = torch.randn(7, 2, 3, generator=g), torch.randn(7, 2, 3, generator=g)
+    for n in (1, 3, 10):
+        torch.testing.assert_close(n_step_returns(r, v_next, torch.zeros(7, 2, dtype=torch.bool), 0.9, n),
+                                   n_step_targets(r, v_next, 0.9, 1.0, n))
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        n_step_returns(r, v_next, torch.zeros(7, 2, dtype=torch.bool), 0.9, 0)

@@ -196,13 +196,25 @@ def test_failure_overlap_mean_action_averages_members_and_resets_each(load_tool)
     np.testing.assert_allclose(mean({"ego": np.zeros((4, 5, 6))}), np.full((4, 5, 3), 1 / 6))
 
 
-def test_failure_overlap_refuses_an_unknown_policy_before_flying(load_tool, tmp_path):
+def test_failure_overlap_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch):
     tool = load_tool("failure_overlap")
-    with pytest.raises(SystemExit, match="neither a controller"):
-        tool.make_policy(str(tmp_path / "missing.pt"))
-    with pytest.raises(SystemExit, match="privileged"):
-        tool.make_policy("planner")
-    assert callable(tool.make_policy("reactive"))
+
+    def no_flight(*args, **kwargs):
+        raise AssertionError("flew before checking its input")
+
+    monkeypatch.setattr(tool, "run_episodes", no_flight)
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"not a checkpoint")
+    for argv, message in ((["reactive", str(tmp_path / "missing.pt")], "neither a controller"),
+                          (["reactive", "planner"], "privileged"),
+                          (["reactive", "reactive"], "given twice"),
+                          (["reactive", "greedy", "--mean"], "at least two checkpoints"),
+                          (["reactive", str(bad)], "corrupt"),
+                          (["reactive", "--episodes", "0"], "must be >= 1"),
+                          (["reactive", "--scenario", "hardest"], "unknown scenario"),
+                          (["reactive", "--json", str(bad / "out.json")], "out.json")):
+        with pytest.raises(SystemExit, match=message):
+            tool.main(argv)
 
 
 def test_ladder_resume_goes_on_in_the_runs_own_folder_and_extend_copies(load_tool, tmp_path):

@@ -429,8 +429,10 @@ def test_q_gradient_fits_q_and_moves_the_actor_through_dq_da_only(tmp_path):
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in t.actor.parameters())
         assert t._q_terms(obs, actions, mean, torch.ones(mean.shape[:-1]), warming=True)[1] == 0
         t.actor.zero_grad(set_to_none=True)
+        initial = torch.cat([p.detach().flatten() for p in t.q.parameters()])
         t.run(max_updates=6)
         expected = torch.cat([p.detach().flatten() for p in t.q.parameters()])
+        assert not torch.equal(initial, expected)  # Q's optimiser stepped
     finally:
         t.close()
     (tmp_path / "b").mkdir()
@@ -447,8 +449,12 @@ def test_q_gradient_fits_q_and_moves_the_actor_through_dq_da_only(tmp_path):
 def test_q_gradient_is_refused_where_it_does_not_apply():
     from flightgnn.config import ConfigError
 
-    with pytest.raises(ConfigError, match="q_gradient must be >= 0"):
-        _cfg(ppo_q_gradient=-1.0)
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ConfigError, match="q_gradient must be a finite number >= 0"):
+            _cfg(ppo_q_gradient=bad)
+    for bad in (-1, True, 2.0):
+        with pytest.raises(ConfigError, match="q_steps must be an integer >= 0"):
+            _cfg(ppo_q_gradient=0.5, ppo_q_steps=bad)
     with pytest.raises(ConfigError, match="feed-forward graph actors"):
         _cfg(ppo_q_gradient=0.5, model={"memory": 16})
     with pytest.raises(ConfigError, match="feed-forward graph actors"):

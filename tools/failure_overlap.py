@@ -25,6 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flightgnn.checkpoint import CheckpointError
+from flightgnn.cli import check_paths
+from flightgnn.config import ConfigError, load_scenario
 from flightgnn.controllers import CONTROLLERS, PRIVILEGED, get_controller
 from flightgnn.evaluate import run_episodes
 from flightgnn.metrics import EpisodeStats, outcome_counts, write_json
@@ -54,7 +57,13 @@ def make_policy(name: str):
         return get_controller(name)
     if not Path(name).is_file():
         raise SystemExit(f"{name}: neither a controller ({', '.join(CONTROLLERS)}) nor a checkpoint file")
-    return load_policy(name)
+    try:
+        policy = load_policy(name)
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
+    if (policy.meta.get("train_config") or {}).get("action_repeat", 1) > 1:
+        raise SystemExit(f"{name} was trained with action_repeat > 1; this probe flies every step")
+    return policy
 
 
 def failed(stats: EpisodeStats) -> np.ndarray:
@@ -71,7 +80,7 @@ def overlap(failures: dict[str, np.ndarray]) -> dict:
     return {"pairs": pairs, "uav_flights_failed_by_k": np.bincount(k, minlength=len(failures) + 1).tolist()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("policies", nargs="+", help="checkpoint paths or controller names")
     ap.add_argument("--mean", action="store_true", help="also fly the mean action of the checkpoints given")
@@ -80,9 +89,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=5000, help="first scene seed (default: the validation range)")
     ap.add_argument("--num-envs", type=int, default=100)
     ap.add_argument("--json", type=Path)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if len(set(args.policies)) != len(args.policies):
         raise SystemExit("a policy is given twice")
+    if args.episodes < 1 or args.num_envs < 1:
+        raise SystemExit(f"--episodes and --num-envs must be >= 1, got {args.episodes} and {args.num_envs}")
+    try:
+        load_scenario(args.scenario)
+        check_paths(args, write_parents=["json"])
+    except (ConfigError, ValueError) as e:
+        raise SystemExit(str(e)) from None
     checkpoints = [n for n in args.policies if n not in CONTROLLERS]
     if args.mean and len(checkpoints) < 2:
         raise SystemExit("--mean needs at least two checkpoints")
@@ -101,7 +117,7 @@ def main() -> None:
               "policies": results, **overlap(failures)}
     if args.mean:
         report["mean_of"] = checkpoints
-        report["mean"] = outcome_counts(fly(MeanAction([load_policy(c) for c in checkpoints])))
+        report["mean"] = outcome_counts(fly(MeanAction([policies[c] for c in checkpoints])))
         print(f"mean of {len(checkpoints)}: {report['mean']}", flush=True)
     for p in report["pairs"]:
         print(f"{p['a']} / {p['b']}: both fail {p['both_fail']}, either fails {p['either_fails']}")

@@ -381,7 +381,7 @@ def main() -> None:
         rows = sorted(old + rows, key=lambda r: order[r["rung"]])
         ref.write_text(json.dumps(rows, indent=1) + "\n")
     elif not args.summary:
-        steps = parse_steps(args.steps)
+        steps, checkpoint_every = parse_steps(args.steps), parse_steps(args.checkpoint_every)
         for rung in args.rungs:
             for variant in args.variants:
                 path = OUT / f"{result_name(rung, variant, steps, args.algo, args.seed)}.json"
@@ -389,7 +389,7 @@ def main() -> None:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
                 result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo,
-                                  args.extend, args.resume, parse_steps(args.checkpoint_every))
+                                  args.extend, args.resume, checkpoint_every)
                 write_json(path, result)
                 print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)

@@ -1,7 +1,8 @@
 """Does a PPO run's fitted Q(s, a_i) (ppo.q_gradient) point its action gradient away from the boxes? (issue 11,
 diagnostics)
 
-Flies the run's deterministic policy on its rung's evaluation seeds and, at every UAV-step within `--near`
+Flies the run's deterministic policy on the evaluation seeds of the scenes it trained on (its first stage's
+scenario and overrides, or `--rung`) and, at every UAV-step within `--near`
 metres of a box or wall, takes dQ/da at the action flown and its cosine with the direction away from the nearest
 observed box or wall point: > 0 where Q has learnt that moving off the box pays, as the actor's climb needs.
 
@@ -45,7 +46,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path, help="a training checkpoint of a run with ppo.q_gradient")
-    ap.add_argument("--rung", default="one-uav-easy", choices=list(RUNGS))
+    ap.add_argument("--rung", choices=list(RUNGS), help="fly this ladder rung instead of the run's own scenes")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--near", type=float, default=0.6, help="clearance (m) below which a UAV-step counts")
     ap.add_argument("--json", type=Path)
@@ -62,7 +63,11 @@ def main() -> None:
     q.eval()
     policy = TorchPolicy(actor, meta)
     torch.set_num_threads(2)
-    scenario, overrides = RUNGS[args.rung]
+    if args.rung:
+        scenario, overrides = RUNGS[args.rung]
+    else:
+        trained = payload.get("train_config") or {}
+        scenario, overrides = trained["stages"][0]["scenario"], trained.get("scenario_overrides", {})
     cos, dist, norm = [], [], []
     with BatchedEnv(scenario, num_envs=args.episodes, **overrides) as env:
         obs, done = env.reset(seed=EVAL_SEED_BASE), np.zeros(args.episodes, bool)
@@ -78,7 +83,7 @@ def main() -> None:
             norm += np.linalg.norm(a.grad.numpy(), axis=-1)[near].tolist()
             obs, _, done, _ = env.step(action)
     cos, dist = np.array(cos), np.array(dist)
-    report = {"checkpoint": str(args.checkpoint), "rung": args.rung, "episodes": args.episodes,
+    report = {"checkpoint": str(args.checkpoint), "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
               "uav_steps_near": int(cos.size), "mean_cos_away": float(cos.mean()) if cos.size else None,
               "share_away": float((cos > 0).mean()) if cos.size else None,
               "median_grad_norm": float(np.median(norm)) if norm else None,

@@ -34,8 +34,12 @@ Exploration: Gaussian noise N(0, explore_noise^2) on the actor's output, clipped
 random actions for the first `warmup_steps` environment steps. The checkpoint's actor `log_std` is
 log(explore_noise) (never trained), so `flightgnn evaluate --stochastic` flies with the training noise.
 
+Curriculum: the stages and their end criterion are MAPPO's (`flightgnn.train.stage_done`). A new stage
+replaces the scenes and keeps the networks, optimisers and replay; the earlier stage's episodes age out of
+the replay as the new ones fill it. Every stage must fly the same number of UAVs (one centralised critic).
+
 Shared with MAPPO (`flightgnn.train`): BatchedEnv and its scene-source checkpoint state, Stage /
-parse_steps, the progress.csv + TensorBoard logger (the episode columns of CSV_FIELDS, then off-policy
+parse_steps, the stage criterion, the progress.csv + TensorBoard logger (the episode columns of CSV_FIELDS, then off-policy
 diagnostics), the progress bar, and `flightgnn.checkpoint` — so `flightgnn evaluate --checkpoint`,
 `load_actor` and `load_policy` read these checkpoints unchanged. Checkpoints fall on episode ends (all
 slots reset together) and the replay buffer is saved beside `last.pt` as `last.replay.pt`, tagged with
@@ -66,7 +70,7 @@ from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig
 from flightgnn.observation import F_EGO, F_NODE, flat_observation_size, flatten_observation
 from flightgnn.replay import SequenceReplay, load_replay, save_replay
 from flightgnn.train import (CSV_FIELDS, Stage, _bar, _Logs, _restore_scene_source, _scene_source_state, episode_row,
-                             parse_steps)
+                             parse_steps, stage_checkpoint_name, stage_done)
 
 OFFPOLICY_CSV_FIELDS = CSV_FIELDS[: CSV_FIELDS.index("avg_collision_count") + 1] + (
     "critic_loss", "actor_loss", "q_mean", "updates_per_s", "replay_steps")
@@ -118,8 +122,11 @@ class OffPolicyConfig:
     def __post_init__(self) -> None:
         if self.algo not in OFFPOLICY_ALGOS:
             raise ConfigError(f"off-policy algo must be one of {list(OFFPOLICY_ALGOS)}, got {self.algo!r}")
-        if len(self.stages) != 1:
-            raise ConfigError(f"{self.algo} trains on one scenario; curricula are for the MAPPO algorithms")
+        if not self.stages:
+            raise ConfigError("at least one stage is needed")
+        uavs = {load_scenario(st.scenario, **self.scenario_overrides).num_uavs for st in self.stages}
+        if len(uavs) != 1:  # one replay and one centralised critic across the stages
+            raise ConfigError(f"every curriculum stage must fly the same number of UAVs, got {sorted(uavs)}")
         if self.total_steps < 1 or self.num_envs < 1:
             raise ConfigError("total_steps and num_envs must be >= 1")
         hp = self.hp
@@ -353,6 +360,8 @@ class OffPolicyTrainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = self.updates = 0
         self.update_credit = 0
+        self.stage_idx = self.stage_start = 0
+        self.success_history: list[float] = []  # the current stage's logged rounds' training success
         self.wall_s = 0.0
         self.env: BatchedEnv | None = None
         self.obs: np.ndarray | None = None  # (B, N, F) flat observation
@@ -361,11 +370,15 @@ class OffPolicyTrainer:
 
     # ------------------------------------------------------------------ environment
     def _open_env(self, env_state: dict | None = None) -> None:
+        """The current stage's scenes: fresh (seeded per stage, as MAPPO's) or restored from a checkpoint."""
         cfg = self.cfg
-        self.env = BatchedEnv(cfg.stages[0].scenario, num_envs=cfg.num_envs, backend=cfg.backend, world=self.world,
-                              nthread=cfg.threads, scene_pool=cfg.scene_pool or None, pool_refresh=cfg.pool_refresh,
-                              **cfg.scenario_overrides)
-        obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=cfg.seed * 1000)
+        if self.env is not None:
+            self.env.close()
+        self.env = BatchedEnv(cfg.stages[self.stage_idx].scenario, num_envs=cfg.num_envs, backend=cfg.backend,
+                              world=self.world, nthread=cfg.threads, scene_pool=cfg.scene_pool or None,
+                              pool_refresh=cfg.pool_refresh, **cfg.scenario_overrides)
+        obs = (_restore_scene_source(self.env, env_state) if env_state
+               else self.env.reset(seed=cfg.seed * 1000 + self.stage_idx * 200_000))
         self.obs = flatten_observation(obs)
         self.actor_h = self.actor.initial_state(cfg.num_envs, self.num_uavs)
 
@@ -451,7 +464,8 @@ class OffPolicyTrainer:
             "critics_target": self.critics_target.state_dict(), "actor_optimizer": self.actor_opt.state_dict(),
             "critic_optimizer": self.critic_opt.state_dict(), "num_uavs": self.num_uavs, "step": self.step,
             "update": self.updates, "update_credit": self.update_credit, "last_actor_loss": self.last_actor_loss,
-            "stage": {"index": 0, "scenario": self.cfg.stages[0].scenario, "start_step": 0, "success_history": []},
+            "stage": {"index": self.stage_idx, "scenario": self.cfg.stages[self.stage_idx].scenario,
+                      "start_step": self.stage_start, "success_history": list(self.success_history)},
             "train_config": self.cfg.to_dict(), "wall_s": self.wall_s, "rng": {"torch": self.gen.get_state()},
             "env": _scene_source_state(self.env), "replay_file": REPLAY_FILE if self.cfg.save_replay else None,
         }
@@ -488,8 +502,15 @@ class OffPolicyTrainer:
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.updates, self.update_credit = int(ck["step"]), int(ck["update"]), int(ck["update_credit"])
         self.wall_s, self.last_actor_loss = float(ck["wall_s"]), float(ck["last_actor_loss"])
+        st = ck["stage"]
+        if not 0 <= int(st["index"]) < len(self.cfg.stages) or st["scenario"] != self.cfg.stages[st["index"]].scenario:
+            raise CheckpointError(f"{path} was saved in stage {st['index']} ({st['scenario']}), which this run's "
+                                  f"stages {[s.scenario for s in self.cfg.stages]} do not have: cannot resume")
+        self.stage_idx, self.stage_start = int(st["index"]), int(st["start_step"])
+        self.success_history = [float(x) for x in st["success_history"]]
         self._open_env(env_state=ck["env"])
-        self.log(f"resumed from {path}: step {self.step:,}, update {self.updates}, {self.wall_s:.0f} s trained before")
+        self.log(f"resumed from {path}: step {self.step:,}, update {self.updates}, stage {self.stage_idx} "
+                 f"({self.cfg.stages[self.stage_idx].scenario}), {self.wall_s:.0f} s trained before")
         reason = (load_replay(self.out / REPLAY_FILE, self.replay, self.step) if self.cfg.save_replay
                   else "save_replay is off for this run")
         if reason is None:
@@ -498,6 +519,22 @@ class OffPolicyTrainer:
             self.replay.begin(self.obs)
             self.log(f"replay buffer NOT restored ({reason}): starting from an empty buffer; no updates until it "
                      f"holds {self.cfg.hp.warmup_steps:,} steps again")
+
+    # ------------------------------------------------------------------ curriculum
+    def _stage_done(self) -> bool:
+        return stage_done(self.cfg.stages, self.stage_idx, self.step - self.stage_start, self.success_history)
+
+    def _advance_stage(self) -> None:
+        """The next stage's scenes, on the same networks, optimisers and replay (its older episodes age out)."""
+        done = self.cfg.stages[self.stage_idx]
+        self.save(stage_checkpoint_name(self.stage_idx, done.scenario))
+        self.stage_idx += 1
+        self.stage_start = self.step
+        self.success_history = []
+        self._open_env()
+        self.replay.begin(self.obs)  # the new scenes' first observations replace the old scenes' reset ones
+        self.log(f"step {self.step:,}: stage {self.stage_idx - 1} ({done.scenario}) done -> stage "
+                 f"{self.stage_idx} ({self.cfg.stages[self.stage_idx].scenario})")
 
     # ------------------------------------------------------------------ loop
     def run(self, resume: bool = False) -> dict:
@@ -508,6 +545,8 @@ class OffPolicyTrainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
+            if self._stage_done():  # a checkpoint from a stage's last round (or a config whose budget was cut)
+                self._advance_stage()
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
@@ -541,10 +580,14 @@ class OffPolicyTrainer:
                 row = self._row(concat_stats(episodes), diags, (self.step - steps_mark) / (now - t_mark),
                                 (self.updates - updates_mark) / (now - t_mark))
                 t_mark, steps_mark, updates_mark, episodes, diags = now, self.step, self.updates, [], []
+                self.success_history.append(row["success_rate"])
                 logger.write(row)
                 if bar is not None:
                     bar.set_postfix(sps=f"{row['steps_per_s']:.0f}", ups=f"{row['updates_per_s']:.0f}",
-                                    rew=f"{row['ep_reward']:.1f}", succ=f"{row['success_rate']:.2f}")
+                                    rew=f"{row['ep_reward']:.1f}", succ=f"{row['success_rate']:.2f}",
+                                    stage=row["scenario"])
+                if self._stage_done():  # before the checkpoint, so that a resume from it goes on in the new stage
+                    self._advance_stage()
                 if since_ckpt >= cfg.checkpoint_every_steps or self.step >= cfg.total_steps:
                     self.save()
                     since_ckpt = 0
@@ -556,7 +599,8 @@ class OffPolicyTrainer:
         return row
 
     def _row(self, stats: EpisodeStats, diags: list[dict], sps: float, ups: float) -> dict:
-        row = episode_row(stats, self.step, self.updates, 0, self.cfg.stages[0].scenario, self.wall_s, sps)
+        row = episode_row(stats, self.step, self.updates, self.stage_idx, self.cfg.stages[self.stage_idx].scenario,
+                          self.wall_s, sps)
         for k in ("critic_loss", "actor_loss", "q_mean"):
             row[k] = float(np.mean([d[k] for d in diags])) if diags else float("nan")
         row["updates_per_s"] = round(ups, 2)

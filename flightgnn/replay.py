@@ -92,14 +92,17 @@ class SequenceReplay:
         raise RuntimeError("no free replay row")  # unreachable: capacity >= 2 * num_slots
 
     def begin(self, obs: np.ndarray, slots: np.ndarray | None = None) -> None:
-        """Start new episodes in `slots` (default all) with first observations obs (len(slots), N, F)."""
+        """Start new episodes in `slots` (default all) with first observations obs (len(slots), N, F); a slot
+        whose row has no step yet (e.g. the scenes were replaced at a curriculum stage change) restarts in it."""
         slots = np.arange(self.num_slots) if slots is None else np.asarray(slots)
         obs = np.asarray(obs)
         self._check(obs, (len(slots), self.num_uavs, self.obs_dim), "obs")
         for k, slot in enumerate(slots.tolist()):
-            self.active[slot] = -1
-            row = self._allocate()
-            self.active[slot] = row
+            row = self.active[slot]
+            if row < 0 or self.length[row] > 0:
+                self.active[slot] = -1
+                row = self._allocate()
+                self.active[slot] = row
             self.obs[row, 0] = obs[k]
 
     def add(self, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,

@@ -788,19 +788,11 @@ class Trainer:
 
     # ------------------------------------------------------------------ curriculum
     def _stage_done(self) -> bool:
-        stage = self.cfg.stages[self.stage_idx]
-        if self.stage_idx == len(self.cfg.stages) - 1:
-            return False
-        ran = self.step - self.stage_start
-        if stage.steps is not None and ran >= stage.steps:
-            return True
-        if stage.success_threshold is not None and ran >= stage.min_steps and len(self.success_history) >= stage.window:
-            return float(np.mean(self.success_history[-stage.window:])) >= stage.success_threshold
-        return False
+        return stage_done(self.cfg.stages, self.stage_idx, self.step - self.stage_start, self.success_history)
 
     def _advance_stage(self) -> None:
         done = self.cfg.stages[self.stage_idx]
-        self.save(f"stage{self.stage_idx}_{done.scenario}.pt")
+        self.save(stage_checkpoint_name(self.stage_idx, done.scenario))
         self.stage_idx += 1
         self.stage_start = self.step
         self.success_history = []
@@ -815,6 +807,8 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
+            if self._stage_done():  # a checkpoint from a stage's last round (or a config whose budget was cut)
+                self._advance_stage()
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
@@ -863,11 +857,11 @@ class Trainer:
                     bar.set_postfix(sps=f"{row['steps_per_s']:.0f}", rew=f"{row['ep_reward']:.1f}",
                                     succ=f"{row['success_rate']:.2f}", coll=f"{row['collision_rate']:.2f}",
                                     stage=row["scenario"])
+                if self._stage_done():  # before the checkpoint, so that a resume from it goes on in the new stage
+                    self._advance_stage()
                 if since_ckpt >= self.cfg.checkpoint_every_steps or self.step >= self.cfg.total_steps:
                     self.save()
                     since_ckpt = 0
-                if self._stage_done():
-                    self._advance_stage()
             if bool(self.prev_done.all()):
                 self.save()
                 if self.step >= self.cfg.total_steps:
@@ -892,6 +886,24 @@ class Trainer:
         if self.env is not None:
             self.env.close()
             self.env = None
+
+
+def stage_checkpoint_name(index: int, scenario: str) -> str:
+    """The checkpoint written when stage `index` ends: stage1_medium.pt (a scenario file: its stem)."""
+    return f"stage{index}_{Path(scenario).stem}.pt"
+
+
+def stage_done(stages: tuple[Stage, ...], index: int, ran: int, success_history: list[float]) -> bool:
+    """Whether stage `index`, after `ran` environment steps in it, is over (the module docstring's criterion);
+    `success_history` holds its logged rounds' training success rates. The last stage never ends here."""
+    stage = stages[index]
+    if index == len(stages) - 1:
+        return False
+    if stage.steps is not None and ran >= stage.steps:
+        return True
+    if stage.success_threshold is not None and ran >= stage.min_steps and len(success_history) >= stage.window:
+        return float(np.mean(success_history[-stage.window:])) >= stage.success_threshold
+    return False
 
 
 def episode_row(stats: EpisodeStats, step: int, update: int, stage: int, scenario: str, wall_s: float,

@@ -184,7 +184,7 @@ def test_resume_without_the_replay_says_so(tmp_path):
     b.close()
 
 
-def test_cli_trains_resumes_and_rejects_a_curriculum(tmp_path, capsys):
+def test_cli_trains_resumes_and_runs_a_curriculum(tmp_path, capsys):
     from flightgnn.cli import main
 
     scenario = tmp_path / "tiny.toml"
@@ -202,7 +202,68 @@ def test_cli_trains_resumes_and_rejects_a_curriculum(tmp_path, capsys):
     assert main(args[:-8] + ["--total-steps", "1000", "--resume", "--no-progress", "--no-tensorboard"]) == 0
     text = capsys.readouterr().out
     assert "resuming" in text and "replay buffer restored" in text and "done at step 1,000" in text
-    assert main(["train", "--algo", "rmatd3", "--curriculum", "--out", str(tmp_path / "x")]) == 2
+    curriculum = tmp_path / "cl.toml"
+    curriculum.write_text(f'[[stage]]\nscenario = "{scenario}"\nsteps = 250\n\n[[stage]]\nscenario = "{scenario}"\n')
+    cl = tmp_path / "cl"
+    assert main(["train", "--algo", "rmatd3", "--curriculum", str(curriculum), "--config", str(preset), "--out",
+                 str(cl), "--total-steps", "500", "--num-envs", "2", "--threads", "1", "--no-progress",
+                 "--no-tensorboard"]) == 0
+    assert "train rmatd3: " + f"{scenario} -> {scenario}" in capsys.readouterr().out
+    assert (cl / "stage0_tiny.pt").exists()  # named after the scenario file's stem
+    assert load_checkpoint(cl / "final.pt")["stage"]["index"] == 1
+
+
+def _curriculum_cfg(**kw):
+    """easy (15 boxes) for 1000 steps, then medium (30 boxes) to the end; two UAVs."""
+    cfg = _cfg(**kw)
+    return op.OffPolicyConfig.from_dict({**cfg.to_dict(), "scenario_overrides": {"num_uavs": 2},
+                                         "stages": [Stage("easy", steps=1_000).__dict__, Stage("medium").__dict__]})
+
+
+def test_curriculum_changes_stage_on_the_same_networks_and_resumes_across_the_change(tmp_path):
+    cfg = _curriculum_cfg(total_steps=2_000)
+    logs = []
+    a = _trainer(cfg, tmp_path / "a", logs)
+    a.run()
+    assert any("step 1,000: stage 0 (easy) done -> stage 1 (medium)" in s for s in logs), logs
+    stage0 = load_checkpoint(tmp_path / "a" / "stage0_easy.pt")
+    assert stage0["step"] == 1_000 and stage0["stage"]["index"] == 0
+    stage = load_checkpoint(tmp_path / "a" / "final.pt")["stage"]
+    assert (stage["index"], stage["scenario"], stage["start_step"], len(stage["success_history"])) == (1, "medium", 1_000, 1)
+    assert any((p != stage0["actor"][k]).any() for k, p in a.actor.state_dict().items())  # trained on in medium
+    with open(tmp_path / "a" / "progress.csv") as f:
+        assert [(r["stage"], r["scenario"]) for r in csv.DictReader(f)] == [("0", "easy"), ("1", "medium")]
+    expected = _params(a)
+    a.close()
+
+    b = _trainer(op.OffPolicyConfig.from_dict({**cfg.to_dict(), "total_steps": 1_000}), tmp_path / "b")
+    b.run()  # a run stopped at the end of the first stage: the stage changes before its last checkpoint
+    b.close()
+    logs = []
+    c = _trainer(cfg, tmp_path / "b", logs)
+    c.run(resume=True)
+    assert any("resumed from" in s and "stage 1 (medium)" in s for s in logs), logs
+    torch.testing.assert_close(_params(c), expected, rtol=0, atol=0)  # the run it would have been without the stop
+    c.close()
+
+    (tmp_path / "d").mkdir()  # a checkpoint saved at its stage's end, before the change (e.g. a one-stage run's)
+    (tmp_path / "d" / "last.pt").write_bytes((tmp_path / "a" / "stage0_easy.pt").read_bytes())
+    logs = []
+    d = _trainer(cfg, tmp_path / "d", logs)
+    d.run(resume=True)
+    assert [s.split(":")[0] for s in logs if "done -> stage 1" in s] == ["step 1,000"], logs  # at once, not a round later
+    d.close()
+
+    other = op.OffPolicyConfig.from_dict({**cfg.to_dict(), "stages": [Stage("hard").__dict__]})
+    with pytest.raises(op.CheckpointError, match=r"saved in stage 1 \(medium\)"):
+        _trainer(other, tmp_path / "x").restore(tmp_path / "a" / "last.pt")
+
+
+def test_a_curriculum_of_different_uav_counts_is_refused(tmp_path):
+    one = tmp_path / "one.toml"
+    one.write_text((op.PRESET_DIR / "scenario_easy.toml").read_text().replace("num_uavs = 5", "num_uavs = 1"))
+    with pytest.raises(op.ConfigError, match=r"same number of UAVs, got \[1, 5\]"):
+        op.load_offpolicy_config("rmatd3", (Stage(str(one), steps=1_000), Stage("medium")))
 
 
 # ---------------------------------------------------------------------------------------------- learning

@@ -66,6 +66,20 @@ def test_ring_reuses_the_oldest_rows_but_never_one_being_written():
         replay.sample(4, seq_len=9)
 
 
+def test_begin_on_a_row_with_no_step_yet_restarts_it_in_place():
+    """A curriculum stage change replaces the scenes right after their reset: the new first observations
+    overwrite the old ones in the same rows, and no empty row is left behind."""
+    replay = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N, obs_dim=F)
+    _fill(replay, episodes=1, length=5)  # one episode per slot, and the next ones begun (0 steps each)
+    rows = replay.active.copy()
+    replay.begin(_obs(7, 0, 2))
+    np.testing.assert_array_equal(replay.active, rows)
+    assert (replay.obs[rows, 0, :, 0] == 7).all() and replay.used.sum() == 4
+    replay.add(np.zeros((2, N, 3)), np.zeros((2, N)), _obs(7, 1, 2), np.zeros(2, bool))
+    replay.begin(_obs(8, 0, 2))  # a row with a step in it is kept, and a new one started
+    assert replay.used.sum() == 6 and not np.isin(replay.active, rows).any()
+
+
 def test_add_checks_shapes_and_needs_reset_obs_at_episode_ends():
     replay = SequenceReplay(capacity=4, max_len=5, num_slots=2, num_uavs=N, obs_dim=F)
     with pytest.raises(RuntimeError, match="begin"):

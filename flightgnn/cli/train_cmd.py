@@ -6,6 +6,7 @@ and the off-policy baselines RMADDPG / RMATD3 (`flightgnn.offpolicy`, presets/of
     flightgnn train --curriculum plateau --out runs/ec_cl_plateau      # convergence-criterion stages
     flightgnn train --out runs/ec_cl --resume                          # continue from runs/ec_cl/last.pt
     flightgnn train --algo rmatd3 --scenario hard --out runs/rmatd3_hard  # off-policy (replay kept on resume)
+    flightgnn train --algo rmatd3 --curriculum --out runs/rmatd3_cl     # off-policy through the curriculum
 
 Hyper-parameters come from `flightgnn/presets/train.toml` (or --config); curricula from
 `presets/curriculum_<name>.toml`. With --resume the run's saved config is used (CLI overrides of the
@@ -68,10 +69,8 @@ def _offpolicy_run(args: argparse.Namespace, overrides: dict) -> dict:
         cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
         print(f"resuming {args.out} with its saved config ({cfg.algo}, total {cfg.total_steps:,} steps)")
     else:
-        if args.curriculum or args.stage_steps:
-            raise ValueError(f"{args.algo} trains on one scenario (--scenario); curricula are for the MAPPO algorithms")
         cfg = offpolicy.load_offpolicy_config(args.algo, _stages(args), args.config, **overrides)
-    print(f"train {cfg.algo}: {cfg.stages[0].scenario}; {cfg.total_steps:,} steps, {cfg.num_envs} envs, one update "
+    print(f"train {cfg.algo}: {' -> '.join(s.scenario for s in cfg.stages)}; {cfg.total_steps:,} steps, {cfg.num_envs} envs, one update "
           f"per {cfg.hp.env_steps_per_update} steps; out {args.out}", flush=True)
     return offpolicy.train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
                            tensorboard=not args.no_tensorboard)

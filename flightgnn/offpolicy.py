@@ -37,6 +37,8 @@ log(explore_noise) (never trained), so `flightgnn evaluate --stochastic` flies w
 Curriculum: the stages and their end criterion are MAPPO's (`flightgnn.train.stage_done`). A new stage
 replaces the scenes and keeps the networks, optimisers and replay; the earlier stage's episodes age out of
 the replay as the new ones fill it. Every stage must fly the same number of UAVs (one centralised critic).
+A criterion's `window` counts logged rounds, which are num_envs x 250 steps: 32 scenes' episodes here
+against MAPPO's 80, so the same window averages fewer episodes.
 
 Shared with MAPPO (`flightgnn.train`): BatchedEnv and its scene-source checkpoint state, Stage /
 parse_steps, the stage criterion, the progress.csv + TensorBoard logger (the episode columns of CSV_FIELDS, then off-policy
@@ -70,7 +72,7 @@ from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig
 from flightgnn.observation import F_EGO, F_NODE, flat_observation_size, flatten_observation
 from flightgnn.replay import SequenceReplay, load_replay, save_replay
 from flightgnn.train import (CSV_FIELDS, Stage, _bar, _Logs, _restore_scene_source, _scene_source_state, episode_row,
-                             parse_steps, stage_checkpoint_name, stage_done)
+                             check_stage, parse_steps, stage_checkpoint_name, stage_done)
 
 OFFPOLICY_CSV_FIELDS = CSV_FIELDS[: CSV_FIELDS.index("avg_collision_count") + 1] + (
     "critic_loss", "actor_loss", "q_mean", "updates_per_s", "replay_steps")
@@ -482,6 +484,7 @@ class OffPolicyTrainer:
         for key in ("critics", "actor_target", "critic_optimizer", "update", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not an off-policy training checkpoint (no {key!r}): cannot resume")
+        check_stage(ck["stage"], self.cfg.stages, path)
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg or ck["num_uavs"] != self.num_uavs:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} ({ck['num_uavs']} UAVs) differ "
                                   f"from this run's {self.cfg.algo}/{self.model_cfg.to_dict()} ({self.num_uavs})")
@@ -503,9 +506,6 @@ class OffPolicyTrainer:
         self.step, self.updates, self.update_credit = int(ck["step"]), int(ck["update"]), int(ck["update_credit"])
         self.wall_s, self.last_actor_loss = float(ck["wall_s"]), float(ck["last_actor_loss"])
         st = ck["stage"]
-        if not 0 <= int(st["index"]) < len(self.cfg.stages) or st["scenario"] != self.cfg.stages[st["index"]].scenario:
-            raise CheckpointError(f"{path} was saved in stage {st['index']} ({st['scenario']}), which this run's "
-                                  f"stages {[s.scenario for s in self.cfg.stages]} do not have: cannot resume")
         self.stage_idx, self.stage_start = int(st["index"]), int(st["start_step"])
         self.success_history = [float(x) for x in st["success_history"]]
         self._open_env(env_state=ck["env"])
@@ -545,8 +545,8 @@ class OffPolicyTrainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self._stage_done():  # a checkpoint from a stage's last round (or a config whose budget was cut)
-                self._advance_stage()
+            if self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
+                self._advance_stage()  # that ended there, or a config whose budget was cut)
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
@@ -586,8 +586,8 @@ class OffPolicyTrainer:
                     bar.set_postfix(sps=f"{row['steps_per_s']:.0f}", ups=f"{row['updates_per_s']:.0f}",
                                     rew=f"{row['ep_reward']:.1f}", succ=f"{row['success_rate']:.2f}",
                                     stage=row["scenario"])
-                if self._stage_done():  # before the checkpoint, so that a resume from it goes on in the new stage
-                    self._advance_stage()
+                if self.step < cfg.total_steps and self._stage_done():  # before the checkpoint, so that a
+                    self._advance_stage()  # resume from it goes on in the new stage
                 if since_ckpt >= cfg.checkpoint_every_steps or self.step >= cfg.total_steps:
                     self.save()
                     since_ckpt = 0

@@ -700,6 +700,7 @@ class Trainer:
         for key in ("critic", "optimizer", "value_norm", "update", "stage", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not a training checkpoint (no {key!r}): cannot resume from it")
+        check_stage(ck["stage"], self.cfg.stages, path)
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
@@ -807,8 +808,8 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self._stage_done():  # a checkpoint from a stage's last round (or a config whose budget was cut)
-                self._advance_stage()
+            if self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
+                self._advance_stage()  # that ended there, or a config whose budget was cut); not mid-distillation
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
@@ -857,8 +858,8 @@ class Trainer:
                     bar.set_postfix(sps=f"{row['steps_per_s']:.0f}", rew=f"{row['ep_reward']:.1f}",
                                     succ=f"{row['success_rate']:.2f}", coll=f"{row['collision_rate']:.2f}",
                                     stage=row["scenario"])
-                if self._stage_done():  # before the checkpoint, so that a resume from it goes on in the new stage
-                    self._advance_stage()
+                if self.step < self.cfg.total_steps and self._stage_done():  # before the checkpoint, so
+                    self._advance_stage()  # that a resume from it goes on in the new stage
                 if since_ckpt >= self.cfg.checkpoint_every_steps or self.step >= self.cfg.total_steps:
                     self.save()
                     since_ckpt = 0
@@ -891,6 +892,14 @@ class Trainer:
 def stage_checkpoint_name(index: int, scenario: str) -> str:
     """The checkpoint written when stage `index` ends: stage1_medium.pt (a scenario file: its stem)."""
     return f"stage{index}_{Path(scenario).stem}.pt"
+
+
+def check_stage(saved: dict, stages: tuple[Stage, ...], path) -> None:
+    """Refuse a checkpoint saved in a stage that this run's curriculum does not have (CheckpointError)."""
+    i = int(saved["index"])
+    if not 0 <= i < len(stages) or saved["scenario"] != stages[i].scenario:
+        raise CheckpointError(f"{path} was saved in stage {i} ({saved['scenario']}), which this run's stages "
+                              f"{[s.scenario for s in stages]} do not have: cannot resume")
 
 
 def stage_done(stages: tuple[Stage, ...], index: int, ran: int, success_history: list[float]) -> bool:

@@ -202,20 +202,23 @@ def test_cli_trains_resumes_and_runs_a_curriculum(tmp_path, capsys):
     assert main(args[:-8] + ["--total-steps", "1000", "--resume", "--no-progress", "--no-tensorboard"]) == 0
     text = capsys.readouterr().out
     assert "resuming" in text and "replay buffer restored" in text and "done at step 1,000" in text
+    boxes = tmp_path / "tiny_box.toml"
+    boxes.write_text(scenario.read_text().replace("num_obstacles = 0", "num_obstacles = 1"))
     curriculum = tmp_path / "cl.toml"
-    curriculum.write_text(f'[[stage]]\nscenario = "{scenario}"\nsteps = 250\n\n[[stage]]\nscenario = "{scenario}"\n')
+    curriculum.write_text(f'[[stage]]\nscenario = "{scenario}"\nsteps = 500\n\n[[stage]]\nscenario = "{boxes}"\n')
     cl = tmp_path / "cl"
     assert main(["train", "--algo", "rmatd3", "--curriculum", str(curriculum), "--config", str(preset), "--out",
-                 str(cl), "--total-steps", "500", "--num-envs", "2", "--threads", "1", "--no-progress",
-                 "--no-tensorboard"]) == 0
-    assert "train rmatd3: " + f"{scenario} -> {scenario}" in capsys.readouterr().out
+                 str(cl), "--total-steps", "1000", "--num-envs", "2", "--threads", "1", "--no-progress",
+                 "--no-tensorboard"]) == 0  # one round (2 scenes x 250 steps) per stage
+    text = capsys.readouterr().out
+    assert f"train rmatd3: {scenario} -> {boxes};" in text and "step 500: stage 0" in text
     assert (cl / "stage0_tiny.pt").exists()  # named after the scenario file's stem
-    assert load_checkpoint(cl / "final.pt")["stage"]["index"] == 1
+    assert load_checkpoint(cl / "final.pt")["stage"]["scenario"] == str(boxes)
 
 
 def _curriculum_cfg(**kw):
-    """easy (15 boxes) for 1000 steps, then medium (30 boxes) to the end; two UAVs."""
-    cfg = _cfg(**kw)
+    """easy (15 boxes) for 1000 steps, then medium (30 boxes) to the end; two UAVs, a replay of 12 episodes."""
+    cfg = _cfg(buffer_episodes=12, **kw)
     return op.OffPolicyConfig.from_dict({**cfg.to_dict(), "scenario_overrides": {"num_uavs": 2},
                                          "stages": [Stage("easy", steps=1_000).__dict__, Stage("medium").__dict__]})
 
@@ -232,27 +235,24 @@ def test_curriculum_changes_stage_on_the_same_networks_and_resumes_across_the_ch
     assert (stage["index"], stage["scenario"], stage["start_step"], len(stage["success_history"])) == (1, "medium", 1_000, 1)
     assert any((p != stage0["actor"][k]).any() for k, p in a.actor.state_dict().items())  # trained on in medium
     with open(tmp_path / "a" / "progress.csv") as f:
-        assert [(r["stage"], r["scenario"]) for r in csv.DictReader(f)] == [("0", "easy"), ("1", "medium")]
+        rows = list(csv.DictReader(f))
+    assert [(r["stage"], r["scenario"]) for r in rows] == [("0", "easy"), ("1", "medium")]
+    assert int(rows[1]["replay_steps"]) == 2_000  # the easy episodes are kept beside the medium ones
+    assert 0 < stage0["update"] < a.updates and a.critic_opt.state_dict()["state"][0]["step"] == a.updates  # one optimiser
     expected = _params(a)
     a.close()
 
     b = _trainer(op.OffPolicyConfig.from_dict({**cfg.to_dict(), "total_steps": 1_000}), tmp_path / "b")
-    b.run()  # a run stopped at the end of the first stage: the stage changes before its last checkpoint
+    b.run()  # a run that ended with its first stage: its last.pt (and replay) are still in stage 0
+    assert load_checkpoint(tmp_path / "b" / "final.pt")["stage"]["index"] == 0
     b.close()
     logs = []
     c = _trainer(cfg, tmp_path / "b", logs)
-    c.run(resume=True)
-    assert any("resumed from" in s and "stage 1 (medium)" in s for s in logs), logs
+    c.run(resume=True)  # extended: the stage changes before anything is trained, the restored replay kept
+    assert [s.split(":")[0] for s in logs if "done -> stage 1" in s] == ["step 1,000"], logs
+    assert any("replay buffer restored" in s for s in logs), logs
     torch.testing.assert_close(_params(c), expected, rtol=0, atol=0)  # the run it would have been without the stop
     c.close()
-
-    (tmp_path / "d").mkdir()  # a checkpoint saved at its stage's end, before the change (e.g. a one-stage run's)
-    (tmp_path / "d" / "last.pt").write_bytes((tmp_path / "a" / "stage0_easy.pt").read_bytes())
-    logs = []
-    d = _trainer(cfg, tmp_path / "d", logs)
-    d.run(resume=True)
-    assert [s.split(":")[0] for s in logs if "done -> stage 1" in s] == ["step 1,000"], logs  # at once, not a round later
-    d.close()
 
     other = op.OffPolicyConfig.from_dict({**cfg.to_dict(), "stages": [Stage("hard").__dict__]})
     with pytest.raises(op.CheckpointError, match=r"saved in stage 1 \(medium\)"):

@@ -96,7 +96,7 @@ def test_resume_takes_the_learning_rate_from_the_runs_config_not_the_saved_optim
 def test_curriculum_advances_on_budget_and_transfers_parameters(tmp_path):
     stages = stages_from_budgets([parse_steps("1k")])  # easy 1000 steps, medium 0 -> the rest on hard
     assert [s.scenario for s in stages] == ["easy", "medium", "hard"]
-    cfg = dataclasses.replace(_cfg(total_steps=1_000, num_envs=4, scene_pool=4), stages=stages[:2],
+    cfg = dataclasses.replace(_cfg(total_steps=2_000, num_envs=4, scene_pool=4), stages=stages[:2],
                               scenario_overrides={"num_uavs": 2, "num_obstacles": 3})
     logs = []
     t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=logs.append)
@@ -106,6 +106,47 @@ def test_curriculum_advances_on_budget_and_transfers_parameters(tmp_path):
     torch.testing.assert_close(stage0["actor"]["log_std"], t.actor.log_std.detach())  # same network goes on
     assert any("stage 0 (easy) done" in line for line in logs)
     t.close()
+
+
+def test_resume_across_a_stage_change_reproduces_the_run(tmp_path):
+    """The stage changes before the round's checkpoint, so a run stopped there resumes in the new stage;
+    a checkpoint from a stage's last round saved before the change (e.g. a run that ended there) changes
+    it at once on resume; and a checkpoint from a stage this curriculum lacks is refused."""
+    cfg = dataclasses.replace(_cfg(total_steps=2_000, num_envs=4, scene_pool=4, checkpoint_every_steps=1_000),
+                              stages=(Stage("easy", steps=1_000), Stage("medium")),
+                              scenario_overrides={"num_uavs": 2, "num_obstacles": 3})
+    a = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
+    a.run()
+    assert a.step == 2_000 and a.stage_idx == 1
+    expected = _params(a)
+    a.close()
+
+    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    b.run(max_updates=5)  # stopped at step 1000, right after the stage changed
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["stage"]["index"] == 1
+    b.close()
+    logs = []
+    c = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=logs.append)
+    c.run(resume=True)
+    assert any("resumed from" in s and "stage 1 (medium)" in s for s in logs), logs
+    torch.testing.assert_close(_params(c), expected, rtol=0, atol=0)
+    c.close()
+
+    one = dataclasses.replace(cfg, total_steps=1_000)  # a run that ended with its stage: final.pt still in stage 0
+    d = Trainer(one, tmp_path / "d", progress=False, tensorboard=False, log=lambda s: None)
+    d.run()
+    assert load_checkpoint(tmp_path / "d" / "last.pt")["stage"]["index"] == 0 and not (tmp_path / "d" / "stage0_easy.pt").exists()
+    d.close()
+    logs = []
+    e = Trainer(cfg, tmp_path / "d", progress=False, tensorboard=False, log=logs.append)
+    e.run(resume=True)  # extended: the stage changes before anything is trained
+    assert [s.split(":")[0] for s in logs if "done -> stage 1" in s] == ["step 1,000"], logs
+    torch.testing.assert_close(_params(e), expected, rtol=0, atol=0)
+    e.close()
+
+    hard = dataclasses.replace(cfg, stages=(Stage("hard"),))
+    with pytest.raises(CheckpointError, match=r"saved in stage 1 \(medium\)"):
+        Trainer(hard, tmp_path / "x", progress=False, tensorboard=False, log=lambda s: None).restore(tmp_path / "a" / "last.pt")
 
 
 def test_corrupt_truncated_and_foreign_checkpoints_give_checkpoint_error(tmp_path):

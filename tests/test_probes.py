@@ -248,3 +248,30 @@ def test_q_probe_cosine_is_taken_against_the_nearest_box_or_wall_point(load_tool
     mask[0, 0, 0] = False  # the box slot empty: the wall below is the nearest
     cos, dist = probe.away_cosines(np.array([[[-2.0, 0.0, 0.0]]]), nodes, mask)
     assert cos[0, 0] == pytest.approx(0.0) and dist[0, 0] == pytest.approx(0.8)
+
+
+def test_reward_terms_add_up_to_the_evaluators_reward_on_the_same_scenes(load_tool):
+    from flightgnn.controllers import get_controller
+    from flightgnn.evaluate import evaluate
+
+    tool = load_tool("reward_terms")
+    r = tool.reward_breakdown(get_controller("greedy"), "easy", episodes=3, gamma=1.0, num_envs=2)  # 2 batches, 3 kept
+    m = evaluate(get_controller("greedy"), "easy", 3, num_envs=2)
+    assert sum(r["terms"].values()) == pytest.approx(r["reward"]) == pytest.approx(m["avg_reward"])
+    assert r["discounted_return"] == pytest.approx(r["reward"])  # gamma = 1
+    assert (r["success_rate"], r["collision_rate"]) == pytest.approx((m["success_rate"], m["collision_rate"]))
+    assert r["terms"]["collision"] < 0  # greedy hits boxes on these seeds
+    short = tool.reward_breakdown(get_controller("greedy"), "easy", episodes=3, gamma=0.9, num_envs=2)
+    assert abs(short["discounted_return"]) < abs(r["reward"])
+
+
+def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch, capsys):
+    tool = load_tool("reward_terms")
+    monkeypatch.setattr(tool, "reward_breakdown", lambda *a, **k: pytest.fail("flew before checking its input"))
+    for argv, msg in ((["greedy", "--episodes", "0"], "--episodes must be >= 1"),
+                      (["greedy", "--gamma", "1.5"], "--gamma must be in"),
+                      (["greedy", "--scenario", "nowhere"], "--scenario"),
+                      (["greedy", str(tmp_path / "missing.pt")], "neither a controller")):
+        with pytest.raises(SystemExit) as exit_:
+            tool.main(argv)
+        assert msg in capsys.readouterr().err + str(exit_.value.code), argv

@@ -215,6 +215,19 @@ def test_cli_trains_resumes_and_runs_a_curriculum(tmp_path, capsys):
     assert (cl / "stage0_tiny.pt").exists()  # named after the scenario file's stem
     assert load_checkpoint(cl / "final.pt")["stage"]["scenario"] == str(boxes)
 
+    # the one-stage rmaddpg run (1000 steps on tiny) goes on into a curriculum that begins with its stage
+    more = tmp_path / "more.toml"
+    more.write_text(f'[[stage]]\nscenario = "{scenario}"\nsteps = 1000\n\n[[stage]]\nscenario = "{boxes}"\n')
+    resume = ["train", "--out", str(out), "--resume", "--total-steps", "1500", "--no-progress", "--no-tensorboard"]
+    assert main(resume + ["--curriculum", str(more)]) == 0
+    text = capsys.readouterr().out
+    assert f"--resume with new stages: {scenario} 1,000, {boxes}" in text and "step 1,000: stage 0" in text
+    assert load_checkpoint(out / "final.pt")["stage"]["scenario"] == str(boxes)
+    swapped = tmp_path / "swapped.toml"
+    swapped.write_text(f'[[stage]]\nscenario = "{boxes}"\nsteps = 1000\n\n[[stage]]\nscenario = "{scenario}"\n')
+    assert main(resume[:-4] + ["--total-steps", "2000", "--curriculum", str(swapped)]) == 2  # its stage 1 is not boxes
+    assert "cannot resume" in capsys.readouterr().err
+
 
 def _curriculum_cfg(**kw):
     """easy (15 boxes) for 1000 steps, then medium (30 boxes) to the end; two UAVs, a replay of 12 episodes."""

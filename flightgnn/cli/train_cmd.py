@@ -10,7 +10,8 @@ and the off-policy baselines RMADDPG / RMATD3 (`flightgnn.offpolicy`, presets/of
 
 Hyper-parameters come from `flightgnn/presets/train.toml` (or --config); curricula from
 `presets/curriculum_<name>.toml`. With --resume the run's saved config is used (CLI overrides of the
-step budget are allowed, so a finished run can be extended).
+step budget are allowed, so a finished run can be extended; --curriculum / --stage-steps replace its stages,
+so a run on easy goes on into medium and hard).
 """
 
 from __future__ import annotations
@@ -60,13 +61,23 @@ def _stages(args):
     return (Stage(args.scenario),)
 
 
+def _new_curriculum(args: argparse.Namespace, cfg):
+    """A resumed run's config with the stages that --curriculum / --stage-steps give, if given: e.g. a run on
+    easy continued into medium and hard. Its checkpoint must lie in one of the new stages (checked on restore)."""
+    if not (args.curriculum or args.stage_steps):
+        return cfg
+    stages = _stages(args)
+    print(f"--resume with new stages: {', '.join(f'{s.scenario} {s.steps:,}' if s.steps is not None else s.scenario for s in stages)}")
+    return dataclasses.replace(cfg, stages=stages)
+
+
 def _offpolicy_run(args: argparse.Namespace, overrides: dict) -> dict:
     from flightgnn import offpolicy
 
     saved = args.out / "config.json"
     if args.resume and saved.exists():
         cfg = offpolicy.OffPolicyConfig.from_dict(json.loads(saved.read_text()))
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+        cfg = _new_curriculum(args, dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}))
         print(f"resuming {args.out} with its saved config ({cfg.algo}, total {cfg.total_steps:,} steps)")
     else:
         cfg = offpolicy.load_offpolicy_config(args.algo, _stages(args), args.config, **overrides)
@@ -101,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         if args.distill_rounds is not None and d.get("distill"):  # before its checks (e.g. average_from < rounds)
             d["distill"]["rounds"] = args.distill_rounds
         cfg = TrainConfig.from_dict(d)
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+        cfg = _new_curriculum(args, dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None}))
         print(f"resuming {args.out} with its saved config ({cfg.algo}, {len(cfg.stages)} stage(s), "
               f"total {cfg.total_steps:,} steps)")
     else:

@@ -545,7 +545,7 @@ class OffPolicyTrainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
+            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
                 self._advance_stage()  # that ended there, or a config whose budget was cut)
         else:
             if resume:

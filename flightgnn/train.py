@@ -808,7 +808,7 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
+            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
                 self._advance_stage()  # that ended there, or a config whose budget was cut); not mid-distillation
         else:
             if resume:
@@ -895,11 +895,11 @@ def stage_checkpoint_name(index: int, scenario: str) -> str:
 
 
 def check_stage(saved: dict, stages: tuple[Stage, ...], path) -> None:
-    """Refuse a checkpoint saved in a stage that this run's curriculum does not have (CheckpointError)."""
+    """Refuse a checkpoint saved in stage i unless this run's curriculum has the same scenario at index i."""
     i = int(saved["index"])
     if not 0 <= i < len(stages) or saved["scenario"] != stages[i].scenario:
-        raise CheckpointError(f"{path} was saved in stage {i} ({saved['scenario']}), which this run's stages "
-                              f"{[s.scenario for s in stages]} do not have: cannot resume")
+        raise CheckpointError(f"{path} was saved in stage {i} ({saved['scenario']}); this run's stages "
+                              f"{[s.scenario for s in stages]} do not have it at index {i}: cannot resume")
 
 
 def stage_done(stages: tuple[Stage, ...], index: int, ran: int, success_history: list[float]) -> bool:

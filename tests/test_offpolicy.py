@@ -219,6 +219,10 @@ def test_cli_trains_resumes_and_runs_a_curriculum(tmp_path, capsys):
     more = tmp_path / "more.toml"
     more.write_text(f'[[stage]]\nscenario = "{scenario}"\nsteps = 1000\n\n[[stage]]\nscenario = "{boxes}"\n')
     resume = ["train", "--out", str(out), "--resume", "--total-steps", "1500", "--no-progress", "--no-tensorboard"]
+    assert main(resume + ["--scenario", str(boxes)]) == 2  # --scenario cannot change a resumed run's stages
+    assert "cannot change them" in capsys.readouterr().err
+    assert main(resume[:-4] + ["--total-steps", "1000", "--curriculum", str(more)]) == 2  # nothing left for boxes
+    assert "nothing would be left for" in capsys.readouterr().err
     assert main(resume + ["--curriculum", str(more)]) == 0
     text = capsys.readouterr().out
     assert f"--resume with new stages: {scenario} 1,000, {boxes}" in text and "step 1,000: stage 0" in text

@@ -261,8 +261,24 @@ def test_reward_terms_add_up_to_the_evaluators_reward_on_the_same_scenes(load_to
     assert r["discounted_return"] == pytest.approx(r["reward"])  # gamma = 1
     assert (r["success_rate"], r["collision_rate"]) == pytest.approx((m["success_rate"], m["collision_rate"]))
     assert r["terms"]["collision"] < 0  # greedy hits boxes on these seeds
-    short = tool.reward_breakdown(get_controller("greedy"), "easy", episodes=3, gamma=0.9, num_envs=2)
-    assert abs(short["discounted_return"]) < abs(r["reward"])
+
+
+def test_reward_terms_discounts_each_flight_from_its_first_step(load_tool):
+    from flightgnn.controllers import greedy
+    from flightgnn.env import BatchedEnv
+    from flightgnn.evaluate import EVAL_SEED_BASE
+
+    tool = load_tool("reward_terms")
+    by_hand = []  # one scene at a time: sum_t 0.9^t r_t per UAV
+    for k in range(3):
+        with BatchedEnv("easy", num_envs=1) as env:
+            obs, done, t, disc = env.reset(seed=EVAL_SEED_BASE + k), np.zeros(1, bool), 0, 0.0
+            while not done.all():
+                obs, reward, done, _ = env.step(greedy(obs))
+                disc, t = disc + 0.9 ** t * reward[0], t + 1
+        by_hand.append(disc)
+    r = tool.reward_breakdown(greedy, "easy", episodes=3, gamma=0.9, num_envs=2)  # the 3rd in a second batch
+    assert r["discounted_return"] == pytest.approx(np.mean(by_hand))
 
 
 def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch, capsys):

@@ -1,13 +1,12 @@
 """Where each policy's Table 1 reward comes from: the weighted reward terms per UAV-flight, summed over the
 episode, and the discounted return from the start, flown on the same evaluation scenes.
 
-The question it answers: does the reward (DESIGN §4, fixed) rank a policy that avoids every box above one
-that arrives sooner and collides now and then? A learner maximises the discounted return, so where a
-colliding policy's return is as high as a collision-free one's, reward maximisation alone does not remove
-the collisions.
+The question it answers: how far apart does the reward (DESIGN §4, fixed) put a policy that avoids every
+box and one that arrives sooner and collides now and then, and which terms make up the difference? Each
+mean comes with its standard error over UAV-flights.
 
     python tools/reward_terms.py reactive greedy results/experiments/rmatd3_easy_graph_4000k/policy_4000k.pt \
-        --scenario easy --episodes 200 --json results/experiments/reward_terms_easy_200.json
+        --scenario easy --episodes 200 --json results/experiments/reward_terms/easy_200.json
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from flightgnn.checkpoint import CheckpointError
-from flightgnn.config import ConfigError, load_scenario, load_world
+from flightgnn.config import ConfigError, load_scenario
 from flightgnn.controllers import CONTROLLERS, get_controller
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
@@ -43,12 +42,13 @@ def make_policy(name: str):
 def reward_breakdown(policy, scenario: str, episodes: int, seed: int = EVAL_SEED_BASE, gamma: float = 0.99,
                      num_envs: int = 50) -> dict:
     """Means per UAV-flight over `episodes` seeded episodes: each weighted term's episode sum, the reward,
-    the return discounted by `gamma` from the first step, and the success / collision / arrival rates."""
-    weights = load_world().reward.weights
+    the return discounted by `gamma` from the first step (each with its standard error), and the success /
+    collision / arrival rates."""
     num_envs = min(num_envs, episodes)
     terms: dict[str, list[np.ndarray]] = {k: [] for k in TERMS}
     returns, discounted, collided, arrived = [], [], [], []
     with BatchedEnv(scenario, num_envs=num_envs) as env:
+        weights = env.world.reward.weights
         if hasattr(policy, "bind"):
             policy.bind(env)
         obs = env.reset(seed=seed)
@@ -73,20 +73,24 @@ def reward_breakdown(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
             flown += num_envs
     keep = slice(0, episodes)
     cat = lambda xs: np.concatenate(xs)[keep]  # noqa: E731  (E, N)
-    hit, got = cat(collided), cat(arrived)
+    sem = lambda x: float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else float("nan")  # noqa: E731
+    hit, got, ret, disc = cat(collided), cat(arrived), cat(returns), cat(discounted)
     return {"scenario": scenario, "episodes": episodes, "first_seed": seed, "gamma": gamma,
             "terms": {k: float(cat(v).mean()) for k, v in terms.items()},
-            "reward": float(cat(returns).mean()), "discounted_return": float(cat(discounted).mean()),
+            "terms_sem": {k: sem(cat(v)) for k, v in terms.items()},
+            "reward": float(ret.mean()), "reward_sem": sem(ret),
+            "discounted_return": float(disc.mean()), "discounted_return_sem": sem(disc),
             "success_rate": float((got & ~hit).mean()), "collision_rate": float(hit.mean()),
             "arrival_rate": float(got.mean())}
 
 
 def table(rows: dict[str, dict]) -> str:
-    head = ["policy", "success", "collisions", *TERMS, "reward", "discounted"]
+    head = ["policy", "success", "collisions", *TERMS, "reward ± s.e.", "discounted ± s.e."]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
-        cells = [Path(name).name, f"{100 * r['success_rate']:.1f} %", f"{100 * r['collision_rate']:.1f} %",
-                 *(f"{r['terms'][k]:.1f}" for k in TERMS), f"{r['reward']:.1f}", f"{r['discounted_return']:.1f}"]
+        cells = [name, f"{100 * r['success_rate']:.1f} %", f"{100 * r['collision_rate']:.1f} %",
+                 *(f"{r['terms'][k]:.1f}" for k in TERMS), f"{r['reward']:.1f} ± {r['reward_sem']:.1f}",
+                 f"{r['discounted_return']:.1f} ± {r['discounted_return_sem']:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

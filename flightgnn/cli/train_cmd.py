@@ -28,7 +28,8 @@ from flightgnn.config import SCENARIOS
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", default="ec-informappo",
                    choices=("ec-informappo", "informappo", "rmappo", "rmaddpg", "rmatd3"), help="algorithm to train")
-    p.add_argument("--scenario", default="hard", help="scenario without curriculum: easy | medium | hard | a .toml")
+    p.add_argument("--scenario", default=None,
+                   help="scenario without curriculum: easy | medium | hard | a .toml (default: hard)")
     p.add_argument("--curriculum", nargs="?", const="cl", default=None, metavar="NAME",
                    help="easy -> medium -> hard; NAME picks presets/curriculum_NAME.toml (default: cl, 3M/2M budgets)")
     p.add_argument("--stage-steps", default=None, metavar="B1,B2",
@@ -56,18 +57,29 @@ def _stages(args):
         return stages_from_budgets([parse_steps(s) for s in args.stage_steps.split(",") if s])
     if args.curriculum:
         return load_curriculum(args.curriculum)
-    if args.scenario not in SCENARIOS and not args.scenario.endswith(".toml"):
-        raise ValueError(f"unknown scenario {args.scenario!r}")
-    return (Stage(args.scenario),)
+    scenario = args.scenario or "hard"
+    if scenario not in SCENARIOS and not scenario.endswith(".toml"):
+        raise ValueError(f"unknown scenario {scenario!r}")
+    return (Stage(scenario),)
 
 
 def _new_curriculum(args: argparse.Namespace, cfg):
     """A resumed run's config with the stages that --curriculum / --stage-steps give, if given: e.g. a run on
-    easy continued into medium and hard. Its checkpoint must lie in one of the new stages (checked on restore)."""
+    easy continued into medium and hard. The checkpoint's stage must be the new curriculum's stage of the same
+    index (checked on restore), and the run's total must leave the last stage some steps."""
+    if args.scenario is not None and [s.scenario for s in cfg.stages] != [args.scenario]:
+        raise ValueError(f"--resume goes on with the run's own stages {[s.scenario for s in cfg.stages]}: --scenario "
+                         f"{args.scenario} cannot change them (--curriculum or --stage-steps replace them)")
     if not (args.curriculum or args.stage_steps):
         return cfg
     stages = _stages(args)
-    print(f"--resume with new stages: {', '.join(f'{s.scenario} {s.steps:,}' if s.steps is not None else s.scenario for s in stages)}")
+    fixed = sum(s.steps or 0 for s in stages[:-1])
+    if all(s.steps is not None for s in stages[:-1]) and cfg.total_steps <= fixed:
+        raise ValueError(f"the new stages' budgets take {fixed:,} steps, the run's total is {cfg.total_steps:,}: "
+                         f"nothing would be left for {stages[-1].scenario} (give a larger --total-steps)")
+    print("--resume with new stages: " + ", ".join(f"{s.scenario} {s.steps:,}" if s.steps is not None else s.scenario
+                                                   for s in stages[:-1])
+          + f", {stages[-1].scenario} to step {cfg.total_steps:,}")
     return dataclasses.replace(cfg, stages=stages)
 
 

@@ -291,3 +291,42 @@ def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monke
         with pytest.raises(SystemExit) as exit_:
             tool.main(argv)
         assert msg in capsys.readouterr().err + str(exit_.value.code), argv
+
+
+def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs_own_gradient(load_tool):
+    """The probe's GRU stepping equals CentralQ.unroll over the same observations, and its gradient for UAV i
+    is dQ_i/da_i (finite differences), the other UAVs' actions held."""
+    from flightgnn.controllers import greedy
+    from flightgnn.env import BatchedEnv
+    from flightgnn.nets import ModelConfig
+    from flightgnn.observation import flatten_observation
+    from flightgnn.offpolicy import CentralQ, joint_of
+
+    probe = load_tool("q_probe")
+    torch.manual_seed(0)
+    cfg = ModelConfig(algo="rmatd3")
+    with BatchedEnv("easy", num_envs=2) as env:
+        n = env.num_uavs
+        obs = [env.reset(seed=3)]
+        for _ in range(2):
+            obs.append(env.step(greedy(obs[-1]))[0])
+    critics = torch.nn.ModuleList(CentralQ(cfg, n, 32) for _ in range(2))
+    payload = {"critics": critics.state_dict(), "model": cfg.to_dict(), "num_uavs": n,
+               "train_config": {"hp": {"critic_hidden": 32}}}
+    grad_of = probe.critic_gradient(payload, "test")
+    actions = [np.random.default_rng(k).uniform(-1, 1, (2, n, 3)) for k in range(3)]
+    grads = [grad_of(o, a) for o, a in zip(obs, actions)]
+    flat = torch.from_numpy(np.stack([flatten_observation(o) for o in obs])).float()  # (T, B, N, F)
+    q = critics[0]
+    with torch.no_grad():
+        h = q.unroll(flat, torch.zeros(3, 2, dtype=torch.bool))[-1]  # after o_0 .. o_2
+        torch.testing.assert_close(grad_of.h.reshape(2, n, -1), h)
+        a, eps = torch.from_numpy(actions[-1]).float(), 1e-2
+        for i, k in ((0, 0), (3, 2)):
+            up, down = a.clone(), a.clone()
+            up[:, i, k] += eps
+            down[:, i, k] -= eps
+            fd = (q.value(flat[-1], h, joint_of(up)) - q.value(flat[-1], h, joint_of(down)))[:, i] / (2 * eps)
+            np.testing.assert_allclose(grads[-1][:, i, k], fd.numpy(), rtol=0.05, atol=1e-3)
+    grad_of.reset()
+    assert grad_of.h is None

@@ -166,6 +166,9 @@ OFFPOLICY = ("rmaddpg", "rmatd3")
 OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the EC graph actor in place of theirs
     "paper": {},
     "graph": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True}},
+    # exploration noise 0.3 instead of 0.1: more action variety near the boxes for the critic's dQ/da to learn from
+    "graph-noise03": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
+                      "explore_noise": 0.3},
 }
 
 
@@ -355,8 +358,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--algo", default="ec-informappo", choices=["ec-informappo", "informappo", "rmappo", *OFFPOLICY])
     ap.add_argument("--rungs", nargs="+", default=list(RUNGS), choices=list(RUNGS))
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS) + ["graph"],
-                    help="MAPPO variants; for --algo rmaddpg / rmatd3: paper or graph")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS),
+                    choices=[*VARIANTS, *(v for v in OFFPOLICY_VARIANTS if v not in VARIANTS)],
+                    help=f"MAPPO variants; for --algo rmaddpg / rmatd3: {', '.join(OFFPOLICY_VARIANTS)}")
     ap.add_argument("--steps", default="200k", help="environment steps per run (default: %(default)s)")
     ap.add_argument("--episodes", type=int, default=200, help="evaluation episodes per run (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (default: %(default)s)")

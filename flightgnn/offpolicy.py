@@ -41,8 +41,8 @@ A criterion's `window` counts logged rounds, which are num_envs x 250 steps: 32 
 against MAPPO's 80, so the same window averages fewer episodes.
 
 Shared with MAPPO (`flightgnn.train`): BatchedEnv and its scene-source checkpoint state, Stage /
-parse_steps, the stage criterion, the progress.csv + TensorBoard logger (the episode columns of CSV_FIELDS, then off-policy
-diagnostics), the progress bar, and `flightgnn.checkpoint` — so `flightgnn evaluate --checkpoint`,
+parse_steps, the stage criterion, the progress.csv + TensorBoard logger (the episode columns of CSV_FIELDS,
+then off-policy diagnostics), the progress bar, and `flightgnn.checkpoint` — so `flightgnn evaluate --checkpoint`,
 `load_actor` and `load_policy` read these checkpoints unchanged. Checkpoints fall on episode ends (all
 slots reset together) and the replay buffer is saved beside `last.pt` as `last.replay.pt`, tagged with
 the step; `--resume` restores both, or logs that the buffer was not restored and why, and then refills it
@@ -545,8 +545,10 @@ class OffPolicyTrainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
-                self._advance_stage()  # that ended there, or a config whose budget was cut)
+            # a checkpoint from a stage's last logged round (a run that ended there, or a config whose budget
+            # was cut) changes stage before training on; never one from distillation or a stage just entered
+            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():
+                self._advance_stage()
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")

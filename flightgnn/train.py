@@ -808,8 +808,10 @@ class Trainer:
         last = self.out / "last.pt"
         if resume and last.exists():
             self.restore(last)
-            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():  # saved at the end of a stage's last round (a run
-                self._advance_stage()  # that ended there, or a config whose budget was cut); not mid-distillation
+            # a checkpoint from a stage's last logged round (a run that ended there, or a config whose budget
+            # was cut) changes stage before training on; never one from distillation or a stage just entered
+            if self.step < self.cfg.total_steps and self.success_history and self._stage_done():
+                self._advance_stage(); not mid-distillation
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")

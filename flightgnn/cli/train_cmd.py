@@ -93,7 +93,8 @@ def _offpolicy_run(args: argparse.Namespace, overrides: dict) -> dict:
         print(f"resuming {args.out} with its saved config ({cfg.algo}, total {cfg.total_steps:,} steps)")
     else:
         cfg = offpolicy.load_offpolicy_config(args.algo, _stages(args), args.config, **overrides)
-    print(f"train {cfg.algo}: {' -> '.join(s.scenario for s in cfg.stages)}; {cfg.total_steps:,} steps, {cfg.num_envs} envs, one update "
+    print(f"train {cfg.algo}: {' -> '.join(s.scenario for s in cfg.stages)}; {cfg.total_steps:,} steps, "
+          f"{cfg.num_envs} envs, one update "
           f"per {cfg.hp.env_steps_per_update} steps; out {args.out}", flush=True)
     return offpolicy.train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
                            tensorboard=not args.no_tensorboard)

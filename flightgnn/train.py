@@ -811,7 +811,7 @@ class Trainer:
             # a checkpoint from a stage's last logged round (a run that ended there, or a config whose budget
             # was cut) changes stage before training on; never one from distillation or a stage just entered
             if self.step < self.cfg.total_steps and self.success_history and self._stage_done():
-                self._advance_stage(); not mid-distillation
+                self._advance_stage()
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")

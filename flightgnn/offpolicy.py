@@ -15,6 +15,12 @@ RMATD3 (Fujimoto et al. 2018, TD3; Ackermann et al. 2019, MATD3) adds
     twin critics        y_t = s r_t + gamma min_k Q'_k(o_{t+1}, a'), both critics regress on y_t
     target smoothing    a' = clip(mu'(o_{t+1}) + clip(eps, -c, c), -1, 1),  eps ~ N(0, sigma'^2)
     delayed updates     the actor and the targets move once every `policy_delay` critic updates.
+Reward groups (`reward_split`, off by default; van Seijen et al. 2017's Hybrid Reward Architecture): the
+critics get one head per named reward term (weighted as in the reward) and one for the rest, each regressed
+on its own n-step target y^g with the same target action, and the actor climbs their sum, so the objective
+is the reward's; `twin_min` takes every group from the critic with the smaller total. Why: the collision
+term is -100 on rare steps and the safety term lives within 0.4 m of a box; in one head their TD errors
+sit under those of the dense movement, orientation and wait terms.
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
 The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state
@@ -69,6 +75,7 @@ from flightgnn.config import PRESET_DIR, ConfigError, load_scenario, load_world,
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats
 from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig, build_actor, edges_from_nodes
+from flightgnn import reward as reward_fn
 from flightgnn.observation import F_EGO, F_NODE, flat_observation_size, flatten_observation
 from flightgnn.replay import SequenceReplay, load_replay, save_replay
 from flightgnn.train import (CSV_FIELDS, Stage, _bar, _Logs, _restore_scene_source, _scene_source_state, episode_row,
@@ -102,6 +109,7 @@ class OffPolicyHyper:
     action_reg: float  # weight of mean(pre-tanh action^2) in the actor loss (MADDPG's; keeps tanh unsaturated)
     critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, own observation, joint action)
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
+    reward_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) with a Q head each; the rest one more
 
 
 @dataclass(frozen=True)
@@ -136,6 +144,8 @@ class OffPolicyConfig:
             raise ConfigError("seq_len, batch_size, policy_delay must be >= 1 and burn_in >= 0")
         if hp.n_step < 1:
             raise ConfigError(f"n_step must be >= 1, got {hp.n_step}")
+        object.__setattr__(hp, "reward_split", tuple(hp.reward_split))  # a list from TOML or config.json
+        reward_fn.check_split(hp.reward_split, "reward_split")
         if hp.env_steps_per_update < 1:
             raise ConfigError(f"env_steps_per_update must be >= 1, got {hp.env_steps_per_update}")
 
@@ -205,6 +215,21 @@ def n_step_targets(rewards: torch.Tensor, next_q: torch.Tensor, gamma: float, re
         discounts = gamma ** torch.arange(m, dtype=rewards.dtype).reshape((m,) + (1,) * (rewards.dim() - 1))
         y[t] = reward_scale * (discounts * rewards[t:t + m]).sum(0) + gamma**m * next_q[t + m - 1]
     return y
+
+
+def twin_min(next_q: torch.Tensor, grouped: bool) -> torch.Tensor:
+    """TD3's clipped double Q over the K target critics' values (K, ...) -> (...). With reward groups
+    (K, ..., G) each sample takes every group from the critic whose total is the smaller (the target of the
+    summed Q is then TD3's), not a per-group minimum, which would sum to less than either critic's value."""
+    if not grouped:
+        return next_q.min(0).values
+    pick = next_q.sum(-1).argmin(0)  # (...)
+    return next_q.gather(0, pick[None, ..., None].expand((1,) + next_q.shape[1:])).squeeze(0)
+
+
+def total_q(q: torch.Tensor, grouped: bool) -> torch.Tensor:
+    """Q over all reward groups: (..., G) summed, or the single head's (...) as it is."""
+    return q.sum(-1) if grouped else q
 
 
 def own_action_substituted(actions: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
@@ -294,8 +319,9 @@ class CentralQ(nn.Module):
     with the state, not one tanh layer's seen through a GRU's gates.
     """
 
-    def __init__(self, cfg: ModelConfig, num_uavs: int, head_hidden: int):
+    def __init__(self, cfg: ModelConfig, num_uavs: int, head_hidden: int, heads: int = 1):
         super().__init__()
+        self.heads = heads
         self.flat = FlatEncoder(cfg)
         self.num_slots, self.num_uavs = cfg.num_slots, num_uavs
         self.weight = nn.Parameter(torch.empty(cfg.hidden, (num_uavs + 1) * self.flat.size))
@@ -303,7 +329,7 @@ class CentralQ(nn.Module):
         nn.init.orthogonal_(self.weight, math.sqrt(2))
         self.gru = nn.GRUCell(cfg.hidden, cfg.hidden)
         self.q = nn.Sequential(nn.Linear(cfg.hidden + self.flat.size + (num_uavs + 1) * ACTION_DIM, head_hidden), nn.ReLU(),
-                               nn.Linear(head_hidden, head_hidden), nn.ReLU(), nn.Linear(head_hidden, 1))
+                               nn.Linear(head_hidden, head_hidden), nn.ReLU(), nn.Linear(head_hidden, heads))
 
     def embed(self, flat_obs: torch.Tensor) -> torch.Tensor:
         """e_i: flat_obs (..., N, F) -> (..., N, hidden)."""
@@ -326,10 +352,11 @@ class CentralQ(nn.Module):
 
     def value(self, flat_obs: torch.Tensor, h: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
         """Q from the current observations (..., N, F), states h (..., N, hidden) and the joint actions shown
-        to each UAV (..., N, N, 3) -> (..., N)."""
+        to each UAV (..., N, N, 3) -> (..., N), or (..., N, G) with G > 1 heads (one per reward group)."""
         x = self.flat(*split_flat(flat_obs, self.num_slots))  # (..., N, f): own observation, scaled
         own = joint.diagonal(dim1=-3, dim2=-2).movedim(-1, -2)  # (..., N, 3): a_i^(i)
-        return self.q(torch.cat([h, x, own, joint.flatten(-2)], dim=-1)).squeeze(-1)
+        q = self.q(torch.cat([h, x, own, joint.flatten(-2)], dim=-1))
+        return q.squeeze(-1) if self.heads == 1 else q
 
 
 # ---------------------------------------------------------------------------------------------- trainer
@@ -349,7 +376,8 @@ class OffPolicyTrainer:
                                      log_std_init=math.log(hp.explore_noise), **cfg.model)
         self.actor = build_actor(self.model_cfg)
         self.actor.log_std.requires_grad_(False)  # the exploration noise, stored for --stochastic
-        self.critics = nn.ModuleList(CentralQ(self.model_cfg, self.num_uavs, hp.critic_hidden)
+        self.groups = len(hp.reward_split) + 1 if hp.reward_split else 0  # reward groups, one Q head each
+        self.critics = nn.ModuleList(CentralQ(self.model_cfg, self.num_uavs, hp.critic_hidden, max(self.groups, 1))
                                      for _ in range(1 + hp.twin_critics))
         self.actor_target, self.critics_target = copy.deepcopy(self.actor), copy.deepcopy(self.critics)
         for p in [*self.actor_target.parameters(), *self.critics_target.parameters()]:
@@ -358,7 +386,8 @@ class OffPolicyTrainer:
         self.actor_opt = torch.optim.Adam(self.actor_params, lr=hp.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=hp.lr_critic)
         self.replay = SequenceReplay(hp.buffer_episodes, self.world.time.episode_steps, cfg.num_envs, self.num_uavs,
-                                     flat_observation_size(sensing), ACTION_DIM, seed=cfg.seed)
+                                     flat_observation_size(sensing), ACTION_DIM, seed=cfg.seed,
+                                     reward_groups=self.groups)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = self.updates = 0
         self.update_credit = 0
@@ -402,6 +431,8 @@ class OffPolicyTrainer:
         """One control step of every scene, recorded in the replay. Returns (dones (B,), finished episodes)."""
         actions = self._act()
         obs, rewards, dones, info = self.env.step(actions)
+        if self.groups:  # (B, N) -> (B, N, G)
+            rewards = reward_fn.grouped(rewards, info.reward_terms, self.world.reward, self.cfg.hp.reward_split)
         reset_obs = flatten_observation(obs)
         next_obs = flatten_observation(info.final_observation) if dones.any() else reset_obs
         self.replay.add(actions, rewards.astype(np.float32), next_obs, dones, reset_obs if dones.any() else None)
@@ -422,17 +453,19 @@ class OffPolicyTrainer:
         hp = self.cfg.hp
         batch = self.replay.sample(hp.batch_size, hp.seq_len, hp.burn_in).to_torch()
         obs, act, rew, starts = batch["obs"], batch["actions"], batch["rewards"], batch["starts"]
-        b0, w = hp.burn_in, hp.burn_in + hp.seq_len  # obs (W+1, B, N, F), act (W, B, N, 3), rew (W, B, N)
+        b0, w = hp.burn_in, hp.burn_in + hp.seq_len  # obs (W+1, B, N, F), act (W, B, N, 3), rew (W, B, N[, G])
         with torch.no_grad():
             mu_next = unroll_actor(self.actor_target, obs, starts)[b0 + 1:]  # a' at o_{t+1}: (L, B, N, 3)
             if hp.target_noise > 0:
                 mu_next = smoothed_target_action(mu_next, hp.target_noise, hp.target_noise_clip, self.gen)
-            next_q = torch.stack([critic.value(obs[b0 + 1:], critic.unroll(obs, starts)[b0 + 1:], joint_of(mu_next))
-                                  for critic in self.critics_target]).min(0).values  # Q'(o_{t+1}, a'): (L, B, N)
-            y = n_step_targets(rew[b0:], next_q, hp.gamma, hp.reward_scale, hp.n_step)  # (L, B, N)
+            next_q = twin_min(torch.stack([critic.value(obs[b0 + 1:], critic.unroll(obs, starts)[b0 + 1:],
+                                                        joint_of(mu_next)) for critic in self.critics_target]),
+                              grouped=bool(self.groups))  # Q'(o_{t+1}, a'): (L, B, N[, G])
+            y = n_step_targets(rew[b0:], next_q, hp.gamma, hp.reward_scale, hp.n_step)  # (L, B, N[, G])
         hs = [critic.unroll(obs[:w], starts[:w], burn_in=b0)[b0:] for critic in self.critics]  # (L, B, N, d)
-        qs = [critic.value(obs[b0:w], h, joint_of(act[b0:])) for critic, h in zip(self.critics, hs)]  # (L, B, N) each
-        critic_loss = sum((q - y).pow(2).mean() for q in qs)
+        qs = [critic.value(obs[b0:w], h, joint_of(act[b0:])) for critic, h in zip(self.critics, hs)]  # as y, each
+        # the groups' squared errors add up (a split critic's loss stays on the scale of one head's)
+        critic_loss = sum((q - y).pow(2).sum(-1).mean() if self.groups else (q - y).pow(2).mean() for q in qs)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         nn.utils.clip_grad_norm_(self.critics.parameters(), hp.max_grad_norm)
@@ -443,14 +476,14 @@ class OffPolicyTrainer:
             polyak_update(self.actor_target, self.actor, hp.tau)
             polyak_update(self.critics_target, self.critics, hp.tau)
         return {"critic_loss": critic_loss.item() / len(qs), "actor_loss": self.last_actor_loss,
-                "q_mean": qs[0].mean().item() / hp.reward_scale}
+                "q_mean": total_q(qs[0], bool(self.groups)).mean().item() / hp.reward_scale}
 
     def _actor_update(self, obs: torch.Tensor, act: torch.Tensor, starts: torch.Tensor, h: torch.Tensor) -> float:
         """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps. act (L, B, N, 3) the executed
         actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update, detached)."""
         b0, critic = self.cfg.hp.burn_in, self.critics[0]
         pre = actor_preactivation(self.actor, obs, starts, burn_in=b0)[b0:]  # (L, B, N, 3)
-        q = critic.value(obs[b0:], h, own_action_substituted(act, torch.tanh(pre)))
+        q = total_q(critic.value(obs[b0:], h, own_action_substituted(act, torch.tanh(pre))), bool(self.groups))
         loss = -q.mean() + self.cfg.hp.action_reg * pre.pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward(inputs=self.actor_params)

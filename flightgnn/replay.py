@@ -7,7 +7,7 @@ so a sample must carry every UAV's observation and action of the same instant):
                                          the observation the step t led to — at the last step of an episode
                                          the final observation, never the auto-reset one
     actions  (C, T, N, 3)      float32  the executed (clipped) acceleration ratios
-    rewards  (C, T, N)         float32
+    rewards  (C, T, N)         float32  (C, T, N, G) with reward_groups = G: one reward per critic head
     length   (C,)              int      steps recorded so far in the row (in-progress rows are sampled too)
 
 Rows are reused oldest first (a ring over episodes); a row still being written is never overwritten.
@@ -37,7 +37,7 @@ class SequenceBatch:
     """Time-major windows, W = burn_in + seq_len steps; index t < burn_in is burn-in.
 
     obs (W + 1, B, N, F) float32 — obs[t + 1] is the observation after step t; actions (W, B, N, 3);
-    rewards (W, B, N); valid (W + 1, B) bool (False on padding before an episode's start);
+    rewards (W, B, N) or (W, B, N, G); valid (W + 1, B) bool (False on padding before an episode's start);
     starts (W + 1, B) bool (the episode's first step: reset the recurrent state before it);
     rows (B,), first_t (B,) the row and the episode step of window index 0 (negative inside padding).
     """
@@ -61,7 +61,7 @@ class SequenceReplay:
     """Episodes of `num_slots` parallel scene slots, `capacity` rows of up to `max_len` steps each."""
 
     def __init__(self, capacity: int, max_len: int, num_slots: int, num_uavs: int, obs_dim: int,
-                 action_dim: int = 3, seed: int = 0):
+                 action_dim: int = 3, seed: int = 0, reward_groups: int = 0):
         if capacity < 2 * num_slots:
             raise ValueError(f"replay capacity ({capacity} episodes) must be at least twice num_slots "
                              f"({num_slots}) so that finished episodes remain while new ones are written")
@@ -72,7 +72,8 @@ class SequenceReplay:
         # np.zeros maps pages lazily: memory is committed only as rows are written
         self.obs = np.zeros((capacity, max_len + 1, num_uavs, obs_dim), np.float16)
         self.actions = np.zeros((capacity, max_len, num_uavs, action_dim), np.float32)
-        self.rewards = np.zeros((capacity, max_len, num_uavs), np.float32)
+        self.reward_shape = (num_uavs, reward_groups) if reward_groups else (num_uavs,)  # (N, G): per reward group
+        self.rewards = np.zeros((capacity, max_len) + self.reward_shape, np.float32)
         self.length = np.zeros(capacity, np.int64)
         self.used = np.zeros(capacity, bool)  # the row holds (part of) an episode
         self.active = np.full(num_slots, -1, np.int64)  # row being written by each slot, -1 none
@@ -107,12 +108,12 @@ class SequenceReplay:
 
     def add(self, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,
             reset_obs: np.ndarray | None = None) -> None:
-        """Record one step of every slot: actions (S, N, 3), rewards (S, N), next_obs (S, N, F) — the final
+        """Record one step of every slot: actions (S, N, 3), rewards (S, N) (or (S, N, G)), next_obs (S, N, F) — the final
         observation for slots whose episode ended (dones (S,)) — and, for those, reset_obs (S, N, F) (the
         first observation of the next episode; rows of the other slots are ignored)."""
         s, n = self.num_slots, self.num_uavs
         self._check(actions, (s, n, self.action_dim), "actions")
-        self._check(rewards, (s, n), "rewards")
+        self._check(rewards, (s,) + self.reward_shape, "rewards")
         self._check(next_obs, (s, n, self.obs_dim), "next_obs")
         rows = self.active
         if (rows < 0).any():
@@ -172,12 +173,16 @@ class SequenceReplay:
                              rows=rows, first_t=first_t, burn_in=burn_in)
 
     # ------------------------------------------------------------------ persistence
+    def _shape(self) -> list[int]:
+        return [self.capacity, self.max_len, self.num_slots, self.num_uavs, self.obs_dim, self.action_dim,
+                *self.reward_shape[1:]]
+
     def state_dict(self) -> dict:
         """The filled rows only (tensors, ints and the RNG state): what `load_state_dict` restores."""
         rows = np.flatnonzero(self.used)
         top = int(self.length[rows].max()) if len(rows) else 0
         return {
-            "shape": [self.capacity, self.max_len, self.num_slots, self.num_uavs, self.obs_dim, self.action_dim],
+            "shape": self._shape(),
             "rows": torch.from_numpy(rows.copy()),
             "length": torch.from_numpy(self.length[rows].copy()),
             "obs": torch.from_numpy(self.obs[rows, : top + 1]),  # fancy indexing copies already
@@ -189,7 +194,7 @@ class SequenceReplay:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        shape = [self.capacity, self.max_len, self.num_slots, self.num_uavs, self.obs_dim, self.action_dim]
+        shape = self._shape()
         if list(state["shape"]) != shape:
             raise ValueError(f"replay state has shape {list(state['shape'])}, this buffer {shape}")
         rows = state["rows"].numpy()

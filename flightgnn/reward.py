@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightgnn.config import RewardConfig
+from flightgnn.config import ConfigError, RewardConfig
 
 TERMS = ("arrival", "movement", "orientation", "time", "wait", "collision", "safety")
 _SPEED_EPS_M_S = 1e-6
@@ -79,3 +79,17 @@ def reward_terms(
 
 def weighted_sum(terms: dict[str, np.ndarray], cfg: RewardConfig) -> np.ndarray:
     return sum(getattr(cfg.weights, name) * terms[name] for name in TERMS)
+
+
+def grouped(reward: np.ndarray, terms: dict[str, np.ndarray], cfg: RewardConfig, split: tuple[str, ...]) -> np.ndarray:
+    """The reward (..., N) as groups (..., N, len(split) + 1): each split term weighted, then the rest (the
+    total minus those), so that the groups sum to the reward exactly; for critics with a head per group."""
+    parts = [getattr(cfg.weights, name) * terms[name] for name in split]
+    return np.stack(parts + [reward - sum(parts)], axis=-1)
+
+
+def check_split(split: tuple[str, ...], option: str) -> None:
+    """ConfigError naming `option` unless `split` names distinct reward terms."""
+    unknown = [t for t in split if t not in TERMS]
+    if unknown or len(set(split)) != len(split):
+        raise ConfigError(f"{option} must name distinct reward terms of {list(TERMS)}, got {list(split)}")

@@ -181,10 +181,7 @@ class TrainConfig:
         if problem:
             raise ConfigError(f"[run] {problem}")
         split = tuple(self.ppo.value_split)
-        unknown = [t for t in split if t not in reward_fn.TERMS]
-        if unknown or len(set(split)) != len(split):
-            raise ConfigError(f"ppo.value_split must name distinct reward terms of {list(reward_fn.TERMS)}, "
-                              f"got {list(split)}")
+        reward_fn.check_split(split, "ppo.value_split")
         if split and (self.algo == "rmappo" or self.distill is not None or self.warm_start is not None
                       or self.action_repeat > 1 or self.ppo.collision_terminal):
             raise ConfigError("ppo.value_split is for the graph critics trained by PPO from scratch (not rmappo, "
@@ -468,9 +465,7 @@ class Trainer:
         rest (the total minus those), so that the groups sum to the reward exactly."""
         if not self.value_split:
             return reward
-        w = self.world.reward.weights
-        parts = [getattr(w, name) * info.reward_terms[name] for name in self.value_split]
-        return np.stack(parts + [reward - sum(parts)], axis=-1)
+        return reward_fn.grouped(reward, info.reward_terms, self.world.reward, self.value_split)
 
     def _sde_noise(self, z: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
         """gSDE noise z @ (sigma * W) (B, N, 3): W unit normal per UAV, redrawn where an episode starts and

@@ -69,6 +69,14 @@ def test_n_step_targets_by_hand_and_shorter_at_the_window_end():
                                op.td_target(batch_r, batch_q, 0.99, 0.1))
 
 
+def test_twin_min_takes_every_group_from_the_critic_with_the_smaller_total():
+    q = torch.tensor([[[1.0, 5.0], [0.0, 0.0]],    # critic 0: totals 6, 0
+                      [[2.0, 2.0], [3.0, -4.0]]])  # critic 1: totals 4, -1
+    torch.testing.assert_close(op.twin_min(q, grouped=True), torch.tensor([[2.0, 2.0], [3.0, -4.0]]))
+    torch.testing.assert_close(op.twin_min(q, grouped=False), torch.tensor([[1.0, 2.0], [0.0, -4.0]]))
+    torch.testing.assert_close(op.twin_min(q[:1], grouped=True), q[0])  # RMADDPG: one critic
+
+
 def test_own_action_substitution_changes_only_the_diagonal():
     buffer = torch.arange(15.0).reshape(5, 3)
     own = -torch.ones(5, 3)
@@ -331,3 +339,47 @@ def test_graph_actor_reads_the_replays_flat_rows_as_the_env_graph_and_trains(tmp
     assert isinstance(policy.actor, GraphActor) and policy.meta["algo"] == "rmatd3"
     with pytest.raises(ValueError, match="graph_actor"):
         ModelConfig(algo="ec-informappo", graph_actor=True)
+
+
+def test_reward_split_critics_learn_each_group_and_their_sum_is_the_reward(tmp_path):
+    """reward_split: the replay holds one reward per group, weighted terms then the rest, summing to the
+    world's reward (the same warm-up flights as an unsplit run of the seed); the critics have a head per
+    group, train, checkpoint and resume; a name that is not a reward term is refused."""
+    from flightgnn.config import ConfigError, load_world
+
+    with pytest.raises(ConfigError, match="reward_split must name distinct reward terms"):
+        _cfg(reward_split=("collisions",))
+    split_cfg = _cfg(reward_split=["collision", "safety"])  # a list, as TOML gives it
+    assert split_cfg.hp.reward_split == ("collision", "safety")
+    assert op.OffPolicyConfig.from_dict(json.loads(json.dumps(split_cfg.to_dict()))) == split_cfg
+    runs = {}
+    for name, cfg in (("plain", _cfg()), ("split", split_cfg)):
+        t = _trainer(cfg, tmp_path / name)
+        t._open_env()
+        t.replay.begin(t.obs)
+        for _ in range(40):  # warm-up: uniform random actions from the seeded generator
+            t.env_step()
+        runs[name] = t
+    plain, split = runs["plain"], runs["split"]
+    rows = np.flatnonzero(split.replay.used)
+    r_split, r_plain = split.replay.rewards[rows, :40], plain.replay.rewards[rows, :40]
+    assert r_split.shape[-1] == 3 and split.critics[0].heads == 3
+    np.testing.assert_allclose(r_split.sum(-1), r_plain, rtol=1e-5, atol=1e-4)
+    w = load_world().reward.weights
+    assert set(np.unique(r_split[..., 0] / w.collision)) <= {0.0, -100.0, -200.0}  # -100 per collision event
+    assert (r_split[..., 1] <= 0).all() and (r_split[..., 1] >= -w.safety).all()
+    assert (r_split[..., 1] < 0).any()  # the random flights pass within 0.4 m of something
+    for t in runs.values():
+        t.close()
+
+    logs = []
+    t = _trainer(split_cfg, tmp_path / "run", logs)
+    row = t.run()
+    t.close()
+    assert row["update"] > 0 and np.isfinite(row["critic_loss"]) and np.isfinite(row["q_mean"])
+    resumed = _trainer(op.OffPolicyConfig.from_dict({**split_cfg.to_dict(), "total_steps": 2_000}), tmp_path / "run", logs)
+    resumed.run(resume=True)
+    resumed.close()
+    assert any("replay buffer restored" in s for s in logs), logs
+    with pytest.raises(op.CheckpointError, match="networks do not fit"):  # a one-head run cannot take it
+        _trainer(_cfg(), tmp_path / "x").restore(tmp_path / "run" / "final.pt")

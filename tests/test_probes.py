@@ -293,14 +293,16 @@ def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monke
         assert msg in capsys.readouterr().err + str(exit_.value.code), argv
 
 
-def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs_own_gradient(load_tool):
+@pytest.mark.parametrize("split", [(), ("collision", "safety")])
+def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs_own_gradient(load_tool, split):
     """The probe's GRU stepping equals CentralQ.unroll over the same observations, and its gradient for UAV i
-    is dQ_i/da_i (finite differences), the other UAVs' actions held."""
+    is dQ_i/da_i (finite differences), the other UAVs' actions held; for a critic with a head per reward
+    group (reward_split), of the heads' sum, which is what the actor climbs."""
     from flightgnn.controllers import greedy
     from flightgnn.env import BatchedEnv
     from flightgnn.nets import ModelConfig
     from flightgnn.observation import flatten_observation
-    from flightgnn.offpolicy import CentralQ, joint_of
+    from flightgnn.offpolicy import CentralQ, joint_of, total_q
 
     probe = load_tool("q_probe")
     torch.manual_seed(0)
@@ -310,9 +312,9 @@ def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs
         obs = [env.reset(seed=3)]
         for _ in range(2):
             obs.append(env.step(greedy(obs[-1]))[0])
-    critics = torch.nn.ModuleList(CentralQ(cfg, n, 32) for _ in range(2))
+    critics = torch.nn.ModuleList(CentralQ(cfg, n, 32, heads=len(split) + 1 if split else 1) for _ in range(2))
     payload = {"critics": critics.state_dict(), "model": cfg.to_dict(), "num_uavs": n,
-               "train_config": {"hp": {"critic_hidden": 32}}}
+               "train_config": {"hp": {"critic_hidden": 32, "reward_split": list(split)}}}
     grad_of = probe.critic_gradient(payload, "test")
     actions = [np.random.default_rng(k).uniform(-1, 1, (2, n, 3)) for k in range(3)]
     grads = [grad_of(o, a) for o, a in zip(obs, actions)]
@@ -326,7 +328,8 @@ def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs
             up, down = a.clone(), a.clone()
             up[:, i, k] += eps
             down[:, i, k] -= eps
-            fd = (q.value(flat[-1], h, joint_of(up)) - q.value(flat[-1], h, joint_of(down)))[:, i] / (2 * eps)
+            fd = (total_q(q.value(flat[-1], h, joint_of(up)), bool(split))
+                  - total_q(q.value(flat[-1], h, joint_of(down)), bool(split)))[:, i] / (2 * eps)
             np.testing.assert_allclose(grads[-1][:, i, k], fd.numpy(), rtol=0.05, atol=1e-3)
     grad_of.reset()
     assert grad_of.h is None

@@ -111,3 +111,25 @@ def test_save_and_load_round_trip_and_refusals(tmp_path):
     assert "not a flightgnn replay" in load_replay(tmp_path / "foreign.pt", b, step=123)
     other = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N + 1, obs_dim=F)
     assert "does not fit" in load_replay(path, other, step=123)
+
+
+def test_reward_groups_are_stored_sampled_saved_and_checked(tmp_path):
+    """reward_groups = G: rewards (S, N, G) per step, windows carry them, and a buffer of another G refuses
+    the saved state."""
+    a = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N, obs_dim=F, seed=3, reward_groups=3)
+    a.begin(_obs(0, 0, 2))
+    with pytest.raises(ValueError, match="rewards"):
+        a.add(np.zeros((2, N, 3), np.float32), np.zeros((2, N), np.float32), _obs(0, 1, 2), np.zeros(2, bool))
+    for t in range(4):
+        r = np.stack([np.full((2, N), t), np.full((2, N), -t), np.full((2, N), 10 * t)], -1).astype(np.float32)
+        a.add(np.zeros((2, N, 3), np.float32), r, _obs(0, t + 1, 2), np.zeros(2, bool))
+    batch = a.sample(8, 2)
+    assert batch.rewards.shape == (2, 8, N, 3)
+    step = batch.obs[:-1, :, 0, 1]  # the step each reward was earned at, from the tagged observations
+    np.testing.assert_array_equal(batch.rewards[..., 0, :], np.stack([step, -step, 10 * step], -1))
+    path = save_replay(tmp_path / "r.pt", a, step=7)
+    b = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N, obs_dim=F, reward_groups=3)
+    assert load_replay(path, b, step=7) is None
+    np.testing.assert_array_equal(a.rewards, b.rewards)
+    ungrouped = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N, obs_dim=F)
+    assert "does not fit" in load_replay(path, ungrouped, step=7)

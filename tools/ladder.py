@@ -76,7 +76,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
 preset) and "graph" (the encoder's EC graph actor, feed-forward, in place of their flat MLP + GRU): learners
-whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios.
+whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios;
+"graph-noise03" is "graph" with exploration noise 0.3, "graph-split" "graph" with critics that have a head
+of their own for the collision and for the safety term (offpolicy's reward_split).
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M). A run
 checkpoints every `--checkpoint-every` steps (250k; the off-policy learners without their replay, which is
 refilled on resuming); one that was stopped (a session's end) goes on with the same command and `--resume`.
@@ -169,6 +171,9 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
     # exploration noise 0.3 instead of 0.1: more action variety near the boxes for the critic's dQ/da to learn from
     "graph-noise03": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
                       "explore_noise": 0.3},
+    # critics with a head of their own for the collision and for the safety term (offpolicy's reward_split)
+    "graph-split": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
+                    "reward_split": ("collision", "safety")},
 }
 
 

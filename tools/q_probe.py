@@ -76,7 +76,8 @@ class CentralQGradient:
 
     def __init__(self, payload: dict, path: str):
         hp = payload["train_config"]["hp"]
-        self.q = CentralQ(saved_model_config(payload, path), payload["num_uavs"], hp["critic_hidden"])
+        heads = len(hp.get("reward_split", ())) + 1 if hp.get("reward_split") else 1
+        self.q = CentralQ(saved_model_config(payload, path), payload["num_uavs"], hp["critic_hidden"], heads)
         first = {k[2:]: v for k, v in payload["critics"].items() if k.startswith("0.")}
         try:
             self.q.load_state_dict(first)

@@ -111,6 +111,12 @@ class OffPolicyHyper:
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
     reward_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) with a Q head each; the rest one more
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "reward_split", tuple(self.reward_split))  # a list from TOML or config.json
+        reward_fn.check_split(self.reward_split, "reward_split")
+        if len(self.reward_split) == len(reward_fn.TERMS):
+            raise ConfigError("reward_split names every reward term: leave one out for the rest's head")
+
 
 @dataclass(frozen=True)
 class OffPolicyConfig:
@@ -144,8 +150,6 @@ class OffPolicyConfig:
             raise ConfigError("seq_len, batch_size, policy_delay must be >= 1 and burn_in >= 0")
         if hp.n_step < 1:
             raise ConfigError(f"n_step must be >= 1, got {hp.n_step}")
-        object.__setattr__(hp, "reward_split", tuple(hp.reward_split))  # a list from TOML or config.json
-        reward_fn.check_split(hp.reward_split, "reward_split")
         if hp.env_steps_per_update < 1:
             raise ConfigError(f"env_steps_per_update must be >= 1, got {hp.env_steps_per_update}")
 
@@ -304,7 +308,8 @@ def actor_preactivation(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.
 
 
 class CentralQ(nn.Module):
-    """Centralised recurrent critic Q_i(h_t, a_1..a_N), one value per UAV, shared parameters.
+    """Centralised recurrent critic Q_i(h_t, a_1..a_N), one value per UAV (one per reward group with
+    heads > 1), shared parameters.
 
     Recurrent part, over observations only: z_i = (o_i || o_1 || ... || o_N), scaled as the actor's
     (`FlatEncoder`), e_i = tanh(W z_i + b) -> GRU cell -> h_i. W z_i is computed blockwise,
@@ -464,7 +469,7 @@ class OffPolicyTrainer:
             y = n_step_targets(rew[b0:], next_q, hp.gamma, hp.reward_scale, hp.n_step)  # (L, B, N[, G])
         hs = [critic.unroll(obs[:w], starts[:w], burn_in=b0)[b0:] for critic in self.critics]  # (L, B, N, d)
         qs = [critic.value(obs[b0:w], h, joint_of(act[b0:])) for critic, h in zip(self.critics, hs)]  # as y, each
-        # the groups' squared errors add up (a split critic's loss stays on the scale of one head's)
+        # the groups' squared errors add up (on the scale of an unsplit critic's loss)
         critic_loss = sum((q - y).pow(2).sum(-1).mean() if self.groups else (q - y).pow(2).mean() for q in qs)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -479,7 +484,7 @@ class OffPolicyTrainer:
                 "q_mean": total_q(qs[0], bool(self.groups)).mean().item() / hp.reward_scale}
 
     def _actor_update(self, obs: torch.Tensor, act: torch.Tensor, starts: torch.Tensor, h: torch.Tensor) -> float:
-        """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps. act (L, B, N, 3) the executed
+        """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps (summed over its heads). act (L, B, N, 3) the executed
         actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update, detached)."""
         b0, critic = self.cfg.hp.burn_in, self.critics[0]
         pre = actor_preactivation(self.actor, obs, starts, burn_in=b0)[b0:]  # (L, B, N, 3)
@@ -518,6 +523,10 @@ class OffPolicyTrainer:
             if key not in ck:
                 raise CheckpointError(f"{path} is not an off-policy training checkpoint (no {key!r}): cannot resume")
         check_stage(ck["stage"], self.cfg.stages, path)
+        saved_split = tuple(ck["train_config"]["hp"].get("reward_split", ()))
+        if saved_split != self.cfg.hp.reward_split:  # the heads and the replay's groups mean what they were
+            raise CheckpointError(f"{path}: its critics' reward_split {list(saved_split)} differs from this run's "
+                                  f"{list(self.cfg.hp.reward_split)}: cannot resume")
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg or ck["num_uavs"] != self.num_uavs:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} ({ck['num_uavs']} UAVs) differ "
                                   f"from this run's {self.cfg.algo}/{self.model_cfg.to_dict()} ({self.num_uavs})")

@@ -70,11 +70,20 @@ def test_n_step_targets_by_hand_and_shorter_at_the_window_end():
 
 
 def test_twin_min_takes_every_group_from_the_critic_with_the_smaller_total():
-    q = torch.tensor([[[1.0, 5.0], [0.0, 0.0]],    # critic 0: totals 6, 0
+    q = torch.tensor([[[1.0, 5.0], [0.0, -2.0]],   # critic 0: totals 6, -2
                       [[2.0, 2.0], [3.0, -4.0]]])  # critic 1: totals 4, -1
-    torch.testing.assert_close(op.twin_min(q, grouped=True), torch.tensor([[2.0, 2.0], [3.0, -4.0]]))
+    torch.testing.assert_close(op.twin_min(q, grouped=True), torch.tensor([[2.0, 2.0], [0.0, -2.0]]))
     torch.testing.assert_close(op.twin_min(q, grouped=False), torch.tensor([[1.0, 2.0], [0.0, -4.0]]))
     torch.testing.assert_close(op.twin_min(q[:1], grouped=True), q[0])  # RMADDPG: one critic
+    big = torch.randn(2, 4, 3, 2, 3, generator=torch.Generator().manual_seed(0))  # (K, L, B, N, G)
+    picked = op.twin_min(big, grouped=True)
+    first = big[0].sum(-1, keepdim=True) <= big[1].sum(-1, keepdim=True)
+    assert 0 < first.float().mean() < 1  # both critics are picked somewhere
+    torch.testing.assert_close(picked, torch.where(first, big[0], big[1]))
+    # the groups' targets sum to TD3's target of the summed reward and the smaller summed Q
+    rew = torch.randn(4, 3, 2, 3, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(op.n_step_targets(rew, picked, 0.99, 0.1, 3).sum(-1),
+                               op.n_step_targets(rew.sum(-1), big.sum(-1).min(0).values, 0.99, 0.1, 3))
 
 
 def test_own_action_substitution_changes_only_the_diagonal():
@@ -345,6 +354,7 @@ def test_reward_split_critics_learn_each_group_and_their_sum_is_the_reward(tmp_p
     """reward_split: the replay holds one reward per group, weighted terms then the rest, summing to the
     world's reward (the same warm-up flights as an unsplit run of the seed); the critics have a head per
     group, train, checkpoint and resume; a name that is not a reward term is refused."""
+    from flightgnn import reward as reward_fn
     from flightgnn.config import ConfigError, load_world
 
     with pytest.raises(ConfigError, match="reward_split must name distinct reward terms"):
@@ -381,5 +391,12 @@ def test_reward_split_critics_learn_each_group_and_their_sum_is_the_reward(tmp_p
     resumed.run(resume=True)
     resumed.close()
     assert any("replay buffer restored" in s for s in logs), logs
-    with pytest.raises(op.CheckpointError, match="networks do not fit"):  # a one-head run cannot take it
-        _trainer(_cfg(), tmp_path / "x").restore(tmp_path / "run" / "final.pt")
+    for other in ((), ("safety", "collision")):  # heads and replay groups that would be misread
+        with pytest.raises(op.CheckpointError, match="reward_split"):
+            _trainer(_cfg(reward_split=other), tmp_path / "x").restore(tmp_path / "run" / "final.pt")
+    with pytest.raises(ConfigError, match="leave one out"):
+        _cfg(reward_split=reward_fn.TERMS)
+    t = _trainer(_cfg("rmaddpg", reward_split=("collision",)), tmp_path / "rmaddpg")  # one critic, two heads
+    row = t.run()
+    t.close()
+    assert row["update"] > 0 and np.isfinite(row["critic_loss"]) and t.critics[0].heads == 2

@@ -302,7 +302,7 @@ def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs
     from flightgnn.env import BatchedEnv
     from flightgnn.nets import ModelConfig
     from flightgnn.observation import flatten_observation
-    from flightgnn.offpolicy import CentralQ, joint_of, total_q
+    from flightgnn.offpolicy import CentralQ, joint_of, own_action_substituted, total_q
 
     probe = load_tool("q_probe")
     torch.manual_seed(0)
@@ -333,3 +333,15 @@ def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs
             np.testing.assert_allclose(grads[-1][:, i, k], fd.numpy(), rtol=0.05, atol=1e-3)
     grad_of.reset()
     assert grad_of.h is None
+    if split:  # one head's gradient: the collision head's alone
+        head = probe.critic_gradient(payload, "test", heads=[0])
+        for o, a in zip(obs, actions):
+            g = head(o, a)
+        a = torch.from_numpy(actions[-1]).float().requires_grad_(True)
+        q.value(flat[-1], h, own_action_substituted(a.detach(), a))[..., 0].sum().backward()
+        np.testing.assert_allclose(g, a.grad.numpy(), rtol=1e-4, atol=1e-6)
+        with pytest.raises(SystemExit, match="heads 0..2"):
+            probe.critic_gradient(payload, "test", heads=[3])
+    else:
+        with pytest.raises(SystemExit, match="one head"):
+            probe.critic_gradient(payload, "test", heads=[0])

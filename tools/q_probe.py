@@ -72,12 +72,19 @@ class ActionCriticGradient:
 
 
 class CentralQGradient:
-    """dQ_i/da_i of an off-policy run's critic 1; its GRU state carried along the flight (reset per episode)."""
+    """dQ_i/da_i of an off-policy run's critic 1; its GRU state carried along the flight (reset per episode).
+    A critic with a head per reward group (reward_split) gives the gradient of their sum, or of the `heads`
+    named by index (the split terms in order, then the rest)."""
 
-    def __init__(self, payload: dict, path: str):
+    def __init__(self, payload: dict, path: str, heads: list[int] | None = None):
         hp = payload["train_config"]["hp"]
-        heads = len(hp.get("reward_split", ())) + 1 if hp.get("reward_split") else 1
-        self.q = CentralQ(saved_model_config(payload, path), payload["num_uavs"], hp["critic_hidden"], heads)
+        split = list(hp.get("reward_split", ()))
+        if heads is not None and not (split and all(0 <= k <= len(split) for k in heads)):
+            raise SystemExit(f"--heads {heads}: {path}'s critic has heads 0..{len(split)} for {split + ['rest']}"
+                             if split else f"--heads: {path}'s critic has one head (no reward_split)")
+        self.heads = heads
+        self.q = CentralQ(saved_model_config(payload, path), payload["num_uavs"], hp["critic_hidden"],
+                          len(split) + 1 if split else 1)
         first = {k[2:]: v for k, v in payload["critics"].items() if k.startswith("0.")}
         try:
             self.q.load_state_dict(first)
@@ -95,16 +102,19 @@ class CentralQGradient:
         with torch.no_grad():
             self.h = self.q.gru(self.q.embed(flat).reshape(b * n, -1), self.h)  # the state after o_t, as in training
         a = torch.as_tensor(action).float().requires_grad_(True)
-        self.q.value(flat, self.h.reshape(b, n, -1), own_action_substituted(a.detach(), a)).sum().backward()
+        q = self.q.value(flat, self.h.reshape(b, n, -1), own_action_substituted(a.detach(), a))
+        (q if self.heads is None else q[..., self.heads]).sum().backward()
         return a.grad.numpy()
 
 
-def critic_gradient(payload: dict, path: str):
+def critic_gradient(payload: dict, path: str, heads: list[int] | None = None):
     """The probe's dQ/da for a checkpoint's Q, or SystemExit when it holds none."""
     if "q" in payload:
+        if heads is not None:
+            raise SystemExit(f"--heads is for an off-policy critic with reward_split; {path} holds a PPO run's Q")
         return ActionCriticGradient(payload, path)
     if "critics" in payload:
-        return CentralQGradient(payload, path)
+        return CentralQGradient(payload, path, heads)
     raise SystemExit(f"{path} holds no Q critic: neither a run with ppo.q_gradient nor an off-policy training checkpoint")
 
 
@@ -116,10 +126,12 @@ def main() -> None:
     ap.add_argument("--rung", choices=list(RUNGS), help="fly this ladder rung instead of the run's own scenes")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--near", type=float, default=0.6, help="clearance (m) below which a UAV-step counts")
+    ap.add_argument("--heads", type=int, nargs="+", help="an off-policy critic's reward-group heads to take the "
+                    "gradient of, by index (its reward_split terms in order, then the rest); default: their sum")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     payload = load_checkpoint(args.checkpoint)
-    grad_of = critic_gradient(payload, str(args.checkpoint))
+    grad_of = critic_gradient(payload, str(args.checkpoint), args.heads)
     actor, meta = actor_from_payload(payload, str(args.checkpoint))
     policy = TorchPolicy(actor, meta)
     torch.set_num_threads(2)
@@ -147,7 +159,7 @@ def main() -> None:
             obs, _, done, _ = env.step(action)
     cos, dist, closing = np.array(cos), np.array(dist), np.array(closing)
     closing_in = closing > 0.5  # flying at the box or wall at over 0.5 m/s: braking or turning is what pays
-    report = {"checkpoint": str(args.checkpoint), "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
+    report = {"checkpoint": str(args.checkpoint), "heads": args.heads, "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
               "uav_steps_near": int(cos.size), "mean_cos_away": float(cos.mean()) if cos.size else None,
               "share_away": float((cos > 0).mean()) if cos.size else None,
               "median_grad_norm": float(np.median(norm)) if norm else None,

@@ -345,3 +345,23 @@ def test_q_probe_steps_an_off_policy_critic_along_the_flight_and_takes_each_uavs
     else:
         with pytest.raises(SystemExit, match="one head"):
             probe.critic_gradient(payload, "test", heads=[0])
+
+
+def test_collision_probe_sees_greedy_fly_head_on_into_boxes_and_reactive_never_collide(load_tool, monkeypatch):
+    """One UAV among 15 boxes: the greedy controller flies straight at full speed, so a flight's first event is
+    head-on into a box, mostly with its action still pointing at it; the reactive controller has no event."""
+    from pathlib import Path
+
+    from flightgnn.controllers import get_controller
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
+    probe = load_tool("collision_probe")
+    ev, flights, colliding = probe.collision_events(get_controller("greedy"), "easy", 12, num_envs=12, num_uavs=1)
+    s = probe.summarise(ev, flights, colliding)
+    assert flights == 12 and colliding >= 3 and s["events"] >= colliding
+    first = s["first_events"]
+    assert first["n"] == colliding and first["wall_share"] == 0.0 and first["arrived_share"] > 0.5
+    assert first["head_on_share"] == 1.0 and first["action_away_share"] < 0.5
+    assert first["median_speed_m_s"] > 1.0 and first["median_dist_m"] < 0.6
+    ev, flights, colliding = probe.collision_events(get_controller("reactive"), "easy", 12, num_envs=12, num_uavs=1)
+    assert colliding == 0 and probe.summarise(ev, flights, colliding)["events"] == 0

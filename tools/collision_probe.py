@@ -1,0 +1,127 @@
+"""How does a policy collide? Every collision event on the evaluation scenes, seen from the UAV's own
+observation at the step that led to it (issue 11, diagnostics).
+
+A learner whose collision rate holds at ~20 % while its success rises (RMATD3 on `one-uav-easy` and `easy`)
+could be crashing head-on into boxes it saw late, grazing boxes it flies along, bumping into walls, or
+touching the same box again and again; each asks for a different fix. For each event the probe reads the
+observation before the step that touched: the nearest observed box or wall point (which kind, how far),
+the UAV's speed towards it, whether the action flown already pointed away from it, how far the target was,
+whether it was the flight's first event, and whether that UAV-flight still arrived.
+
+    python tools/collision_probe.py runs/ladder/rmatd3__one-uav-easy__graph-split__3000k/final.pt \
+        --rung one-uav-easy --episodes 200 --json results/experiments/collision_probe/graph_split_3000k.json
+    python tools/collision_probe.py greedy --scenario easy --episodes 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from flightgnn.env import BatchedEnv
+from flightgnn.evaluate import EVAL_SEED_BASE
+from flightgnn.metrics import write_json
+
+HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
+
+
+def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED_BASE, num_envs: int = 50,
+                     **overrides) -> tuple[dict[str, np.ndarray], int, int]:
+    """Fly `episodes` seeded episodes; returns (one array per feature over all collision events, UAV-flights
+    flown, UAV-flights with at least one event). Features: `wall` (the nearest solid is a wall), `dist_m`
+    (its observed distance), `closing_m_s`, `speed_m_s`, `action_away` (cosine of the action flown with the
+    direction away from it), `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight
+    arrived by the episode's end)."""
+    from q_probe import _BOX, _WALL, nearest_solid  # the same nearest box / wall point as the critic probe's
+
+    num_envs = min(num_envs, episodes)
+    rows: dict[str, list] = {k: [] for k in ("wall", "dist_m", "closing_m_s", "speed_m_s", "action_away",
+                                              "target_m", "first", "arrived")}
+    flights = colliding = flown = 0
+    with BatchedEnv(scenario, num_envs=num_envs, **overrides) as env:
+        if hasattr(policy, "bind"):
+            policy.bind(env)
+        obs = env.reset(seed=seed)
+        while flown < episodes:
+            if hasattr(policy, "reset"):
+                policy.reset(num_envs)
+            events_so_far = np.zeros((num_envs, env.num_uavs), int)
+            episode_rows: list[tuple] = []  # (b, i, features) until the episode's end says whether it arrived
+            done = np.zeros(num_envs, bool)
+            while not done.all():
+                action = np.asarray(policy(obs))
+                away, dist = nearest_solid(obs["nodes"], obs["mask"])
+                solid = ((obs["nodes"][..., _BOX] + obs["nodes"][..., _WALL]) > 0.5) & obs["mask"]
+                j = np.where(solid, obs["nodes"][..., 13], np.inf).argmin(-1)[..., None]  # nearest_solid's point
+                nearest_is_wall = np.take_along_axis(obs["nodes"][..., _WALL], j, -1)[..., 0] > 0.5
+                vel = obs["ego"][..., 3:6]
+                closing = -(vel * away).sum(-1)
+                cos_away = (action * away).sum(-1) / (np.linalg.norm(action, axis=-1) + 1e-9)
+                target = np.linalg.norm(obs["ego"][..., 0:3], axis=-1)
+                obs, _, done_step, info = env.step(action)
+                for b, i in zip(*np.nonzero(info.collision_events > 0)):
+                    episode_rows.append((b, i, (bool(nearest_is_wall[b, i]), float(dist[b, i]), float(closing[b, i]),
+                                                float(np.linalg.norm(vel[b, i])), float(cos_away[b, i]),
+                                                float(target[b, i]), bool(events_so_far[b, i] == 0))))
+                events_so_far += info.collision_events
+                arrived = info.arrived
+                done = done | done_step
+            for b, i, feats in episode_rows:
+                for k, v in zip(list(rows)[:-1], feats):
+                    rows[k].append(v)
+                rows["arrived"].append(bool(arrived[b, i]))
+            flights += num_envs * env.num_uavs
+            colliding += int((events_so_far > 0).sum())
+            flown += num_envs
+    return {k: np.array(v) for k, v in rows.items()}, flights, colliding
+
+
+def summarise(ev: dict[str, np.ndarray], flights: int, colliding: int) -> dict:
+    """Shares and medians over the events and over each flight's first event."""
+    first = ev["first"]
+    out = {"uav_flights": flights, "colliding_flights": colliding, "events": int(first.size),
+           "events_per_colliding_flight": float(first.size / colliding) if colliding else None}
+    if not colliding:
+        return out
+
+    def describe(m: np.ndarray) -> dict:
+        return {"n": int(m.sum()), "wall_share": float(ev["wall"][m].mean()),
+                "median_dist_m": float(np.median(ev["dist_m"][m])),
+                "median_closing_m_s": float(np.median(ev["closing_m_s"][m])),
+                "head_on_share": float((ev["closing_m_s"][m] > HEAD_ON_M_S).mean()),
+                "median_speed_m_s": float(np.median(ev["speed_m_s"][m])),
+                "action_away_share": float((ev["action_away"][m] > 0).mean()),
+                "near_target_share": float((ev["target_m"][m] < 0.5).mean()),
+                "arrived_share": float(ev["arrived"][m].mean())}
+
+    out["first_events"] = describe(first)
+    out["repeat_events"] = describe(~first) if (~first).any() else None
+    return out
+
+
+def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from ladder import RUNGS
+    from reward_terms import make_policy
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("policy", help="a controller name or a checkpoint")
+    ap.add_argument("--scenario", default="easy")
+    ap.add_argument("--rung", choices=list(RUNGS), help="fly this ladder rung (its scenario and UAV count)")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    scenario, overrides = RUNGS[args.rung] if args.rung else (args.scenario, {})
+    ev, flights, colliding = collision_events(make_policy(args.policy), scenario, args.episodes, **overrides)
+    report = {"policy": args.policy, "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
+              **summarise(ev, flights, colliding)}
+    print(report)
+    if args.json:
+        write_json(args.json, report)
+
+
+if __name__ == "__main__":
+    main()

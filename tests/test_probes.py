@@ -360,8 +360,32 @@ def test_collision_probe_sees_greedy_fly_head_on_into_boxes_and_reactive_never_c
     s = probe.summarise(ev, flights, colliding)
     assert flights == 12 and colliding >= 3 and s["events"] >= colliding
     first = s["first_events"]
-    assert first["n"] == colliding and first["wall_share"] == 0.0 and first["arrived_share"] > 0.5
+    assert first["n"] == colliding and first["box_share"] == 1.0 and first["arrived_share"] > 0.5
     assert first["head_on_share"] == 1.0 and first["action_away_share"] < 0.5
     assert first["median_speed_m_s"] > 1.0 and first["median_dist_m"] < 0.6
     ev, flights, colliding = probe.collision_events(get_controller("reactive"), "easy", 12, num_envs=12, num_uavs=1)
     assert colliding == 0 and probe.summarise(ev, flights, colliding)["events"] == 0
+
+
+def test_collision_probe_takes_the_nearest_uav_box_or_wall_and_its_closing_rate(load_tool):
+    from flightgnn.observation import F_NODE
+
+    probe = load_tool("collision_probe")
+    nodes, mask = np.zeros((1, 1, 4, F_NODE), np.float32), np.ones((1, 1, 4), bool)
+    rows = [(0, (0.5, 0, 0), (-1.0, 0, 0)),   # a UAV 0.5 m ahead, closing at 1 m/s
+            (1, (0, 0.3, 0), (0, 0, -2.0)),   # a box 0.3 m to the side; the ego climbs at 2 m/s
+            (2, (0, 0, 0.2), (0, 0, -2.0)),   # a wall 0.2 m above: the nearest, closed on at 2 m/s
+            (3, (0, 0, 0.1), (0, 0, 0))]      # the target (never a contact)
+    for k, (kind, rel, vrel) in enumerate(rows):
+        nodes[0, 0, k, kind], nodes[0, 0, k, 4:7], nodes[0, 0, k, 7:10] = 1.0, rel, vrel
+        nodes[0, 0, k, 13] = np.linalg.norm(rel)
+    kind, dist, away, closing = probe.nearest_contact(nodes, mask)
+    assert probe.KINDS[kind[0, 0]] == "wall" and np.isclose(dist[0, 0], 0.2)
+    np.testing.assert_allclose(away[0, 0], [0, 0, -1], atol=1e-6)
+    assert np.isclose(closing[0, 0], 2.0)
+    mask[0, 0, 2] = False  # the wall out of view: the box, which the climb does not close on
+    kind, dist, _, closing = probe.nearest_contact(nodes, mask)
+    assert probe.KINDS[kind[0, 0]] == "box" and np.isclose(closing[0, 0], 0.0)
+    mask[0, 0, 1] = False
+    kind, _, _, closing = probe.nearest_contact(nodes, mask)
+    assert probe.KINDS[kind[0, 0]] == "uav" and np.isclose(closing[0, 0], 1.0)

@@ -25,20 +25,31 @@ from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import write_json
 
+KINDS = ("uav", "box", "wall")  # the observation's node types that can be hit
 HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
+
+
+def nearest_contact(nodes: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The nearest observed UAV, box or wall point of each UAV: (kind (B, N) index into KINDS, distance (B, N),
+    unit vector away from it (B, N, 3), closing rate -d|p_j - p_i|/dt (B, N)); distance inf where none is
+    observed. nodes[..., :3] one-hot uav/box/wall, 4:7 p_j - p_i, 7:10 v_j - v_i, 13 the distance."""
+    solid = (nodes[..., :3].sum(-1) > 0.5) & mask
+    dist = np.where(solid, nodes[..., 13], np.inf)
+    j = dist.argmin(-1)[..., None]
+    at = np.take_along_axis(nodes, j[..., None], axis=-2)[..., 0, :]  # (B, N, F_NODE)
+    unit = at[..., 4:7] / (np.linalg.norm(at[..., 4:7], axis=-1, keepdims=True) + 1e-9)
+    return at[..., :3].argmax(-1), np.take_along_axis(dist, j, -1)[..., 0], -unit, -(unit * at[..., 7:10]).sum(-1)
 
 
 def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED_BASE, num_envs: int = 50,
                      **overrides) -> tuple[dict[str, np.ndarray], int, int]:
     """Fly `episodes` seeded episodes; returns (one array per feature over all collision events, UAV-flights
-    flown, UAV-flights with at least one event). Features: `wall` (the nearest solid is a wall), `dist_m`
-    (its observed distance), `closing_m_s`, `speed_m_s`, `action_away` (cosine of the action flown with the
-    direction away from it), `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight
-    arrived by the episode's end)."""
-    from q_probe import _BOX, _WALL, nearest_solid  # the same nearest box / wall point as the critic probe's
-
+    flown, UAV-flights with at least one event). Features: `kind` (of the nearest observed UAV, box or wall
+    point: an index into KINDS), `dist_m` (its observed distance), `closing_m_s` (the rate its distance
+    falls), `speed_m_s`, `action_away` (cosine of the action flown with the direction away from it),
+    `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight arrived by the episode's end)."""
     num_envs = min(num_envs, episodes)
-    rows: dict[str, list] = {k: [] for k in ("wall", "dist_m", "closing_m_s", "speed_m_s", "action_away",
+    rows: dict[str, list] = {k: [] for k in ("kind", "dist_m", "closing_m_s", "speed_m_s", "action_away",
                                               "target_m", "first", "arrived")}
     flights = colliding = flown = 0
     with BatchedEnv(scenario, num_envs=num_envs, **overrides) as env:
@@ -53,17 +64,13 @@ def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
             done = np.zeros(num_envs, bool)
             while not done.all():
                 action = np.asarray(policy(obs))
-                away, dist = nearest_solid(obs["nodes"], obs["mask"])
-                solid = ((obs["nodes"][..., _BOX] + obs["nodes"][..., _WALL]) > 0.5) & obs["mask"]
-                j = np.where(solid, obs["nodes"][..., 13], np.inf).argmin(-1)[..., None]  # nearest_solid's point
-                nearest_is_wall = np.take_along_axis(obs["nodes"][..., _WALL], j, -1)[..., 0] > 0.5
+                kind, dist, away, closing = nearest_contact(obs["nodes"], obs["mask"])
                 vel = obs["ego"][..., 3:6]
-                closing = -(vel * away).sum(-1)
                 cos_away = (action * away).sum(-1) / (np.linalg.norm(action, axis=-1) + 1e-9)
                 target = np.linalg.norm(obs["ego"][..., 0:3], axis=-1)
                 obs, _, done_step, info = env.step(action)
                 for b, i in zip(*np.nonzero(info.collision_events > 0)):
-                    episode_rows.append((b, i, (bool(nearest_is_wall[b, i]), float(dist[b, i]), float(closing[b, i]),
+                    episode_rows.append((b, i, (int(kind[b, i]), float(dist[b, i]), float(closing[b, i]),
                                                 float(np.linalg.norm(vel[b, i])), float(cos_away[b, i]),
                                                 float(target[b, i]), bool(events_so_far[b, i] == 0))))
                 events_so_far += info.collision_events
@@ -88,7 +95,7 @@ def summarise(ev: dict[str, np.ndarray], flights: int, colliding: int) -> dict:
         return out
 
     def describe(m: np.ndarray) -> dict:
-        return {"n": int(m.sum()), "wall_share": float(ev["wall"][m].mean()),
+        return {"n": int(m.sum()), **{f"{k}_share": float((ev["kind"][m] == i).mean()) for i, k in enumerate(KINDS)},
                 "median_dist_m": float(np.median(ev["dist_m"][m])),
                 "median_closing_m_s": float(np.median(ev["closing_m_s"][m])),
                 "head_on_share": float((ev["closing_m_s"][m] > HEAD_ON_M_S).mean()),

@@ -356,13 +356,14 @@ def test_collision_probe_sees_greedy_fly_head_on_into_boxes_and_reactive_never_c
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
     probe = load_tool("collision_probe")
-    ev, flights, colliding = probe.collision_events(get_controller("greedy"), "easy", 12, num_envs=12, num_uavs=1)
+    ev, flights, colliding = probe.collision_events(get_controller("greedy"), "easy", 12, num_envs=6, num_uavs=1)
     s = probe.summarise(ev, flights, colliding)
     assert flights == 12 and colliding >= 3 and s["events"] >= colliding
     first = s["first_events"]
     assert first["n"] == colliding and first["box_share"] == 1.0 and first["arrived_share"] > 0.5
     assert first["head_on_share"] == 1.0 and first["action_away_share"] < 0.5
-    assert first["median_speed_m_s"] > 1.0 and first["median_dist_m"] < 0.6
+    assert first["median_speed_m_s"] > 1.0 and first["median_clearance_m"] < 0.2
+    assert first["median_closing_over_speed"] > 0.7  # straight at the box on its line
     ev, flights, colliding = probe.collision_events(get_controller("reactive"), "easy", 12, num_envs=12, num_uavs=1)
     assert colliding == 0 and probe.summarise(ev, flights, colliding)["events"] == 0
 
@@ -379,13 +380,16 @@ def test_collision_probe_takes_the_nearest_uav_box_or_wall_and_its_closing_rate(
     for k, (kind, rel, vrel) in enumerate(rows):
         nodes[0, 0, k, kind], nodes[0, 0, k, 4:7], nodes[0, 0, k, 7:10] = 1.0, rel, vrel
         nodes[0, 0, k, 13] = np.linalg.norm(rel)
-    kind, dist, away, closing = probe.nearest_contact(nodes, mask)
-    assert probe.KINDS[kind[0, 0]] == "wall" and np.isclose(dist[0, 0], 0.2)
+    kind, clearance, away, closing = probe.nearest_contact(nodes, mask, radius_m=0.1)
+    assert probe.KINDS[kind[0, 0]] == "wall" and np.isclose(clearance[0, 0], 0.1)
     np.testing.assert_allclose(away[0, 0], [0, 0, -1], atol=1e-6)
     assert np.isclose(closing[0, 0], 2.0)
     mask[0, 0, 2] = False  # the wall out of view: the box, which the climb does not close on
-    kind, dist, _, closing = probe.nearest_contact(nodes, mask)
-    assert probe.KINDS[kind[0, 0]] == "box" and np.isclose(closing[0, 0], 0.0)
-    mask[0, 0, 1] = False
-    kind, _, _, closing = probe.nearest_contact(nodes, mask)
-    assert probe.KINDS[kind[0, 0]] == "uav" and np.isclose(closing[0, 0], 1.0)
+    kind, clearance, _, closing = probe.nearest_contact(nodes, mask, radius_m=0.1)
+    assert probe.KINDS[kind[0, 0]] == "box" and np.isclose(closing[0, 0], 0.0) and np.isclose(clearance[0, 0], 0.2)
+    nodes[0, 0, 0, 4:7], nodes[0, 0, 0, 13] = (0.35, 0, 0), 0.35  # the UAV's centre 0.35 m away, farther than the
+    kind, clearance, _, closing = probe.nearest_contact(nodes, mask, radius_m=0.1)  # box's point, but two radii
+    assert probe.KINDS[kind[0, 0]] == "uav" and np.isclose(closing[0, 0], 1.0) and np.isclose(clearance[0, 0], 0.15)
+    mask[0, 0, :3] = False  # only the target in view
+    kind, clearance, _, _ = probe.nearest_contact(nodes, mask, radius_m=0.1)
+    assert kind[0, 0] == -1 and np.isinf(clearance[0, 0])

@@ -6,7 +6,9 @@ could be crashing head-on into boxes it saw late, grazing boxes it flies along, 
 touching the same box again and again; each asks for a different fix. For each event the probe reads the
 observation before the step that touched: the nearest observed box or wall point (which kind, how far),
 the UAV's speed towards it, whether the action flown already pointed away from it, how far the target was,
-whether it was the flight's first event, and whether that UAV-flight still arrived.
+whether it was the flight's first event, and whether that UAV-flight still arrived. That observation is one
+control step (0.05 s) before the contact: what the action does there says little about the steps before,
+when turning could still help; closing over speed says how squarely it hit (1: straight on).
 
     python tools/collision_probe.py runs/ladder/rmatd3__one-uav-easy__graph-split__3000k/final.pt \
         --rung one-uav-easy --episodes 200 --json results/experiments/collision_probe/graph_split_3000k.json
@@ -29,27 +31,30 @@ KINDS = ("uav", "box", "wall")  # the observation's node types that can be hit
 HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
 
 
-def nearest_contact(nodes: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The nearest observed UAV, box or wall point of each UAV: (kind (B, N) index into KINDS, distance (B, N),
-    unit vector away from it (B, N, 3), closing rate -d|p_j - p_i|/dt (B, N)); distance inf where none is
-    observed. nodes[..., :3] one-hot uav/box/wall, 4:7 p_j - p_i, 7:10 v_j - v_i, 13 the distance."""
+def nearest_contact(nodes: np.ndarray, mask: np.ndarray, radius_m: float) -> tuple[np.ndarray, ...]:
+    """The observed UAV, box or wall of least clearance for each UAV: (kind (B, N) index into KINDS, -1 where
+    none is in view; clearance (B, N), inf there; unit vector away from it (B, N, 3); closing rate
+    -d|p_j - p_i|/dt (B, N)). nodes[..., :3] one-hot uav/box/wall, 4:7 p_j - p_i, 7:10 v_j - v_i, 13 the
+    distance: to a box's or wall's nearest point (contact at one radius), to another UAV's centre (at two)."""
     solid = (nodes[..., :3].sum(-1) > 0.5) & mask
-    dist = np.where(solid, nodes[..., 13], np.inf)
-    j = dist.argmin(-1)[..., None]
+    clearance = np.where(solid, nodes[..., 13] - radius_m * (1.0 + nodes[..., 0]), np.inf)
+    j = clearance.argmin(-1)[..., None]
     at = np.take_along_axis(nodes, j[..., None], axis=-2)[..., 0, :]  # (B, N, F_NODE)
     unit = at[..., 4:7] / (np.linalg.norm(at[..., 4:7], axis=-1, keepdims=True) + 1e-9)
-    return at[..., :3].argmax(-1), np.take_along_axis(dist, j, -1)[..., 0], -unit, -(unit * at[..., 7:10]).sum(-1)
+    nearest = np.take_along_axis(clearance, j, -1)[..., 0]
+    kind = np.where(np.isfinite(nearest), at[..., :3].argmax(-1), -1)
+    return kind, nearest, -unit, -(unit * at[..., 7:10]).sum(-1)
 
 
 def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED_BASE, num_envs: int = 50,
                      **overrides) -> tuple[dict[str, np.ndarray], int, int]:
     """Fly `episodes` seeded episodes; returns (one array per feature over all collision events, UAV-flights
-    flown, UAV-flights with at least one event). Features: `kind` (of the nearest observed UAV, box or wall
-    point: an index into KINDS), `dist_m` (its observed distance), `closing_m_s` (the rate its distance
-    falls), `speed_m_s`, `action_away` (cosine of the action flown with the direction away from it),
+    flown, UAV-flights with at least one event). Features: `kind` (of the observed UAV, box or wall of least
+    clearance: an index into KINDS, -1 for none in view), `clearance_m` (observed), `closing_m_s` (the rate
+    its distance falls), `speed_m_s`, `action_away` (cosine of the action flown with the direction away from it),
     `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight arrived by the episode's end)."""
-    num_envs = min(num_envs, episodes)
-    rows: dict[str, list] = {k: [] for k in ("kind", "dist_m", "closing_m_s", "speed_m_s", "action_away",
+    num_envs = max(d for d in range(1, min(num_envs, episodes) + 1) if episodes % d == 0)  # whole batches
+    rows: dict[str, list] = {k: [] for k in ("kind", "clearance_m", "closing_m_s", "speed_m_s", "action_away",
                                               "target_m", "first", "arrived")}
     flights = colliding = flown = 0
     with BatchedEnv(scenario, num_envs=num_envs, **overrides) as env:
@@ -64,13 +69,13 @@ def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
             done = np.zeros(num_envs, bool)
             while not done.all():
                 action = np.asarray(policy(obs))
-                kind, dist, away, closing = nearest_contact(obs["nodes"], obs["mask"])
+                kind, clearance, away, closing = nearest_contact(obs["nodes"], obs["mask"], env.world.uav.radius_m)
                 vel = obs["ego"][..., 3:6]
                 cos_away = (action * away).sum(-1) / (np.linalg.norm(action, axis=-1) + 1e-9)
                 target = np.linalg.norm(obs["ego"][..., 0:3], axis=-1)
                 obs, _, done_step, info = env.step(action)
                 for b, i in zip(*np.nonzero(info.collision_events > 0)):
-                    episode_rows.append((b, i, (int(kind[b, i]), float(dist[b, i]), float(closing[b, i]),
+                    episode_rows.append((b, i, (int(kind[b, i]), float(clearance[b, i]), float(closing[b, i]),
                                                 float(np.linalg.norm(vel[b, i])), float(cos_away[b, i]),
                                                 float(target[b, i]), bool(events_so_far[b, i] == 0))))
                 events_so_far += info.collision_events
@@ -96,8 +101,9 @@ def summarise(ev: dict[str, np.ndarray], flights: int, colliding: int) -> dict:
 
     def describe(m: np.ndarray) -> dict:
         return {"n": int(m.sum()), **{f"{k}_share": float((ev["kind"][m] == i).mean()) for i, k in enumerate(KINDS)},
-                "median_dist_m": float(np.median(ev["dist_m"][m])),
+                "median_clearance_m": float(np.median(ev["clearance_m"][m])),
                 "median_closing_m_s": float(np.median(ev["closing_m_s"][m])),
+                "median_closing_over_speed": float(np.median(ev["closing_m_s"][m] / np.maximum(ev["speed_m_s"][m], 1e-6))),
                 "head_on_share": float((ev["closing_m_s"][m] > HEAD_ON_M_S).mean()),
                 "median_speed_m_s": float(np.median(ev["speed_m_s"][m])),
                 "action_away_share": float((ev["action_away"][m] > 0).mean()),

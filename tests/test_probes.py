@@ -364,6 +364,9 @@ def test_collision_probe_sees_greedy_fly_head_on_into_boxes_and_reactive_never_c
     assert first["head_on_share"] == 1.0 and first["action_away_share"] < 0.5
     assert first["median_speed_m_s"] > 1.0 and first["median_clearance_m"] < 0.2
     assert first["median_closing_over_speed"] > 0.7  # straight at the box on its line
+    before = first["5_steps_before"]  # 0.25 s earlier at ~2 m/s: ~0.4 m farther, closing as fast
+    assert before["median_clearance_m"] > first["median_clearance_m"] + 0.2 and before["median_closing_m_s"] > 1.0
+    assert first["10_steps_before"]["median_clearance_m"] > before["median_clearance_m"]
     ev, flights, colliding = probe.collision_events(get_controller("reactive"), "easy", 12, num_envs=12, num_uavs=1)
     assert colliding == 0 and probe.summarise(ev, flights, colliding)["events"] == 0
 

@@ -7,8 +7,10 @@ touching the same box again and again; each asks for a different fix. For each e
 observation before the step that touched: the nearest observed box or wall point (which kind, how far),
 the UAV's speed towards it, whether the action flown already pointed away from it, how far the target was,
 whether it was the flight's first event, and whether that UAV-flight still arrived. That observation is one
-control step (0.05 s) before the contact: what the action does there says little about the steps before,
-when turning could still help; closing over speed says how squarely it hit (1: straight on).
+control step (0.05 s) before the contact, when turning can hardly help any more, so the probe also reads the
+observation 5 and 10 steps before it (0.25 s, 0.5 s): how close the nearest thing was then, how fast the UAV
+closed on it, and whether the action flown then pointed away. Closing over speed says how squarely it hit
+(1: straight on).
 
     python tools/collision_probe.py runs/ladder/rmatd3__one-uav-easy__graph-split__3000k/final.pt \
         --rung one-uav-easy --episodes 200 --json results/experiments/collision_probe/graph_split_3000k.json
@@ -28,7 +30,8 @@ from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import write_json
 
 KINDS = ("uav", "box", "wall")  # the observation's node types that can be hit
-HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
+HEAD_ON_M_S = 0.5
+LAGS = (5, 10)  # control steps before the contact (0.25 s, 0.5 s) at which the probe looks again  # closing faster than this on the nearest point: braking or turning was what it needed
 
 
 def nearest_contact(nodes: np.ndarray, mask: np.ndarray, radius_m: float) -> tuple[np.ndarray, ...]:
@@ -52,10 +55,13 @@ def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
     flown, UAV-flights with at least one event). Features: `kind` (of the observed UAV, box or wall of least
     clearance: an index into KINDS, -1 for none in view), `clearance_m` (observed), `closing_m_s` (the rate
     its distance falls), `speed_m_s`, `action_away` (cosine of the action flown with the direction away from it),
-    `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight arrived by the episode's end)."""
+    `target_m`, `first` (the flight's first event), `arrived` (that UAV-flight arrived by the episode's end),
+    and for each lag k of LAGS `clearance_m_k`, `closing_m_s_k`, `action_away_k`: the same k steps earlier
+    (of whatever was nearest then; nan before the episode's step k)."""
     num_envs = max(d for d in range(1, min(num_envs, episodes) + 1) if episodes % d == 0)  # whole batches
+    lagged = [f"{name}_{k}" for k in LAGS for name in ("clearance_m", "closing_m_s", "action_away")]
     rows: dict[str, list] = {k: [] for k in ("kind", "clearance_m", "closing_m_s", "speed_m_s", "action_away",
-                                              "target_m", "first", "arrived")}
+                                              "target_m", "first", *lagged, "arrived")}
     flights = colliding = flown = 0
     with BatchedEnv(scenario, num_envs=num_envs, **overrides) as env:
         if hasattr(policy, "bind"):
@@ -67,17 +73,21 @@ def collision_events(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
             events_so_far = np.zeros((num_envs, env.num_uavs), int)
             episode_rows: list[tuple] = []  # (b, i, features) until the episode's end says whether it arrived
             done = np.zeros(num_envs, bool)
+            history: list[tuple[np.ndarray, ...]] = []  # (clearance, closing, cos_away) of each step so far
             while not done.all():
                 action = np.asarray(policy(obs))
                 kind, clearance, away, closing = nearest_contact(obs["nodes"], obs["mask"], env.world.uav.radius_m)
                 vel = obs["ego"][..., 3:6]
                 cos_away = (action * away).sum(-1) / (np.linalg.norm(action, axis=-1) + 1e-9)
                 target = np.linalg.norm(obs["ego"][..., 0:3], axis=-1)
+                history.append((clearance, closing, cos_away))
                 obs, _, done_step, info = env.step(action)
                 for b, i in zip(*np.nonzero(info.collision_events > 0)):
+                    before = [float(history[-1 - k][f][b, i]) if len(history) > k else float("nan")
+                              for k in LAGS for f in range(3)]
                     episode_rows.append((b, i, (int(kind[b, i]), float(clearance[b, i]), float(closing[b, i]),
                                                 float(np.linalg.norm(vel[b, i])), float(cos_away[b, i]),
-                                                float(target[b, i]), bool(events_so_far[b, i] == 0))))
+                                                float(target[b, i]), bool(events_so_far[b, i] == 0), *before)))
                 events_so_far += info.collision_events
                 arrived = info.arrived
                 done = done | done_step
@@ -108,7 +118,11 @@ def summarise(ev: dict[str, np.ndarray], flights: int, colliding: int) -> dict:
                 "median_speed_m_s": float(np.median(ev["speed_m_s"][m])),
                 "action_away_share": float((ev["action_away"][m] > 0).mean()),
                 "near_target_share": float((ev["target_m"][m] < 0.5).mean()),
-                "arrived_share": float(ev["arrived"][m].mean())}
+                "arrived_share": float(ev["arrived"][m].mean()),
+                **{f"{k}_steps_before": {"median_clearance_m": float(np.nanmedian(ev[f"clearance_m_{k}"][m])),
+                                         "median_closing_m_s": float(np.nanmedian(ev[f"closing_m_s_{k}"][m])),
+                                         "action_away_share": float(np.nanmean(ev[f"action_away_{k}"][m] > 0))}
+                   for k in LAGS}}
 
     out["first_events"] = describe(first)
     out["repeat_events"] = describe(~first) if (~first).any() else None

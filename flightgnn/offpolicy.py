@@ -70,12 +70,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from flightgnn import reward as reward_fn
 from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, saved_model_config
 from flightgnn.config import PRESET_DIR, ConfigError, load_scenario, load_world, read_toml
 from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats
 from flightgnn.nets import ACTION_DIM, OFFPOLICY_ALGOS, FlatEncoder, ModelConfig, build_actor, edges_from_nodes
-from flightgnn import reward as reward_fn
 from flightgnn.observation import F_EGO, F_NODE, flat_observation_size, flatten_observation
 from flightgnn.replay import SequenceReplay, load_replay, save_replay
 from flightgnn.train import (CSV_FIELDS, Stage, _bar, _Logs, _restore_scene_source, _scene_source_state, episode_row,
@@ -484,8 +484,9 @@ class OffPolicyTrainer:
                 "q_mean": total_q(qs[0], bool(self.groups)).mean().item() / hp.reward_scale}
 
     def _actor_update(self, obs: torch.Tensor, act: torch.Tensor, starts: torch.Tensor, h: torch.Tensor) -> float:
-        """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps (summed over its heads). act (L, B, N, 3) the executed
-        actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update, detached)."""
+        """-mean_i Q_1(h_i, a_1 .. mu(o_i) .. a_N) over the trained steps (summed over its heads). act (L, B, N, 3)
+        the executed actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update,
+        detached)."""
         b0, critic = self.cfg.hp.burn_in, self.critics[0]
         pre = actor_preactivation(self.actor, obs, starts, burn_in=b0)[b0:]  # (L, B, N, 3)
         q = total_q(critic.value(obs[b0:], h, own_action_substituted(act, torch.tanh(pre))), bool(self.groups))

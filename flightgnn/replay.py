@@ -108,8 +108,8 @@ class SequenceReplay:
 
     def add(self, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,
             reset_obs: np.ndarray | None = None) -> None:
-        """Record one step of every slot: actions (S, N, 3), rewards (S, N) (or (S, N, G)), next_obs (S, N, F) — the final
-        observation for slots whose episode ended (dones (S,)) — and, for those, reset_obs (S, N, F) (the
+        """Record one step of every slot: actions (S, N, 3), rewards (S, N) (or (S, N, G)), next_obs (S, N, F) —
+        the final observation for slots whose episode ended (dones (S,)) — and, for those, reset_obs (S, N, F) (the
         first observation of the next episode; rows of the other slots are ignored)."""
         s, n = self.num_slots, self.num_uavs
         self._check(actions, (s, n, self.action_dim), "actions")

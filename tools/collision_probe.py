@@ -30,8 +30,8 @@ from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import write_json
 
 KINDS = ("uav", "box", "wall")  # the observation's node types that can be hit
-HEAD_ON_M_S = 0.5
-LAGS = (5, 10)  # control steps before the contact (0.25 s, 0.5 s) at which the probe looks again  # closing faster than this on the nearest point: braking or turning was what it needed
+HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
+LAGS = (5, 10)  # control steps before the contact (0.25 s, 0.5 s) at which the probe looks again
 
 
 def nearest_contact(nodes: np.ndarray, mask: np.ndarray, radius_m: float) -> tuple[np.ndarray, ...]:
@@ -113,7 +113,8 @@ def summarise(ev: dict[str, np.ndarray], flights: int, colliding: int) -> dict:
         return {"n": int(m.sum()), **{f"{k}_share": float((ev["kind"][m] == i).mean()) for i, k in enumerate(KINDS)},
                 "median_clearance_m": float(np.median(ev["clearance_m"][m])),
                 "median_closing_m_s": float(np.median(ev["closing_m_s"][m])),
-                "median_closing_over_speed": float(np.median(ev["closing_m_s"][m] / np.maximum(ev["speed_m_s"][m], 1e-6))),
+                "median_closing_over_speed": float(np.median(ev["closing_m_s"][m]
+                                                             / np.maximum(ev["speed_m_s"][m], 1e-6))),
                 "head_on_share": float((ev["closing_m_s"][m] > HEAD_ON_M_S).mean()),
                 "median_speed_m_s": float(np.median(ev["speed_m_s"][m])),
                 "action_away_share": float((ev["action_away"][m] > 0).mean()),

@@ -9,7 +9,7 @@ metres of a box or wall, takes dQ/da at the action flown and its cosine with the
 observed box or wall point: > 0 where Q has learnt that moving off the box pays, as the actor's climb needs.
 
     python tools/q_probe.py runs/ladder/one-uav-easy__qgrad__300k/final.pt --json results/experiments/q_probe/qgrad.json
-    python tools/q_probe.py runs/rmatd3_cl/last.pt --json results/experiments/q_probe/rmatd3_cl.json
+    python tools/q_probe.py runs/ladder/rmatd3__one-uav-easy__graph-split__1000k/final.pt --rung one-uav-easy --heads 0 1
 """
 
 from __future__ import annotations
@@ -159,7 +159,8 @@ def main() -> None:
             obs, _, done, _ = env.step(action)
     cos, dist, closing = np.array(cos), np.array(dist), np.array(closing)
     closing_in = closing > 0.5  # flying at the box or wall at over 0.5 m/s: braking or turning is what pays
-    report = {"checkpoint": str(args.checkpoint), "heads": args.heads, "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
+    report = {"checkpoint": str(args.checkpoint), "heads": args.heads,
+              "scenario": scenario, "overrides": overrides, "episodes": args.episodes,
               "uav_steps_near": int(cos.size), "mean_cos_away": float(cos.mean()) if cos.size else None,
               "share_away": float((cos > 0).mean()) if cos.size else None,
               "median_grad_norm": float(np.median(norm)) if norm else None,

@@ -281,12 +281,34 @@ def test_reward_terms_discounts_each_flight_from_its_first_step(load_tool):
     assert r["discounted_return"] == pytest.approx(np.mean(by_hand))
 
 
+def test_reward_terms_caps_each_uavs_action_into_a_ball_and_flies_the_uav_count_asked(load_tool):
+    from flightgnn.controllers import greedy
+    from flightgnn.env import BatchedEnv
+
+    tool = load_tool("reward_terms")
+    calls = []
+    capped = tool.Capped(lambda obs: np.array([[[1.0, 1.0, 1.0], [0.3, 0.0, 0.0]]]), 0.8)
+    capped.reset = lambda k: calls.append(k)  # passed through to the wrapped policy's own
+    a = capped({})
+    assert np.linalg.norm(a[0, 0]) == pytest.approx(0.8) and a[0, 0] == pytest.approx(np.full(3, 0.8 / 3 ** 0.5))
+    assert a[0, 1] == pytest.approx([0.3, 0.0, 0.0])  # inside the ball: unchanged
+    capped.reset(4)
+    assert calls == [4]
+    with BatchedEnv("easy", num_envs=1) as env:  # greedy's own actions leave the ball on an open scene's diagonal
+        assert (np.linalg.norm(greedy(env.reset(seed=0)), axis=-1) > 1.0).any()
+    one = tool.reward_breakdown(tool.Capped(greedy, 0.5), "easy", episodes=2, num_envs=2, num_uavs=1)
+    full = tool.reward_breakdown(greedy, "easy", episodes=2, num_envs=2, num_uavs=1)
+    assert one["terms"]["wait"] < full["terms"]["wait"]  # slower: it waits at the target for fewer steps
+
+
 def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch, capsys):
     tool = load_tool("reward_terms")
     monkeypatch.setattr(tool, "reward_breakdown", lambda *a, **k: pytest.fail("flew before checking its input"))
     for argv, msg in ((["greedy", "--episodes", "0"], "--episodes must be >= 1"),
                       (["greedy", "--gamma", "1.5"], "--gamma must be in"),
                       (["greedy", "--scenario", "nowhere"], "--scenario"),
+                      (["greedy", "--num-uavs", "0"], "--num-uavs must be >= 1"),
+                      (["greedy", "--action-cap", "2"], "--action-cap must be in"),
                       (["greedy", str(tmp_path / "missing.pt")], "neither a controller")):
         with pytest.raises(SystemExit) as exit_:
             tool.main(argv)

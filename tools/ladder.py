@@ -78,7 +78,8 @@ options apply to the graph networks only; for RMAPPO the "encoder" variants chan
 preset) and "graph" (the encoder's EC graph actor, feed-forward, in place of their flat MLP + GRU): learners
 whose actor follows a learned Q's action gradient instead of sampled returns' likelihood ratios;
 "graph-noise03" is "graph" with exploration noise 0.3, "graph-split" "graph" with critics that have a head
-of their own for the collision and for the safety term (offpolicy's reward_split).
+of their own for the collision and for the safety term (offpolicy's reward_split), "graph-b128" "graph" with
+128 sequences an update instead of 32 (four times the replay ratio: each stored step is trained ~40 times).
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M). A run
 checkpoints every `--checkpoint-every` steps (250k; the off-policy learners without their replay, which is
 refilled on resuming); one that was stopped (a session's end) goes on with the same command and `--resume`.
@@ -174,6 +175,9 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
     # critics with a head of their own for the collision and for the safety term (offpolicy's reward_split)
     "graph-split": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
                     "reward_split": ("collision", "safety")},
+    # 128 sequences an update instead of 32: each stored step trained ~40 times instead of ~10 (the replay ratio)
+    "graph-b128": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
+                   "batch_size": 128},
 }
 
 

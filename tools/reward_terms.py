@@ -7,6 +7,12 @@ mean comes with its standard error over UAV-flights.
 
     python tools/reward_terms.py reactive greedy results/experiments/rmatd3_easy_graph_4000k/policy_4000k.pt \
         --scenario easy --episodes 200 --json results/experiments/reward_terms/easy_200.json
+    python tools/reward_terms.py results/experiments/rmatd3_one_uav_easy/graph_split_3000k_policy.pt \
+        --scenario easy --num-uavs 1 --action-cap 1 0.8 --json results/experiments/reward_terms/speed_cap.json
+
+`--action-cap C` flies each policy a second time with every UAV's action scaled into the ball |a| <= C: a
+speed limit of 2 C m/s in any direction (the action box's diagonal allows 2 sqrt(3)). It asks whether a
+learner's collisions come from its speed: if they do, the capped flights collide less.
 """
 
 from __future__ import annotations
@@ -39,15 +45,30 @@ def make_policy(name: str):
         raise SystemExit(str(e)) from None
 
 
+class Capped:
+    """`policy` with each UAV's action scaled into the ball |a| <= cap (its reset/bind passed through)."""
+
+    def __init__(self, policy, cap: float):
+        self.policy, self.cap = policy, cap
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        action = np.asarray(self.policy(obs))  # (B, N, 3)
+        norm = np.linalg.norm(action, axis=-1, keepdims=True)
+        return action * np.minimum(1.0, self.cap / np.maximum(norm, 1e-12))
+
+    def __getattr__(self, name: str):
+        return getattr(self.policy, name)
+
+
 def reward_breakdown(policy, scenario: str, episodes: int, seed: int = EVAL_SEED_BASE, gamma: float = 0.99,
-                     num_envs: int = 50) -> dict:
+                     num_envs: int = 50, **env_kwargs) -> dict:
     """Means per UAV-flight over `episodes` seeded episodes: each weighted term's episode sum, the reward,
     the return discounted by `gamma` from the first step (each with its standard error), and the success /
     collision / arrival rates."""
     num_envs = min(num_envs, episodes)
     terms: dict[str, list[np.ndarray]] = {k: [] for k in TERMS}
     returns, discounted, collided, arrived = [], [], [], []
-    with BatchedEnv(scenario, num_envs=num_envs) as env:
+    with BatchedEnv(scenario, num_envs=num_envs, **env_kwargs) as env:
         weights = env.world.reward.weights
         if hasattr(policy, "bind"):
             policy.bind(env)
@@ -102,8 +123,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="first scene seed (default: the evaluation seeds)")
     ap.add_argument("--gamma", type=float, default=0.99, help="discount of the return (the trainers': 0.99)")
+    ap.add_argument("--num-uavs", type=int, default=None, help="UAVs per scene (default: the scenario's)")
+    ap.add_argument("--action-cap", type=float, nargs="+", default=[], metavar="C",
+                    help="also fly each policy with its actions scaled into the ball |a| <= C")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
+    if args.num_uavs is not None and args.num_uavs < 1:
+        ap.error(f"--num-uavs must be >= 1, got {args.num_uavs}")
+    if any(not 0.0 < c <= 3 ** 0.5 for c in args.action_cap):
+        ap.error(f"--action-cap must be in (0, sqrt(3)] (the action box's diagonal), got {args.action_cap}")
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     if not 0.0 < args.gamma <= 1.0:
@@ -113,7 +141,10 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, FileNotFoundError) as e:
         ap.error(f"--scenario: {e}")
     policies = {name: make_policy(name) for name in args.policies}  # every name checked before any flight
-    rows = {name: reward_breakdown(p, args.scenario, args.episodes, args.seed, args.gamma) for name, p in policies.items()}
+    policies.update({f"{name}, |a| <= {c:g}": Capped(p, c) for name, p in list(policies.items()) for c in args.action_cap})
+    env_kwargs = {} if args.num_uavs is None else {"num_uavs": args.num_uavs}
+    rows = {name: reward_breakdown(p, args.scenario, args.episodes, args.seed, args.gamma, **env_kwargs)
+            for name, p in policies.items()}
     print(table(rows))
     if args.json is not None:
         cmd = " ".join(sys.argv[1:] if argv is None else argv)

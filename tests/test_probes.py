@@ -418,3 +418,37 @@ def test_collision_probe_takes_the_nearest_uav_box_or_wall_and_its_closing_rate(
     mask[0, 0, :3] = False  # only the target in view
     kind, clearance, _, _ = probe.nearest_contact(nodes, mask, radius_m=0.1)
     assert kind[0, 0] == -1 and np.isinf(clearance[0, 0])
+
+
+def test_actor_chase_trains_only_the_actor_against_the_frozen_critic(load_tool, tmp_path):
+    from flightgnn import offpolicy as op
+    from flightgnn.checkpoint import load_checkpoint
+    from flightgnn.train import Stage
+
+    tool = load_tool("actor_chase")
+    cfg = op.load_offpolicy_config(
+        "rmatd3", (Stage("easy"),), total_steps=400, num_envs=4, scene_pool=4, pool_refresh=0.1,
+        checkpoint_every_steps=400, scenario_overrides={"num_uavs": 1, "num_obstacles": 2}, warmup_steps=100,
+        threads=1, env_steps_per_update=4, batch_size=4, seq_len=4, burn_in=2, buffer_episodes=8,
+        model={"hidden": 16, "entity_mlp": 16, "graph_actor": True})
+    op.OffPolicyTrainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None).run()
+    before = load_checkpoint(tmp_path / "final.pt")
+    seen = {}
+    real_save = op.OffPolicyTrainer.save
+
+    def save(trainer, name="last.pt"):  # what each scored policy was
+        seen[name] = {k: v.clone() for k, v in trainer.actor.state_dict().items()}
+        seen["critics"] = {k: v.clone() for k, v in trainer.critics.state_dict().items()}
+        return real_save(trainer, name)
+
+    op.OffPolicyTrainer.save = save
+    try:
+        report = tool.chase(tmp_path, updates=4, every=2, fill_steps=120, episodes=1)
+    finally:
+        op.OffPolicyTrainer.save = real_save
+    assert [r["updates"] for r in report["rows"]] == [0, 2, 4]
+    assert all(0.0 <= r["collision_rate"] <= 1.0 and np.isfinite(r["mean_q"]) for r in report["rows"])
+    assert all(torch.equal(seen["chase_0.pt"][k], v) for k, v in before["actor"].items())  # scored as saved
+    assert any(not torch.equal(seen["chase_4.pt"][k], v) for k, v in before["actor"].items())  # the actor moved
+    assert all(torch.equal(seen["critics"][k], v) for k, v in before["critics"].items())  # the critic did not
+    assert not any(p.name.startswith("chase") for p in tmp_path.iterdir())  # nothing written beside the run

@@ -3,6 +3,7 @@ helpers by hand, the SB3 reference's VecEnv wrapper against the environment it w
 on an untrained escape head."""
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -282,23 +283,35 @@ def test_reward_terms_discounts_each_flight_from_its_first_step(load_tool):
 
 
 def test_reward_terms_caps_each_uavs_action_into_a_ball_and_flies_the_uav_count_asked(load_tool):
+    import copy
+
     from flightgnn.controllers import greedy
     from flightgnn.env import BatchedEnv
 
     tool = load_tool("reward_terms")
-    calls = []
-    capped = tool.Capped(lambda obs: np.array([[[1.0, 1.0, 1.0], [0.3, 0.0, 0.0]]]), 0.8)
-    capped.reset = lambda k: calls.append(k)  # passed through to the wrapped policy's own
+
+    class Wrapped:
+        calls: list[int] = []
+
+        def __call__(self, obs):
+            return np.array([[[1.0, 1.0, 1.0], [0.3, 0.0, 0.0]]])
+
+        def reset(self, k):
+            self.calls.append(k)
+
+    capped = tool.Capped(Wrapped(), 0.8)
     a = capped({})
     assert np.linalg.norm(a[0, 0]) == pytest.approx(0.8) and a[0, 0] == pytest.approx(np.full(3, 0.8 / 3 ** 0.5))
     assert a[0, 1] == pytest.approx([0.3, 0.0, 0.0])  # inside the ball: unchanged
-    capped.reset(4)
-    assert calls == [4]
+    capped.reset(4)  # the wrapped policy's own
+    assert Wrapped.calls == [4] and not hasattr(capped, "bind")
+    assert copy.copy(capped).cap == 0.8  # no recursion through __getattr__ on a bare instance
     with BatchedEnv("easy", num_envs=1) as env:  # greedy's own actions leave the ball on an open scene's diagonal
         assert (np.linalg.norm(greedy(env.reset(seed=0)), axis=-1) > 1.0).any()
-    one = tool.reward_breakdown(tool.Capped(greedy, 0.5), "easy", episodes=2, num_envs=2, num_uavs=1)
+    slow = tool.reward_breakdown(tool.Capped(greedy, 0.5), "easy", episodes=2, num_envs=2, num_uavs=1)
     full = tool.reward_breakdown(greedy, "easy", episodes=2, num_envs=2, num_uavs=1)
-    assert one["terms"]["wait"] < full["terms"]["wait"]  # slower: it waits at the target for fewer steps
+    assert slow["uav_flights"] == full["uav_flights"] == 2 and slow["env_overrides"] == {"num_uavs": 1}
+    assert slow["terms"]["wait"] < full["terms"]["wait"]  # slower: it waits at the target for fewer steps
 
 
 def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch, capsys):
@@ -420,7 +433,7 @@ def test_collision_probe_takes_the_nearest_uav_box_or_wall_and_its_closing_rate(
     assert kind[0, 0] == -1 and np.isinf(clearance[0, 0])
 
 
-def test_actor_chase_trains_only_the_actor_against_the_frozen_critic(load_tool, tmp_path):
+def test_actor_chase_trains_only_the_actor_against_the_frozen_critic(load_tool, tmp_path, monkeypatch):
     from flightgnn import offpolicy as op
     from flightgnn.checkpoint import load_checkpoint
     from flightgnn.train import Stage
@@ -441,14 +454,32 @@ def test_actor_chase_trains_only_the_actor_against_the_frozen_critic(load_tool, 
         seen["critics"] = {k: v.clone() for k, v in trainer.critics.state_dict().items()}
         return real_save(trainer, name)
 
-    op.OffPolicyTrainer.save = save
-    try:
-        report = tool.chase(tmp_path, updates=4, every=2, fill_steps=120, episodes=1)
-    finally:
-        op.OffPolicyTrainer.save = real_save
-    assert [r["updates"] for r in report["rows"]] == [0, 2, 4]
+    flown = []  # which checkpoint each row's flights were flown with
+
+    def load_policy(path):
+        flown.append(Path(path).name)
+        return real_load(path)
+
+    real_load = tool.load_policy
+    monkeypatch.setattr(op.OffPolicyTrainer, "save", save)
+    monkeypatch.setattr(tool, "load_policy", load_policy)
+    report = tool.chase(tmp_path, updates=4, every=2, fill_steps=120, episodes=1)
+    assert [r["updates"] for r in report["rows"]] == [0, 2, 4] and flown == ["chase_0.pt", "chase_2.pt", "chase_4.pt"]
+    assert report["step"] == before["step"]  # the run's own step, not counting the refill
     assert all(0.0 <= r["collision_rate"] <= 1.0 and np.isfinite(r["mean_q"]) for r in report["rows"])
     assert all(torch.equal(seen["chase_0.pt"][k], v) for k, v in before["actor"].items())  # scored as saved
     assert any(not torch.equal(seen["chase_4.pt"][k], v) for k, v in before["actor"].items())  # the actor moved
     assert all(torch.equal(seen["critics"][k], v) for k, v in before["critics"].items())  # the critic did not
     assert not any(p.name.startswith("chase") for p in tmp_path.iterdir())  # nothing written beside the run
+
+
+def test_actor_chase_refuses_bad_input_before_flying(load_tool, tmp_path, capsys):
+    tool = load_tool("actor_chase")
+    (tmp_path / "config.json").write_text(json.dumps({"num_envs": 32, "hp": {"buffer_episodes": 800}}))
+    (tmp_path / "final.pt").write_bytes(b"")
+    for argv, msg in (([str(tmp_path), "--updates", "0"], "--updates must be >= 1"),
+                      ([str(tmp_path / "nowhere")], "needs config.json and final.pt"),
+                      ([str(tmp_path), "--fill-steps", "500000"], "more than this run's replay keeps (192000")):
+        with pytest.raises(SystemExit):
+            tool.main(argv)
+        assert msg in capsys.readouterr().err, argv

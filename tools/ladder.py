@@ -166,18 +166,17 @@ VARIANTS = {
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")
+# the encoder variant's network as a deterministic actor (the off-policy learners' exploration noise is theirs)
+GRAPH_ACTOR = {k: v for k, v in ENCODER.items() if k != "log_std_init"} | {"graph_actor": True}
 OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the EC graph actor in place of theirs
     "paper": {},
-    "graph": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True}},
+    "graph": {"model": GRAPH_ACTOR},
     # exploration noise 0.3 instead of 0.1: more action variety near the boxes for the critic's dQ/da to learn from
-    "graph-noise03": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
-                      "explore_noise": 0.3},
+    "graph-noise03": {"model": GRAPH_ACTOR, "explore_noise": 0.3},
     # critics with a head of their own for the collision and for the safety term (offpolicy's reward_split)
-    "graph-split": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
-                    "reward_split": ("collision", "safety")},
+    "graph-split": {"model": GRAPH_ACTOR, "reward_split": ("collision", "safety")},
     # 128 sequences an update instead of 32: each stored step trained ~40 times instead of ~10 (the replay ratio)
-    "graph-b128": {"model": {"hidden": 64, "heads": 4, "entity_mlp": 64, "head_ego": True, "graph_actor": True},
-                   "batch_size": 128},
+    "graph-b128": {"model": GRAPH_ACTOR, "batch_size": 128},
 }
 
 

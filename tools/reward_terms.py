@@ -56,7 +56,9 @@ class Capped:
         norm = np.linalg.norm(action, axis=-1, keepdims=True)
         return action * np.minimum(1.0, self.cap / np.maximum(norm, 1e-12))
 
-    def __getattr__(self, name: str):
+    def __getattr__(self, name: str):  # only for what the instance lacks: the wrapped policy's reset, bind
+        if name == "policy" or name.startswith("__"):
+            raise AttributeError(name)
         return getattr(self.policy, name)
 
 
@@ -102,7 +104,7 @@ def reward_breakdown(policy, scenario: str, episodes: int, seed: int = EVAL_SEED
             "reward": float(ret.mean()), "reward_sem": sem(ret),
             "discounted_return": float(disc.mean()), "discounted_return_sem": sem(disc),
             "success_rate": float((got & ~hit).mean()), "collision_rate": float(hit.mean()),
-            "arrival_rate": float(got.mean())}
+            "arrival_rate": float(got.mean()), "uav_flights": int(hit.size), "env_overrides": env_kwargs}
 
 
 def table(rows: dict[str, dict]) -> str:
@@ -141,7 +143,8 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, FileNotFoundError) as e:
         ap.error(f"--scenario: {e}")
     policies = {name: make_policy(name) for name in args.policies}  # every name checked before any flight
-    policies.update({f"{name}, |a| <= {c:g}": Capped(p, c) for name, p in list(policies.items()) for c in args.action_cap})
+    policies.update({f"{name}, a capped at {c:g}": Capped(p, c) for name, p in list(policies.items())
+                     for c in sorted(set(args.action_cap), reverse=True)})
     env_kwargs = {} if args.num_uavs is None else {"num_uavs": args.num_uavs}
     rows = {name: reward_breakdown(p, args.scenario, args.episodes, args.seed, args.gamma, **env_kwargs)
             for name, p in policies.items()}

@@ -314,6 +314,21 @@ def test_reward_terms_caps_each_uavs_action_into_a_ball_and_flies_the_uav_count_
     assert slow["terms"]["wait"] < full["terms"]["wait"]  # slower: it waits at the target for fewer steps
 
 
+def test_reward_terms_near_cap_slows_only_the_uavs_close_to_something(load_tool):
+    from flightgnn.observation import F_NODE, NODE_TYPES
+
+    tool = load_tool("reward_terms")
+    nodes, mask = np.zeros((1, 3, 2, F_NODE)), np.zeros((1, 3, 2), bool)
+    nodes[0, 0, 0, NODE_TYPES.index("box")], nodes[0, 0, 0, 13], mask[0, 0, 0] = 1, 0.35, True  # 0.25 m clear
+    nodes[0, 1, 1, NODE_TYPES.index("uav")], nodes[0, 1, 1, 13], mask[0, 1, 1] = 1, 0.45, True  # 0.25 m clear
+    nodes[0, 2, 0, NODE_TYPES.index("box")], nodes[0, 2, 0, 13] = 1, 0.15  # masked off: nothing in view
+    capped = tool.Capped(lambda obs: np.ones((1, 3, 3)), 0.5, near_m=0.3)
+    norms = np.linalg.norm(capped({"nodes": nodes, "mask": mask}), axis=-1)[0]
+    assert norms == pytest.approx([0.5, 0.5, 3 ** 0.5])
+    capped.near_m = 0.2  # both clear by 0.25 m: neither is slowed
+    assert np.linalg.norm(capped({"nodes": nodes, "mask": mask}), axis=-1)[0] == pytest.approx([3 ** 0.5] * 3)
+
+
 def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monkeypatch, capsys):
     tool = load_tool("reward_terms")
     monkeypatch.setattr(tool, "reward_breakdown", lambda *a, **k: pytest.fail("flew before checking its input"))
@@ -322,6 +337,7 @@ def test_reward_terms_refuses_bad_input_before_flying(load_tool, tmp_path, monke
                       (["greedy", "--scenario", "nowhere"], "--scenario"),
                       (["greedy", "--num-uavs", "0"], "--num-uavs must be >= 1"),
                       (["greedy", "--action-cap", "2"], "--action-cap must be in"),
+                      (["greedy", "--near", "0.5"], "--near needs an --action-cap"),
                       (["greedy", str(tmp_path / "missing.pt")], "neither a controller")):
         with pytest.raises(SystemExit) as exit_:
             tool.main(argv)

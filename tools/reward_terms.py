@@ -12,7 +12,9 @@ mean comes with its standard error over UAV-flights.
 
 `--action-cap C` flies each policy a second time with every UAV's action scaled into the ball |a| <= C: a
 speed limit of 2 C m/s in any direction (the action box's diagonal allows 2 sqrt(3)). It asks whether a
-learner's collisions come from its speed: if they do, the capped flights collide less.
+learner's collisions come from its speed: if they do, the capped flights collide less. With `--near M` the cap
+holds only for a UAV whose nearest observed box, wall or UAV is closer than M metres (surface to surface):
+fast where free, slow near things, which asks how much of the reward a policy could keep while colliding less.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from flightgnn.checkpoint import CheckpointError
-from flightgnn.config import ConfigError, load_scenario
+from flightgnn.config import ConfigError, load_scenario, load_world
 from flightgnn.controllers import CONTROLLERS, get_controller
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
@@ -46,15 +48,24 @@ def make_policy(name: str):
 
 
 class Capped:
-    """`policy` with each UAV's action scaled into the ball |a| <= cap (its reset/bind passed through)."""
+    """`policy` with each UAV's action scaled into the ball |a| <= cap — everywhere, or with `near_m` only for
+    UAVs whose nearest observed box, wall or UAV is closer than that (surface to surface); reset/bind passed
+    through."""
 
-    def __init__(self, policy, cap: float):
-        self.policy, self.cap = policy, cap
+    def __init__(self, policy, cap: float, near_m: float | None = None):
+        self.policy, self.cap, self.near_m = policy, cap, near_m
+        self.radius_m = load_world().uav.radius_m
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         action = np.asarray(self.policy(obs))  # (B, N, 3)
         norm = np.linalg.norm(action, axis=-1, keepdims=True)
-        return action * np.minimum(1.0, self.cap / np.maximum(norm, 1e-12))
+        capped = action * np.minimum(1.0, self.cap / np.maximum(norm, 1e-12))
+        if self.near_m is None:
+            return capped
+        nodes, mask = obs["nodes"], obs["mask"]  # nodes[..., :3] one-hot uav/box/wall, 13 the distance
+        solid = (nodes[..., :3].sum(-1) > 0.5) & mask  # a box's or wall's nearest point, another UAV's centre
+        clearance = np.where(solid, nodes[..., 13] - self.radius_m * (1.0 + nodes[..., 0]), np.inf).min(-1)
+        return np.where((clearance < self.near_m)[..., None], capped, action)
 
     def __getattr__(self, name: str):  # only for what the instance lacks: the wrapped policy's reset, bind
         if name == "policy" or name.startswith("__"):
@@ -128,12 +139,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--num-uavs", type=int, default=None, help="UAVs per scene (default: the scenario's)")
     ap.add_argument("--action-cap", type=float, nargs="+", default=[], metavar="C",
                     help="also fly each policy with its actions scaled into the ball |a| <= C")
+    ap.add_argument("--near", type=float, default=None, metavar="M",
+                    help="the cap only within M metres of the nearest observed box, wall or UAV")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     if args.num_uavs is not None and args.num_uavs < 1:
         ap.error(f"--num-uavs must be >= 1, got {args.num_uavs}")
     if any(not 0.0 < c <= 3 ** 0.5 for c in args.action_cap):
         ap.error(f"--action-cap must be in (0, sqrt(3)] (the action box's diagonal), got {args.action_cap}")
+    if args.near is not None and (args.near <= 0 or not args.action_cap):
+        ap.error(f"--near needs an --action-cap and a distance > 0, got {args.near}")
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     if not 0.0 < args.gamma <= 1.0:
@@ -143,7 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, FileNotFoundError) as e:
         ap.error(f"--scenario: {e}")
     policies = {name: make_policy(name) for name in args.policies}  # every name checked before any flight
-    policies.update({f"{name}, a capped at {c:g}": Capped(p, c) for name, p in list(policies.items())
+    where = "" if args.near is None else f" within {args.near:g} m"
+    policies.update({f"{name}, a capped at {c:g}{where}": Capped(p, c, args.near) for name, p in list(policies.items())
                      for c in sorted(set(args.action_cap), reverse=True)})
     env_kwargs = {} if args.num_uavs is None else {"num_uavs": args.num_uavs}
     rows = {name: reward_breakdown(p, args.scenario, args.episodes, args.seed, args.gamma, **env_kwargs)

@@ -319,9 +319,9 @@ def test_reward_terms_near_cap_slows_only_the_uavs_close_to_something(load_tool)
 
     tool = load_tool("reward_terms")
     nodes, mask = np.zeros((1, 3, 2, F_NODE)), np.zeros((1, 3, 2), bool)
-    nodes[0, 0, 0, NODE_TYPES.index("box")], nodes[0, 0, 0, 13], mask[0, 0, 0] = 1, 0.35, True  # 0.25 m clear
-    nodes[0, 1, 1, NODE_TYPES.index("uav")], nodes[0, 1, 1, 13], mask[0, 1, 1] = 1, 0.45, True  # 0.25 m clear
-    nodes[0, 2, 0, NODE_TYPES.index("box")], nodes[0, 2, 0, 13] = 1, 0.15  # masked off: nothing in view
+    for b, k, kind, d, seen in ((0, 0, "box", 0.35, True), (1, 1, "uav", 0.45, True), (2, 0, "box", 0.15, False)):
+        nodes[0, b, k, NODE_TYPES.index(kind)], nodes[0, b, k, 4:7], nodes[0, b, k, 13] = 1, (d, 0, 0), d
+        mask[0, b, k] = seen  # 0.25 m clear of the box and of the UAV (two radii); the third masked off
     capped = tool.Capped(lambda obs: np.ones((1, 3, 3)), 0.5, near_m=0.3)
     norms = np.linalg.norm(capped({"nodes": nodes, "mask": mask}), axis=-1)[0]
     assert norms == pytest.approx([0.5, 0.5, 3 ** 0.5])

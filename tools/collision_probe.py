@@ -28,6 +28,7 @@ import numpy as np
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import write_json
+from flightgnn.reactive import obstacle_points
 
 KINDS = ("uav", "box", "wall")  # the observation's node types that can be hit
 HEAD_ON_M_S = 0.5  # closing faster than this on the nearest point: braking or turning was what it needed
@@ -38,9 +39,8 @@ def nearest_contact(nodes: np.ndarray, mask: np.ndarray, radius_m: float) -> tup
     """The observed UAV, box or wall of least clearance for each UAV: (kind (B, N) index into KINDS, -1 where
     none is in view; clearance (B, N), inf there; unit vector away from it (B, N, 3); closing rate
     -d|p_j - p_i|/dt (B, N)). nodes[..., :3] one-hot uav/box/wall, 4:7 p_j - p_i, 7:10 v_j - v_i, 13 the
-    distance: to a box's or wall's nearest point (contact at one radius), to another UAV's centre (at two)."""
-    solid = (nodes[..., :3].sum(-1) > 0.5) & mask
-    clearance = np.where(solid, nodes[..., 13] - radius_m * (1.0 + nodes[..., 0]), np.inf)
+    offset: to a box's or wall's nearest point (contact at one radius), to another UAV's centre (at two)."""
+    clearance = obstacle_points({"nodes": nodes, "mask": mask}, radius_m)[1]  # (B, N, K), inf off the solids
     j = clearance.argmin(-1)[..., None]
     at = np.take_along_axis(nodes, j[..., None], axis=-2)[..., 0, :]  # (B, N, F_NODE)
     unit = at[..., 4:7] / (np.linalg.norm(at[..., 4:7], axis=-1, keepdims=True) + 1e-9)

@@ -32,6 +32,7 @@ from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import write_json
 from flightgnn.policy import load_policy
+from flightgnn.reactive import obstacle_points
 from flightgnn.reward import TERMS
 
 
@@ -62,9 +63,7 @@ class Capped:
         capped = action * np.minimum(1.0, self.cap / np.maximum(norm, 1e-12))
         if self.near_m is None:
             return capped
-        nodes, mask = obs["nodes"], obs["mask"]  # nodes[..., :3] one-hot uav/box/wall, 13 the distance
-        solid = (nodes[..., :3].sum(-1) > 0.5) & mask  # a box's or wall's nearest point, another UAV's centre
-        clearance = np.where(solid, nodes[..., 13] - self.radius_m * (1.0 + nodes[..., 0]), np.inf).min(-1)
+        clearance = obstacle_points(obs, self.radius_m)[1].min(-1)  # (B, N), inf with nothing solid in view
         return np.where((clearance < self.near_m)[..., None], capped, action)
 
     def __getattr__(self, name: str):  # only for what the instance lacks: the wrapped policy's reset, bind

@@ -21,6 +21,11 @@ on its own n-step target y^g with the same target action, and the actor climbs t
 is the reward's; `twin_min` takes every group from the critic with the smaller total. Why: the collision
 term is -100 on rare steps and the safety term lives within 0.4 m of a box; in one head their TD errors
 sit under those of the dense movement, orientation and wait terms.
+Event replay (`event_share`, off by default): that share of each batch is drawn from the windows whose
+trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those steps are ~1 %
+of the replay, so both the critic's fit and the actor's climb are averaged almost entirely over states far
+from any box; drawing them more often is prioritised replay (Schaul et al. 2016) by event instead of by
+TD error, without importance weights (the targets are unchanged, only where the networks fit moves).
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
 The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state
@@ -110,6 +115,7 @@ class OffPolicyHyper:
     critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, own observation, joint action)
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
     reward_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) with a Q head each; the rest one more
+    event_share: float = 0.0  # share of each batch drawn from windows with a collision event (0: uniform replay)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "reward_split", tuple(self.reward_split))  # a list from TOML or config.json
@@ -152,6 +158,8 @@ class OffPolicyConfig:
             raise ConfigError(f"n_step must be >= 1, got {hp.n_step}")
         if hp.env_steps_per_update < 1:
             raise ConfigError(f"env_steps_per_update must be >= 1, got {hp.env_steps_per_update}")
+        if not 0.0 <= hp.event_share < 1.0:
+            raise ConfigError(f"event_share must be in [0, 1), got {hp.event_share}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -440,7 +448,8 @@ class OffPolicyTrainer:
             rewards = reward_fn.grouped(rewards, info.reward_terms, self.world.reward, self.cfg.hp.reward_split)
         reset_obs = flatten_observation(obs)
         next_obs = flatten_observation(info.final_observation) if dones.any() else reset_obs
-        self.replay.add(actions, rewards.astype(np.float32), next_obs, dones, reset_obs if dones.any() else None)
+        self.replay.add(actions, rewards.astype(np.float32), next_obs, dones, reset_obs if dones.any() else None,
+                        events=info.collision_events.any(axis=1))
         self.obs = reset_obs
         keep = torch.from_numpy(~dones).float()[:, None, None]
         self.actor_h = self.actor_h * keep
@@ -456,7 +465,7 @@ class OffPolicyTrainer:
         """One critic update on `batch_size` sampled windows, plus an actor and target update every
         `policy_delay` critic updates. Returns diagnostics."""
         hp = self.cfg.hp
-        batch = self.replay.sample(hp.batch_size, hp.seq_len, hp.burn_in).to_torch()
+        batch = self.replay.sample(hp.batch_size, hp.seq_len, hp.burn_in, hp.event_share).to_torch()
         obs, act, rew, starts = batch["obs"], batch["actions"], batch["rewards"], batch["starts"]
         b0, w = hp.burn_in, hp.burn_in + hp.seq_len  # obs (W+1, B, N, F), act (W, B, N, 3), rew (W, B, N[, G])
         with torch.no_grad():

@@ -8,6 +8,7 @@ so a sample must carry every UAV's observation and action of the same instant):
                                          the final observation, never the auto-reset one
     actions  (C, T, N, 3)      float32  the executed (clipped) acceleration ratios
     rewards  (C, T, N)         float32  (C, T, N, G) with reward_groups = G: one reward per critic head
+    events   (C, T)            bool     a collision event of any UAV of the scene in step t
     length   (C,)              int      steps recorded so far in the row (in-progress rows are sampled too)
 
 Rows are reused oldest first (a ring over episodes); a row still being written is never overwritten.
@@ -17,7 +18,9 @@ which halves the largest array; actions and rewards stay float32.
 `sample` draws windows that never cross an episode boundary: a window is `burn_in + seq_len` steps of
 one row, its training part [s, s + seq_len) uniform over all such positions in the buffer (so every
 recorded step is equally likely to be trained on), and its burn-in part the `burn_in` steps before s.
-Where s < burn_in the burn-in reaches back before the episode's start: those steps are padding
+With `event_share` > 0 that share of the windows is drawn instead uniform over the positions whose
+training part holds a collision event (prioritised replay for the rare steps where avoidance is decided;
+uniform when the buffer holds none). Where s < burn_in the burn-in reaches back before the episode's start: those steps are padding
 (`valid` False) and `starts` marks the episode's first step, where the recurrent state is reset to zero.
 """
 
@@ -74,6 +77,7 @@ class SequenceReplay:
         self.actions = np.zeros((capacity, max_len, num_uavs, action_dim), np.float32)
         self.reward_shape = (num_uavs, reward_groups) if reward_groups else (num_uavs,)  # (N, G): per reward group
         self.rewards = np.zeros((capacity, max_len) + self.reward_shape, np.float32)
+        self.events = np.zeros((capacity, max_len), bool)
         self.length = np.zeros(capacity, np.int64)
         self.used = np.zeros(capacity, bool)  # the row holds (part of) an episode
         self.active = np.full(num_slots, -1, np.int64)  # row being written by each slot, -1 none
@@ -107,14 +111,17 @@ class SequenceReplay:
             self.obs[row, 0] = obs[k]
 
     def add(self, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,
-            reset_obs: np.ndarray | None = None) -> None:
+            reset_obs: np.ndarray | None = None, events: np.ndarray | None = None) -> None:
         """Record one step of every slot: actions (S, N, 3), rewards (S, N) (or (S, N, G)), next_obs (S, N, F) —
         the final observation for slots whose episode ended (dones (S,)) — and, for those, reset_obs (S, N, F) (the
-        first observation of the next episode; rows of the other slots are ignored)."""
+        first observation of the next episode; rows of the other slots are ignored); events (S,) whether a UAV of
+        the slot had a collision event in the step (default none)."""
         s, n = self.num_slots, self.num_uavs
         self._check(actions, (s, n, self.action_dim), "actions")
         self._check(rewards, (s,) + self.reward_shape, "rewards")
         self._check(next_obs, (s, n, self.obs_dim), "next_obs")
+        if events is not None:
+            self._check(events, (s,), "events")
         rows = self.active
         if (rows < 0).any():
             raise RuntimeError("call begin() before add()")
@@ -124,6 +131,7 @@ class SequenceReplay:
         self.actions[rows, t] = actions
         self.rewards[rows, t] = rewards
         self.obs[rows, t + 1] = next_obs
+        self.events[rows, t] = False if events is None else np.asarray(events, bool)
         self.length[rows] = t + 1
         done_slots = np.flatnonzero(np.asarray(dones, bool))
         if len(done_slots):
@@ -146,18 +154,37 @@ class SequenceReplay:
     def num_windows(self, seq_len: int) -> int:
         return int(np.maximum(self.length[self.used] - seq_len + 1, 0).sum())
 
-    def sample(self, batch: int, seq_len: int, burn_in: int = 0) -> SequenceBatch:
-        """`batch` windows (see the module docstring); training starts uniform over all valid positions."""
+    def event_starts(self, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, starts) of every window position whose `seq_len` training steps hold a collision event."""
+        c = np.zeros((self.capacity, self.max_len + 1), np.int64)
+        np.cumsum(self.events, axis=1, out=c[:, 1:])
+        s = np.arange(self.max_len - seq_len + 1)
+        hit = c[:, s + seq_len] > c[:, s]  # (C, T - L + 1): events in [s, s + L)
+        hit &= self.used[:, None] & (s[None, :] <= self.length[:, None] - seq_len)
+        return np.nonzero(hit)
+
+    def sample(self, batch: int, seq_len: int, burn_in: int = 0, event_share: float = 0.0) -> SequenceBatch:
+        """`batch` windows (see the module docstring); training starts uniform over all valid positions, or
+        for `event_share` of them over the positions whose training steps hold a collision event."""
         if seq_len < 1 or burn_in < 0:
             raise ValueError(f"seq_len must be >= 1 and burn_in >= 0, got {seq_len}, {burn_in}")
+        if not 0.0 <= event_share < 1.0:
+            raise ValueError(f"event_share must be in [0, 1), got {event_share}")
         starts_per_row = np.where(self.used, np.maximum(self.length - seq_len + 1, 0), 0)
         total = int(starts_per_row.sum())
         if total == 0:
             raise ValueError(f"no episode in the replay has {seq_len} recorded steps yet")
-        flat = self.rng.integers(total, size=batch)  # uniform over (row, start) pairs
+        n_event = int(round(event_share * batch))
+        ev_rows, ev_starts = self.event_starts(seq_len) if n_event else (np.empty(0, np.int64),) * 2
+        if len(ev_rows) == 0:
+            n_event = 0
+        flat = self.rng.integers(total, size=batch - n_event)  # uniform over (row, start) pairs
         cum = np.cumsum(starts_per_row)
         rows = np.searchsorted(cum, flat, side="right")
         s = flat - (cum[rows] - starts_per_row[rows])  # training start within the row
+        if n_event:
+            pick = self.rng.integers(len(ev_rows), size=n_event)
+            rows, s = np.r_[rows, ev_rows[pick]], np.r_[s, ev_starts[pick]]
         first_t = s - burn_in
         w = burn_in + seq_len
         t_obs = first_t[None, :] + np.arange(w + 1)[:, None]  # (W + 1, B) episode step of each index
@@ -188,6 +215,7 @@ class SequenceReplay:
             "obs": torch.from_numpy(self.obs[rows, : top + 1]),  # fancy indexing copies already
             "actions": torch.from_numpy(self.actions[rows, :top]),
             "rewards": torch.from_numpy(self.rewards[rows, :top]),
+            "events": torch.from_numpy(self.events[rows, :top]),
             "active": self.active.tolist(),
             "next_row": int(self._next_row),
             "rng": self.rng.bit_generator.state,
@@ -206,6 +234,9 @@ class SequenceReplay:
         self.obs[rows, : top + 1] = state["obs"].numpy()
         self.actions[rows, :top] = state["actions"].numpy()
         self.rewards[rows, :top] = state["rewards"].numpy()
+        self.events[:] = False
+        if "events" in state:  # replays saved before events were recorded hold none
+            self.events[rows, :top] = state["events"].numpy()
         self.active[:] = state["active"]
         self._next_row = int(state["next_row"])
         self.rng.bit_generator.state = state["rng"]

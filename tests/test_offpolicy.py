@@ -400,3 +400,27 @@ def test_reward_split_critics_learn_each_group_and_their_sum_is_the_reward(tmp_p
     row = t.run()
     t.close()
     assert row["update"] > 0 and np.isfinite(row["critic_loss"]) and t.critics[0].heads == 2
+
+
+def test_event_replay_records_the_collision_steps_and_trains(tmp_path):
+    """The trainer marks each replay step where a UAV of the scene had a collision event (exactly the steps
+    whose collision reward is -100 per event); event_share draws batches over them, and a bad share is refused."""
+    from flightgnn.config import ConfigError, load_world
+
+    with pytest.raises(ConfigError, match="event_share"):
+        _cfg(event_share=1.0)
+    cfg = _cfg(event_share=0.25, reward_split=["collision"])
+    t = _trainer(cfg, tmp_path)
+    t._open_env()
+    t.replay.begin(t.obs)
+    for _ in range(120):  # warm-up flights: uniform random actions, which hit the walls and boxes
+        t.env_step()
+    rows = np.flatnonzero(t.replay.used)
+    collided = (t.replay.rewards[rows, :120, :, 0] / load_world().reward.weights.collision < 0).any(-1)
+    assert collided.any()
+    np.testing.assert_array_equal(t.replay.events[rows, :120], collided)
+    t.close()
+    t = _trainer(cfg, tmp_path / "run")
+    row = t.run()
+    t.close()
+    assert row["update"] > 0 and np.isfinite(row["critic_loss"])

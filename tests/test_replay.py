@@ -133,3 +133,54 @@ def test_reward_groups_are_stored_sampled_saved_and_checked(tmp_path):
     np.testing.assert_array_equal(a.rewards, b.rewards)
     ungrouped = SequenceReplay(capacity=6, max_len=5, num_slots=2, num_uavs=N, obs_dim=F)
     assert "does not fit" in load_replay(path, ungrouped, step=7)
+
+
+def _fill_with_events(replay: SequenceReplay, length: int, event_steps: dict[tuple[int, int], list[int]],
+                      episodes: int) -> None:
+    """Full episodes on every slot; event_steps[(episode, slot)] lists the steps with a collision event."""
+    slots = replay.num_slots
+    replay.begin(_obs(0, 0, slots))
+    for ep in range(episodes):
+        for t in range(length):
+            done = np.full(slots, t == length - 1)
+            events = np.array([t in event_steps.get((ep, k), []) for k in range(slots)])
+            replay.add(np.zeros((slots, N, 3), np.float32), np.zeros((slots, N), np.float32), _obs(ep, t + 1, slots),
+                       done, _obs(ep + 1, 0, slots) if done.any() else None, events=events)
+
+
+def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_path):
+    """With event_share 0.5 half the windows hold an event in their trained steps, drawn over every position
+    that does; the rest stay uniform. The events are saved and restored with the buffer."""
+    replay = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
+    _fill_with_events(replay, length=20, event_steps={(0, 1): [12], (1, 0): [3]}, episodes=2)
+    rows, starts = replay.event_starts(seq_len=4)
+    held = {(int(replay.obs[r, 0, 0, 0]), int(replay.obs[r, 0, 0, 2]), int(s)) for r, s in zip(rows, starts)}
+    assert held == {(0, 1, s) for s in range(9, 13)} | {(1, 0, s) for s in range(0, 4)}
+
+    def event_windows(batch):
+        trained = batch.obs[batch.burn_in:-1, :, 0, 1]  # the episode step each trained action was taken at
+        ep, slot = batch.obs[-1, :, 0, 0], batch.obs[-1, :, 0, 2]
+        return np.array([any(t in {(0, 1): [12], (1, 0): [3]}.get((int(e), int(k)), []) for t in trained[:, b])
+                         for b, (e, k) in enumerate(zip(ep, slot))])
+
+    uniform = replay.sample(4000, seq_len=4, burn_in=2)
+    shared = replay.sample(4000, seq_len=4, burn_in=2, event_share=0.5)
+    base = event_windows(uniform).mean()  # 8 event windows of 2 x 2 x 17 positions: ~0.12
+    assert abs(base - 8 / 68) < 0.03
+    assert abs(event_windows(shared).mean() - (0.5 + 0.5 * 8 / 68)) < 0.03
+    assert set(shared.first_t[-2000:] + 2) == set(range(0, 4)) | set(range(9, 13))  # every event position drawn
+    path = save_replay(tmp_path / "r.pt", replay, step=1)
+    other = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F)
+    assert load_replay(path, other, step=1) is None
+    np.testing.assert_array_equal(other.events, replay.events)
+    with pytest.raises(ValueError, match="event_share"):
+        replay.sample(4, seq_len=4, event_share=1.0)
+    with pytest.raises(ValueError, match="events must have shape"):
+        replay.add(np.zeros((2, N, 3)), np.zeros((2, N)), np.zeros((2, N, F)), np.zeros(2, bool), events=np.zeros(3))
+
+
+def test_event_share_without_any_event_is_uniform():
+    replay = SequenceReplay(capacity=8, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
+    _fill_with_events(replay, length=10, event_steps={}, episodes=2)
+    batch = replay.sample(64, seq_len=4, event_share=0.5)
+    assert batch.obs.shape[1] == 64 and len(replay.event_starts(4)[0]) == 0

@@ -22,10 +22,13 @@ is the reward's; `twin_min` takes every group from the critic with the smaller t
 term is -100 on rare steps and the safety term lives within 0.4 m of a box; in one head their TD errors
 sit under those of the dense movement, orientation and wait terms.
 Event replay (`event_share`, off by default): that share of each batch is drawn from the windows whose
-trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those steps are ~1 %
-of the replay, so both the critic's fit and the actor's climb are averaged almost entirely over states far
+trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those windows are a
+few per cent of the replay once a learner avoids most boxes, so both the critic's fit and the actor's climb are averaged almost entirely over states far
 from any box; drawing them more often is prioritised replay (Schaul et al. 2016) by event instead of by
-TD error, without importance weights (the targets are unchanged, only where the networks fit moves).
+TD error. With `event_weights` the critics' squared errors carry each window's importance weight, so that
+in expectation they fit the uniform replay (PER's correction) while the rare windows' variance falls; the
+actor climbs Q on the drawn states unweighted. Without them (`event_weights = false`) the critics fit the
+drawn mixture, which on one UAV made them pessimistic (README).
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
 The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state
@@ -116,6 +119,7 @@ class OffPolicyHyper:
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
     reward_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) with a Q head each; the rest one more
     event_share: float = 0.0  # share of each batch drawn from windows with a collision event (0: uniform replay)
+    event_weights: bool = True  # weight the critics' loss by the draw's importance weights (PER's correction)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "reward_split", tuple(self.reward_split))  # a list from TOML or config.json
@@ -467,6 +471,7 @@ class OffPolicyTrainer:
         hp = self.cfg.hp
         batch = self.replay.sample(hp.batch_size, hp.seq_len, hp.burn_in, hp.event_share).to_torch()
         obs, act, rew, starts = batch["obs"], batch["actions"], batch["rewards"], batch["starts"]
+        weight = batch["weights"][:, None] if hp.event_weights else torch.ones(1)  # (B, 1): per window
         b0, w = hp.burn_in, hp.burn_in + hp.seq_len  # obs (W+1, B, N, F), act (W, B, N, 3), rew (W, B, N[, G])
         with torch.no_grad():
             mu_next = unroll_actor(self.actor_target, obs, starts)[b0 + 1:]  # a' at o_{t+1}: (L, B, N, 3)
@@ -479,7 +484,7 @@ class OffPolicyTrainer:
         hs = [critic.unroll(obs[:w], starts[:w], burn_in=b0)[b0:] for critic in self.critics]  # (L, B, N, d)
         qs = [critic.value(obs[b0:w], h, joint_of(act[b0:])) for critic, h in zip(self.critics, hs)]  # as y, each
         # the groups' squared errors add up (on the scale of an unsplit critic's loss)
-        critic_loss = sum((q - y).pow(2).sum(-1).mean() if self.groups else (q - y).pow(2).mean() for q in qs)
+        critic_loss = sum(((q - y).pow(2).sum(-1) if self.groups else (q - y).pow(2)).mul(weight).mean() for q in qs)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         nn.utils.clip_grad_norm_(self.critics.parameters(), hp.max_grad_norm)

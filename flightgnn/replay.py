@@ -20,7 +20,8 @@ one row, its training part [s, s + seq_len) uniform over all such positions in t
 recorded step is equally likely to be trained on), and its burn-in part the `burn_in` steps before s.
 With `event_share` > 0 that share of the windows is drawn instead uniform over the positions whose
 training part holds a collision event (prioritised replay for the rare steps where avoidance is decided;
-uniform when the buffer holds none). Where s < burn_in the burn-in reaches back before the episode's start: those steps are padding
+uniform when the buffer holds none); each window then carries its importance weight, uniform's probability
+of drawing it over the mixture's, divided by the largest (1 for every window of a uniform draw). Where s < burn_in the burn-in reaches back before the episode's start: those steps are padding
 (`valid` False) and `starts` marks the episode's first step, where the recurrent state is reset to zero.
 """
 
@@ -42,7 +43,8 @@ class SequenceBatch:
     obs (W + 1, B, N, F) float32 — obs[t + 1] is the observation after step t; actions (W, B, N, 3);
     rewards (W, B, N) or (W, B, N, G); valid (W + 1, B) bool (False on padding before an episode's start);
     starts (W + 1, B) bool (the episode's first step: reset the recurrent state before it);
-    rows (B,), first_t (B,) the row and the episode step of window index 0 (negative inside padding).
+    rows (B,), first_t (B,) the row and the episode step of window index 0 (negative inside padding);
+    weights (B,) float32 the importance weights of an event-share draw (ones for a uniform one).
     """
 
     obs: np.ndarray
@@ -53,11 +55,12 @@ class SequenceBatch:
     rows: np.ndarray
     first_t: np.ndarray
     burn_in: int
+    weights: np.ndarray
 
     def to_torch(self) -> dict[str, torch.Tensor]:
         return {"obs": torch.from_numpy(self.obs), "actions": torch.from_numpy(self.actions),
                 "rewards": torch.from_numpy(self.rewards), "valid": torch.from_numpy(self.valid),
-                "starts": torch.from_numpy(self.starts)}
+                "starts": torch.from_numpy(self.starts), "weights": torch.from_numpy(self.weights)}
 
 
 class SequenceReplay:
@@ -163,6 +166,10 @@ class SequenceReplay:
         hit &= self.used[:, None] & (s[None, :] <= self.length[:, None] - seq_len)
         return np.nonzero(hit)
 
+    def event_window(self, rows: np.ndarray, starts: np.ndarray, seq_len: int) -> np.ndarray:
+        """Whether each window's `seq_len` training steps hold a collision event: (B,) bool."""
+        return self.events[rows[:, None], starts[:, None] + np.arange(seq_len)].any(axis=1)
+
     def sample(self, batch: int, seq_len: int, burn_in: int = 0, event_share: float = 0.0) -> SequenceBatch:
         """`batch` windows (see the module docstring); training starts uniform over all valid positions, or
         for `event_share` of them over the positions whose training steps hold a collision event."""
@@ -182,9 +189,13 @@ class SequenceReplay:
         cum = np.cumsum(starts_per_row)
         rows = np.searchsorted(cum, flat, side="right")
         s = flat - (cum[rows] - starts_per_row[rows])  # training start within the row
+        weights = np.ones(batch, np.float32)
         if n_event:
             pick = self.rng.integers(len(ev_rows), size=n_event)
             rows, s = np.r_[rows, ev_rows[pick]], np.r_[s, ev_starts[pick]]
+            # p_uniform / p_mix with p_mix = (1 - f) / total + f [event] / n_events, over its largest 1 / (1 - f)
+            f, event = n_event / batch, self.event_window(rows, s, seq_len)
+            weights = ((1.0 - f) / ((1.0 - f) + f * total / len(ev_rows) * event)).astype(np.float32)
         first_t = s - burn_in
         w = burn_in + seq_len
         t_obs = first_t[None, :] + np.arange(w + 1)[:, None]  # (W + 1, B) episode step of each index
@@ -197,7 +208,7 @@ class SequenceReplay:
         actions[~valid[:-1]] = 0.0
         rewards[~valid[:-1]] = 0.0
         return SequenceBatch(obs=obs, actions=actions, rewards=rewards, valid=valid, starts=t_obs == 0,
-                             rows=rows, first_t=first_t, burn_in=burn_in)
+                             rows=rows, first_t=first_t, burn_in=burn_in, weights=weights)
 
     # ------------------------------------------------------------------ persistence
     def _shape(self) -> list[int]:

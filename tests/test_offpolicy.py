@@ -404,7 +404,8 @@ def test_reward_split_critics_learn_each_group_and_their_sum_is_the_reward(tmp_p
 
 def test_event_replay_records_the_collision_steps_and_trains(tmp_path):
     """The trainer marks each replay step where a UAV of the scene had a collision event (exactly the steps
-    whose collision reward is -100 per event); event_share draws batches over them, and a bad share is refused."""
+    whose collision reward is -100 per event); event_share draws batches over them, with the critics' loss
+    importance-weighted or not, and a bad share is refused."""
     from flightgnn.config import ConfigError, load_world
 
     with pytest.raises(ConfigError, match="event_share"):
@@ -420,7 +421,11 @@ def test_event_replay_records_the_collision_steps_and_trains(tmp_path):
     assert collided.any()
     np.testing.assert_array_equal(t.replay.events[rows, :120], collided)
     t.close()
-    t = _trainer(cfg, tmp_path / "run")
-    row = t.run()
-    t.close()
-    assert row["update"] > 0 and np.isfinite(row["critic_loss"])
+    losses = []
+    for weights in (True, False):
+        t = _trainer(_cfg(event_share=0.25, event_weights=weights), tmp_path / f"run{weights}")
+        row = t.run()
+        t.close()
+        assert row["update"] > 0 and np.isfinite(row["critic_loss"])
+        losses.append(row["critic_loss"])
+    assert losses[0] != losses[1]  # the same seed and draws: only the weights differ

@@ -169,6 +169,13 @@ def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_pa
     assert abs(base - 8 / 68) < 0.03
     assert abs(event_windows(shared).mean() - (0.5 + 0.5 * 8 / 68)) < 0.03
     assert set(shared.first_t[-2000:] + 2) == set(range(0, 4)) | set(range(9, 13))  # every event position drawn
+    # importance weights: 1 without an event, (1 - f) / ((1 - f) + f * 68 / 8) with one; weighted, the mix
+    # has the uniform replay's share of event windows
+    assert (uniform.weights == 1).all()
+    hit = event_windows(shared)
+    np.testing.assert_allclose(shared.weights[~hit], 1.0)
+    np.testing.assert_allclose(shared.weights[hit], 0.5 / (0.5 + 0.5 * 68 / 8), rtol=1e-6)
+    assert abs((shared.weights * hit).sum() / shared.weights.sum() - 8 / 68) < 0.03
     path = save_replay(tmp_path / "r.pt", replay, step=1)
     other = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F)
     assert load_replay(path, other, step=1) is None

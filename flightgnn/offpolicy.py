@@ -23,12 +23,12 @@ term is -100 on rare steps and the safety term lives within 0.4 m of a box; in o
 sit under those of the dense movement, orientation and wait terms.
 Event replay (`event_share`, off by default): that share of each batch is drawn from the windows whose
 trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those windows are a
-few per cent of the replay once a learner avoids most boxes, so both the critic's fit and the actor's climb are averaged almost entirely over states far
-from any box; drawing them more often is prioritised replay (Schaul et al. 2016) by event instead of by
-TD error. With `event_weights` the critics' squared errors carry each window's importance weight, so that
-in expectation they fit the uniform replay (PER's correction) while the rare windows' variance falls; the
-actor climbs Q on the drawn states unweighted. Without them (`event_weights = false`) the critics fit the
-drawn mixture, which on one UAV made them pessimistic (README).
+few per cent of the replay once a learner avoids most boxes, so both the critic's fit and the actor's
+climb are averaged almost entirely over states far from any box; drawing them more often is prioritised
+replay (Schaul et al. 2016) by event instead of by TD error. With `event_weights` the critics' squared
+errors carry each window's importance weight, so that in expectation (up to the constant factor 1 - f)
+they fit the uniform replay, PER's correction; the actor climbs Q on the drawn states unweighted. Without
+them (`event_weights = false`) the critics fit the drawn mixture (README, "Collisions drawn more often").
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
 The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state
@@ -118,7 +118,7 @@ class OffPolicyHyper:
     critic_hidden: int = 128  # width of the critics' two ReLU layers over (GRU state, own observation, joint action)
     n_step: int = 1  # TD targets over n rewards (fewer at a window's end), as R2D2; 1 = the papers' one-step
     reward_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) with a Q head each; the rest one more
-    event_share: float = 0.0  # share of each batch drawn from windows with a collision event (0: uniform replay)
+    event_share: float = 0.0  # share of each batch drawn over the windows with a collision event (0: uniform)
     event_weights: bool = True  # weight the critics' loss by the draw's importance weights (PER's correction)
 
     def __post_init__(self) -> None:

@@ -18,11 +18,13 @@ which halves the largest array; actions and rewards stay float32.
 `sample` draws windows that never cross an episode boundary: a window is `burn_in + seq_len` steps of
 one row, its training part [s, s + seq_len) uniform over all such positions in the buffer (so every
 recorded step is equally likely to be trained on), and its burn-in part the `burn_in` steps before s.
-With `event_share` > 0 that share of the windows is drawn instead uniform over the positions whose
-training part holds a collision event (prioritised replay for the rare steps where avoidance is decided;
-uniform when the buffer holds none); each window then carries its importance weight, uniform's probability
-of drawing it over the mixture's, divided by the largest (1 for every window of a uniform draw). Where s < burn_in the burn-in reaches back before the episode's start: those steps are padding
-(`valid` False) and `starts` marks the episode's first step, where the recurrent state is reset to zero.
+With `event_share` f > 0, round(f * batch) windows (at most batch - 1) are drawn instead uniform over the
+positions whose training part holds a collision event (prioritised replay for the rare steps where
+avoidance is decided; uniform when the buffer holds none), and each window carries its importance weight:
+uniform's probability of drawing it over the mixture's, divided by the largest, so 1 for a window without
+an event and less for one with (all ones when f = 0). Where s < burn_in the burn-in reaches back before the
+episode's start: those steps are padding (`valid` False) and `starts` marks the episode's first step, where
+the recurrent state is reset to zero.
 """
 
 from __future__ import annotations
@@ -157,7 +159,7 @@ class SequenceReplay:
     def num_windows(self, seq_len: int) -> int:
         return int(np.maximum(self.length[self.used] - seq_len + 1, 0).sum())
 
-    def event_starts(self, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
+    def event_positions(self, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
         """(rows, starts) of every window position whose `seq_len` training steps hold a collision event."""
         c = np.zeros((self.capacity, self.max_len + 1), np.int64)
         np.cumsum(self.events, axis=1, out=c[:, 1:])
@@ -166,7 +168,7 @@ class SequenceReplay:
         hit &= self.used[:, None] & (s[None, :] <= self.length[:, None] - seq_len)
         return np.nonzero(hit)
 
-    def event_window(self, rows: np.ndarray, starts: np.ndarray, seq_len: int) -> np.ndarray:
+    def holds_event(self, rows: np.ndarray, starts: np.ndarray, seq_len: int) -> np.ndarray:
         """Whether each window's `seq_len` training steps hold a collision event: (B,) bool."""
         return self.events[rows[:, None], starts[:, None] + np.arange(seq_len)].any(axis=1)
 
@@ -181,8 +183,8 @@ class SequenceReplay:
         total = int(starts_per_row.sum())
         if total == 0:
             raise ValueError(f"no episode in the replay has {seq_len} recorded steps yet")
-        n_event = int(round(event_share * batch))
-        ev_rows, ev_starts = self.event_starts(seq_len) if n_event else (np.empty(0, np.int64),) * 2
+        n_event = min(int(round(event_share * batch)), batch - 1)  # at least one uniform window: weights > 0
+        ev_rows, ev_starts = self.event_positions(seq_len) if n_event else (np.empty(0, np.int64),) * 2
         if len(ev_rows) == 0:
             n_event = 0
         flat = self.rng.integers(total, size=batch - n_event)  # uniform over (row, start) pairs
@@ -194,7 +196,7 @@ class SequenceReplay:
             pick = self.rng.integers(len(ev_rows), size=n_event)
             rows, s = np.r_[rows, ev_rows[pick]], np.r_[s, ev_starts[pick]]
             # p_uniform / p_mix with p_mix = (1 - f) / total + f [event] / n_events, over its largest 1 / (1 - f)
-            f, event = n_event / batch, self.event_window(rows, s, seq_len)
+            f, event = n_event / batch, self.holds_event(rows, s, seq_len)
             weights = ((1.0 - f) / ((1.0 - f) + f * total / len(ev_rows) * event)).astype(np.float32)
         first_t = s - burn_in
         w = burn_in + seq_len

@@ -153,7 +153,7 @@ def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_pa
     that does; the rest stay uniform. The events are saved and restored with the buffer."""
     replay = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
     _fill_with_events(replay, length=20, event_steps={(0, 1): [12], (1, 0): [3]}, episodes=2)
-    rows, starts = replay.event_starts(seq_len=4)
+    rows, starts = replay.event_positions(seq_len=4)
     held = {(int(replay.obs[r, 0, 0, 0]), int(replay.obs[r, 0, 0, 2]), int(s)) for r, s in zip(rows, starts)}
     assert held == {(0, 1, s) for s in range(9, 13)} | {(1, 0, s) for s in range(0, 4)}
 
@@ -186,8 +186,37 @@ def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_pa
         replay.add(np.zeros((2, N, 3)), np.zeros((2, N)), np.zeros((2, N, F)), np.zeros(2, bool), events=np.zeros(3))
 
 
-def test_event_share_without_any_event_is_uniform():
-    replay = SequenceReplay(capacity=8, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
-    _fill_with_events(replay, length=10, event_steps={}, episodes=2)
-    batch = replay.sample(64, seq_len=4, event_share=0.5)
-    assert batch.obs.shape[1] == 64 and len(replay.event_starts(4)[0]) == 0
+def test_event_share_without_any_event_is_the_uniform_draw():
+    a, b = (SequenceReplay(capacity=8, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0) for _ in range(2))
+    for replay in (a, b):
+        _fill_with_events(replay, length=10, event_steps={}, episodes=2)
+    shared, uniform = a.sample(64, seq_len=4, event_share=0.5), b.sample(64, seq_len=4)
+    assert len(a.event_positions(4)[0]) == 0 and (shared.weights == 1).all()
+    np.testing.assert_array_equal(shared.obs, uniform.obs)
+
+
+def test_events_of_a_reused_row_and_of_an_old_file_are_not_read(tmp_path):
+    """A ring row reused by a new episode keeps its old event flags past the new length: never drawn; a row
+    in progress is drawn up to its newest step; a buffer saved before events were recorded loads with none."""
+    replay = SequenceReplay(capacity=4, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
+    _fill_with_events(replay, length=10, event_steps={(0, 0): [8], (0, 1): [8]}, episodes=1)
+    assert len(replay.event_positions(4)[0]) == 2 * 2  # windows starting at 5 and 6 of episode 0, both slots
+    for t in range(10):  # episode 1, no event; then episode 2 begins in episode 0's rows
+        done = np.full(2, t == 9)
+        replay.add(np.zeros((2, N, 3)), np.zeros((2, N)), _obs(1, t + 1, 2), done, _obs(2, 0, 2) if t == 9 else None)
+    assert len(replay.event_positions(1)[0]) == 0  # episode 0's flags are still in those rows, past length 0
+    replay.add(np.zeros((2, N, 3)), np.zeros((2, N)), _obs(2, 1, 2), np.zeros(2, bool), events=np.array([False, True]))
+    rows, starts = replay.event_positions(1)
+    assert rows.tolist() == [replay.active[1]] and starts.tolist() == [0]
+    path = save_replay(tmp_path / "r.pt", replay, step=1)
+    data = torch.load(path, weights_only=True)
+    del data["replay"]["events"]
+    torch.save(data, path)
+    assert load_replay(path, replay, step=1) is None and not replay.events.any()
+
+
+def test_an_event_share_near_one_keeps_a_uniform_window():
+    replay = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
+    _fill_with_events(replay, length=20, event_steps={(0, 1): [12]}, episodes=1)
+    batch = replay.sample(32, seq_len=4, event_share=0.99)
+    assert (batch.weights > 0).all()  # round(0.99 * 32) = 32 event windows would weigh 0 each

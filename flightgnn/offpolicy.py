@@ -22,10 +22,10 @@ is the reward's; `twin_min` takes every group from the critic with the smaller t
 term is -100 on rare steps and the safety term lives within 0.4 m of a box; in one head their TD errors
 sit under those of the dense movement, orientation and wait terms.
 Event replay (`event_share`, off by default): that share of each batch is drawn from the windows whose
-trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those windows are a
-few per cent of the replay once a learner avoids most boxes, so both the critic's fit and the actor's
-climb are averaged almost entirely over states far from any box; drawing them more often is prioritised
-replay (Schaul et al. 2016) by event instead of by TD error. With `event_weights` the critics' squared
+trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those windows are
+rare once a learner avoids most boxes (an event is one step of a colliding flight), so both the critic's
+fit and the actor's climb are averaged almost entirely over states far from any box; drawing them more
+often is prioritised replay (Schaul et al. 2016) by event instead of by TD error. With `event_weights` the critics' squared
 errors carry each window's importance weight, so that in expectation (up to the constant factor 1 - f)
 they fit the uniform replay, PER's correction; the actor climbs Q on the drawn states unweighted. Without
 them (`event_weights = false`) the critics fit the drawn mixture (README, "Collisions drawn more often").

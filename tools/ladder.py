@@ -179,7 +179,7 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
     "graph-split": {"model": GRAPH_ACTOR, "reward_split": ("collision", "safety")},
     # 128 sequences an update instead of 32: each stored step trained ~40 times instead of ~10 (the replay ratio)
     "graph-b128": {"model": GRAPH_ACTOR, "batch_size": 128},
-    # a quarter of each batch from windows whose trained steps hold a collision event (a few per cent otherwise),
+    # a quarter of each batch from windows whose trained steps hold a collision event (rare otherwise),
     # the critics fitting that mixture ("graph-events") or, importance-weighted, the uniform replay ("-is")
     "graph-events": {"model": GRAPH_ACTOR, "event_share": 0.25, "event_weights": False},
     "graph-events-is": {"model": GRAPH_ACTOR, "event_share": 0.25},

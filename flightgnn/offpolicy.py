@@ -25,10 +25,11 @@ Event replay (`event_share`, off by default): that share of each batch is drawn 
 trained steps hold a collision event (`flightgnn.replay`), the rest uniformly. Why: those windows are
 rare once a learner avoids most boxes (an event is one step of a colliding flight), so both the critic's
 fit and the actor's climb are averaged almost entirely over states far from any box; drawing them more
-often is prioritised replay (Schaul et al. 2016) by event instead of by TD error. With `event_weights` the critics' squared
-errors carry each window's importance weight, so that in expectation (up to the constant factor 1 - f)
-they fit the uniform replay, PER's correction; the actor climbs Q on the drawn states unweighted. Without
-them (`event_weights = false`) the critics fit the drawn mixture (README, "Collisions drawn more often").
+often is prioritised replay (Schaul et al. 2016) by event instead of by TD error. With `event_weights`
+the critics' squared errors carry each window's importance weight, so that in expectation (up to the
+constant factor 1 - f) they fit the uniform replay, PER's correction; the actor climbs Q on the drawn
+states unweighted. Without them (`event_weights = false`) the critics fit the drawn mixture (README,
+"Collisions drawn more often").
 Targets follow by Polyak averaging, theta' <- (1 - tau) theta' + tau theta, after each actor update.
 Episodes end by truncation only (DESIGN §3), so every target bootstraps; there is no terminal state.
 The critics' recurrence runs over observations only, so Q'(o_{t+1}, a') reads the target critic's state

@@ -81,7 +81,8 @@ whose actor follows a learned Q's action gradient instead of sampled returns' li
 of their own for the collision and for the safety term (offpolicy's reward_split), "graph-b128" "graph" with
 128 sequences an update instead of 32 (four times the replay ratio: each stored step is trained ~40 times),
 "graph-events" "graph" with a quarter of each batch drawn from windows that hold a collision event, and
-"graph-events-is" that with the critics' loss importance-weighted back to the uniform replay.
+"graph-events-is" that with the critics' loss importance-weighted back to the uniform replay;
+"graph-after-events" is "graph" under its own name, to --extend a "graph-events" run on the uniform replay.
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M). A run
 checkpoints every `--checkpoint-every` steps (250k; the off-policy learners without their replay, which is
 refilled on resuming); one that was stopped (a session's end) goes on with the same command and `--resume`.
@@ -183,6 +184,8 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
     # the critics fitting that mixture ("graph-events") or, importance-weighted, the uniform replay ("-is")
     "graph-events": {"model": GRAPH_ACTOR, "event_share": 0.25, "event_weights": False},
     "graph-events-is": {"model": GRAPH_ACTOR, "event_share": 0.25},
+    # "graph" itself, named apart to --extend a graph-events run: does its caution survive the uniform replay?
+    "graph-after-events": {"model": GRAPH_ACTOR},
 }
 
 

@@ -17,17 +17,20 @@ def _obs(episode: int, step: int, slots: int) -> np.ndarray:
     return o
 
 
-def _fill(replay: SequenceReplay, episodes: int, length: int, partial: int = 0) -> None:
-    """`episodes` full episodes of `length` steps on every slot, then `partial` steps of one more."""
-    slots = replay.num_slots
+def _fill(replay: SequenceReplay, episodes: int, length: int, partial: int = 0,
+          event_steps: dict[tuple[int, int], list[int]] | None = None) -> None:
+    """`episodes` full episodes of `length` steps on every slot, then `partial` steps of one more;
+    event_steps[(episode, slot)] lists the steps with a collision event (default none)."""
+    slots, event_steps = replay.num_slots, event_steps or {}
     replay.begin(_obs(0, 0, slots))
     for ep in range(episodes + 1):
         steps = length if ep < episodes else partial
         for t in range(steps):
             done = np.full(slots, t == length - 1)
             actions = np.full((slots, N, 3), ep * 1000 + t, np.float32)
+            events = np.array([t in event_steps.get((ep, k), []) for k in range(slots)])
             replay.add(actions, np.full((slots, N), t, np.float32), _obs(ep, t + 1, slots), done,
-                       _obs(ep + 1, 0, slots) if done.any() else None)
+                       _obs(ep + 1, 0, slots) if done.any() else None, events=events)
 
 
 def test_windows_never_cross_episode_boundaries_and_pad_before_the_start():
@@ -135,24 +138,11 @@ def test_reward_groups_are_stored_sampled_saved_and_checked(tmp_path):
     assert "does not fit" in load_replay(path, ungrouped, step=7)
 
 
-def _fill_with_events(replay: SequenceReplay, length: int, event_steps: dict[tuple[int, int], list[int]],
-                      episodes: int) -> None:
-    """Full episodes on every slot; event_steps[(episode, slot)] lists the steps with a collision event."""
-    slots = replay.num_slots
-    replay.begin(_obs(0, 0, slots))
-    for ep in range(episodes):
-        for t in range(length):
-            done = np.full(slots, t == length - 1)
-            events = np.array([t in event_steps.get((ep, k), []) for k in range(slots)])
-            replay.add(np.zeros((slots, N, 3), np.float32), np.zeros((slots, N), np.float32), _obs(ep, t + 1, slots),
-                       done, _obs(ep + 1, 0, slots) if done.any() else None, events=events)
-
-
 def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_path):
     """With event_share 0.5 half the windows hold an event in their trained steps, drawn over every position
     that does; the rest stay uniform. The events are saved and restored with the buffer."""
     replay = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
-    _fill_with_events(replay, length=20, event_steps={(0, 1): [12], (1, 0): [3]}, episodes=2)
+    _fill(replay, episodes=2, length=20, event_steps={(0, 1): [12], (1, 0): [3]})
     rows, starts = replay.event_positions(seq_len=4)
     held = {(int(replay.obs[r, 0, 0, 0]), int(replay.obs[r, 0, 0, 2]), int(s)) for r, s in zip(rows, starts)}
     assert held == {(0, 1, s) for s in range(9, 13)} | {(1, 0, s) for s in range(0, 4)}
@@ -189,7 +179,7 @@ def test_event_share_draws_that_share_of_windows_over_the_collision_steps(tmp_pa
 def test_event_share_without_any_event_is_the_uniform_draw():
     a, b = (SequenceReplay(capacity=8, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0) for _ in range(2))
     for replay in (a, b):
-        _fill_with_events(replay, length=10, event_steps={}, episodes=2)
+        _fill(replay, episodes=2, length=10, event_steps={})
     shared, uniform = a.sample(64, seq_len=4, event_share=0.5), b.sample(64, seq_len=4)
     assert len(a.event_positions(4)[0]) == 0 and (shared.weights == 1).all()
     np.testing.assert_array_equal(shared.obs, uniform.obs)
@@ -199,7 +189,7 @@ def test_events_of_a_reused_row_and_of_an_old_file_are_not_read(tmp_path):
     """A ring row reused by a new episode keeps its old event flags past the new length: never drawn; a row
     in progress is drawn up to its newest step; a buffer saved before events were recorded loads with none."""
     replay = SequenceReplay(capacity=4, max_len=10, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
-    _fill_with_events(replay, length=10, event_steps={(0, 0): [8], (0, 1): [8]}, episodes=1)
+    _fill(replay, episodes=1, length=10, event_steps={(0, 0): [8], (0, 1): [8]})
     assert len(replay.event_positions(4)[0]) == 2 * 2  # windows starting at 5 and 6 of episode 0, both slots
     for t in range(10):  # episode 1, no event; then episode 2 begins in episode 0's rows
         done = np.full(2, t == 9)
@@ -217,6 +207,6 @@ def test_events_of_a_reused_row_and_of_an_old_file_are_not_read(tmp_path):
 
 def test_an_event_share_near_one_keeps_a_uniform_window():
     replay = SequenceReplay(capacity=8, max_len=20, num_slots=2, num_uavs=N, obs_dim=F, seed=0)
-    _fill_with_events(replay, length=20, event_steps={(0, 1): [12]}, episodes=1)
+    _fill(replay, episodes=1, length=20, event_steps={(0, 1): [12]})
     batch = replay.sample(32, seq_len=4, event_share=0.99)
     assert (batch.weights > 0).all()  # round(0.99 * 32) = 32 event windows would weigh 0 each

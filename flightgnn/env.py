@@ -31,6 +31,7 @@ from flightgnn.scene import Scene, generate_scene
 from flightgnn.vehicle_model import ArduCopterActuation, ArduCopterParams, vehicle_options_problem
 
 BACKENDS = ("mujoco", "pybullet")
+_DYNAMIC = ("pos", "vel", "dist", "arrived", "touching", "t", "ep_return", "ep_collisions")  # BatchedEnv.snapshot
 _ACTUATOR_RATIO_LIMIT = 4.0  # |thrust| / a_max allowed under vehicle_model="arducopter" (it cancels drag)
 
 
@@ -137,6 +138,7 @@ class BatchedEnv:
         self.t = np.zeros(b, dtype=np.int64)
         self.ep_return = np.zeros((b, n))
         self.ep_collisions = np.zeros((b, n), dtype=np.int64)
+        self.slot_scenes: list[Scene | None] = [None] * b  # the scene each slot flies
         self._loaded = False
         workers = nthread if nthread is not None else min(2, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(workers) if workers > 1 and num_envs >= 32 * workers else None
@@ -174,8 +176,8 @@ class BatchedEnv:
                 raise ValueError(f"scenes[{k}] has {s.num_uavs} UAVs and {s.num_boxes} boxes; this env needs "
                                  f"{self.num_uavs} and {self.scenario.num_obstacles}")
 
-    def _reset_slots(self, ids: np.ndarray, scenes: list[Scene] | None = None) -> None:
-        scenes = self.scenes.draw(len(ids)) if scenes is None else scenes
+    def _load_scenes(self, ids: np.ndarray, scenes: list[Scene]) -> None:
+        """Put scenes[k] into slot ids[k]: physics, obstacles, targets, seeds (the UAVs' state is the caller's)."""
         self.physics.set_scenes(ids, scenes)
         if self._actuation is not None:
             for b in ids.tolist():
@@ -183,8 +185,14 @@ class BatchedEnv:
         for b, scene in zip(ids.tolist(), scenes):
             self.obstacle_center[b], self.obstacle_half[b] = scene.obstacles(self.world)
             self.targets[b] = scene.targets_m
-            self.pos[b] = scene.starts_m
             self.scene_seeds[b] = -1 if scene.seed is None else scene.seed
+            self.slot_scenes[b] = scene
+
+    def _reset_slots(self, ids: np.ndarray, scenes: list[Scene] | None = None) -> None:
+        scenes = self.scenes.draw(len(ids)) if scenes is None else scenes
+        self._load_scenes(ids, scenes)
+        for b, scene in zip(ids.tolist(), scenes):
+            self.pos[b] = scene.starts_m
         self.vel[ids] = 0.0
         if self._actuation is not None:
             where = np.zeros(self.pos.shape[:2], bool)
@@ -202,6 +210,30 @@ class BatchedEnv:
         self.t[ids] = 0
         self.ep_return[ids] = 0.0
         self.ep_collisions[ids] = 0
+
+    # ------------------------------------------------------------------ snapshots
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Copies of every slot's dynamic state, (B, ...) each: `restore` puts any of its rows back, in this
+        env or in another of the same scenario (with the scenes those slots flew), and the flight goes on
+        exactly as it would have from here — for branching rollouts from states a rollout visited."""
+        if self._actuation is not None:
+            raise ConfigError("snapshot: the arducopter vehicle model's autopilot state is not captured")
+        return {"physics": self.physics.get_state(), **{k: getattr(self, k).copy() for k in _DYNAMIC}}
+
+    def restore(self, snap: dict[str, np.ndarray], rows: np.ndarray, scenes: list[Scene]) -> dict[str, np.ndarray]:
+        """Slot k flies scenes[k] from the state snap[...][rows[k]] (one row per slot). Returns the observation."""
+        rows = np.asarray(rows)
+        if rows.shape != (self.num_envs,):
+            raise ValueError(f"restore: need one snapshot row per slot ({self.num_envs}), got shape {rows.shape}")
+        self._check_scenes(scenes)
+        ids = np.arange(self.num_envs)
+        self._load_scenes(ids, scenes)
+        self.physics.set_state(snap["physics"][rows])
+        for k in _DYNAMIC:
+            getattr(self, k)[:] = snap[k][rows]
+        self._update_obstacle_geometry()
+        self._loaded = True
+        return self.observe()
 
     def _update_obstacle_geometry(self, ids: np.ndarray | slice = slice(None)) -> None:
         pos = self.pos[ids]

@@ -59,6 +59,14 @@ class MujocoBackend:
             self._nq, self._nv = model.nq, model.nv
             self._datas = [mujoco.MjData(model) for _ in range(max(1, self._nthread))]
 
+    def get_state(self) -> np.ndarray:
+        """(B, nstate) copy of every slot's MuJoCo state (time, qpos, qvel, ...)."""
+        return self._state.copy()
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Every slot's state from `state` (B, nstate), as get_state gave it (the slots' scenes already set)."""
+        self._state[:] = state
+
     def model(self, env_id: int) -> mujoco.MjModel:
         return self._models[env_id]
 

@@ -46,7 +46,7 @@ from typing import Iterator
 
 import numpy as np
 
-from flightgnn.config import WorldConfig
+from flightgnn.config import ConfigError, WorldConfig
 from flightgnn.geometry import wall_boxes
 from flightgnn.scene import Scene
 
@@ -280,6 +280,11 @@ class PybulletBackend:
         self._pos = positions[:, -1].copy()
         self._vel = velocities[:, -1].copy()
         return positions, velocities
+
+    def get_state(self) -> np.ndarray:
+        raise ConfigError("state snapshots (BatchedEnv.snapshot, vine rollouts) need the mujoco backend")
+
+    set_state = get_state
 
     def close(self) -> None:
         for slot in self._slots:

@@ -45,12 +45,16 @@ from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ActionCritic, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
+from flightgnn import vine
 from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
 from flightgnn.vehicle_model import vehicle_options_problem
 
 CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "episodes", "ep_reward",
               "success_rate", "collision_rate", "avg_collision_count", "policy_loss", "value_loss", "entropy",
               "approx_kl", "clip_fraction", "explained_variance", "action_std")
+# with ppo.vine_states: branch states per update, mean |A| of their near UAVs' samples (raw reward units), and the
+# share of those pairs whose returns differ by a collision's worth (|G+ - G-| > 50)
+VINE_FIELDS = ("vine_states", "vine_adv", "vine_decisive")
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -83,6 +87,16 @@ class PPOConfig:
     q_steps: int = 1  # n of Q's targets r_t + ... + gamma^n V(s_{t+n}) (mappo.n_step_returns); 0: the lambda-returns
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
+
+    vine_states: int = 0  # M > 0: each update also flies antithetic branch pairs from M rollout states where a UAV
+    # is within vine_near_m of something, vine_horizon steps each with common random numbers (flightgnn.vine), and
+    # adds their advantages (on the rollout's advantage scale) to the surrogate, each sample weighing vine_coef rollout
+    # samples; the branches' steps count in the budget
+    vine_horizon: int = 20
+    vine_near_m: float = 0.5
+    vine_coef: float = 1.0
+    vine_hold: int = 1  # the pair's deviation +- sigma xi is held (on the policy's mean) for this many steps
+    vine_closing_m_s: float | None = None  # ... and, if set, only where the UAV closes on its nearest thing this fast
 
     def __post_init__(self) -> None:  # a TOML or JSON list reads back as the same config
         object.__setattr__(self, "value_split", tuple(self.value_split))
@@ -180,12 +194,35 @@ class TrainConfig:
         problem = vehicle_options_problem(self.vehicle_model, self.vehicle_spread, self.backend)
         if problem:
             raise ConfigError(f"[run] {problem}")
+        self._check_vine()
         split = tuple(self.ppo.value_split)
         reward_fn.check_split(split, "ppo.value_split")
         if split and (self.algo == "rmappo" or self.distill is not None or self.warm_start is not None
                       or self.action_repeat > 1 or self.ppo.collision_terminal):
             raise ConfigError("ppo.value_split is for the graph critics trained by PPO from scratch (not rmappo, "
                               "[distill], [warm_start], action_repeat > 1 or collision_terminal)")
+
+    def _check_vine(self) -> None:
+        p = self.ppo
+        for name, low in (("vine_states", 0), ("vine_horizon", 1), ("vine_hold", 1)):
+            value = getattr(p, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"ppo.{name} must be an integer >= {low}, got {value!r}")
+        if p.vine_hold > p.vine_horizon:
+            raise ConfigError(f"ppo.vine_hold ({p.vine_hold}) must not exceed ppo.vine_horizon ({p.vine_horizon})")
+        if not (p.vine_near_m > 0 and p.vine_coef >= 0 and math.isfinite(p.vine_near_m + p.vine_coef)):
+            raise ConfigError(f"ppo.vine_near_m must be > 0 and ppo.vine_coef >= 0, got {p.vine_near_m!r}, "
+                              f"{p.vine_coef!r}")
+        if p.vine_states and (self.algo == "rmappo" or self.model.get("memory", 0) or self.model.get("sde")
+                              or self.model.get("velocity_gain", 0) or self.model.get("critic_cost_to_go")
+                              or self.distill is not None or self.warm_start is not None or self.action_repeat > 1
+                              or p.value_split or p.collision_terminal or p.cost_to_go_shaping or p.q_gradient
+                              or p.noise_correlation or self.backend != "mujoco" or self.vehicle_model != "ideal"):
+            raise ConfigError("ppo.vine_states is for the feed-forward graph actors trained by PPO from scratch on the "
+                              "mujoco backend and the ideal vehicle, with white exploration noise and the Table 1 "
+                              "reward as it is (not rmappo, memory, sde, velocity_gain, critic_cost_to_go, [distill], "
+                              "[warm_start], action_repeat > 1, value_split, collision_terminal, shaping, q_gradient "
+                              "or noise_correlation)")
 
     @property
     def steps_per_update(self) -> int:
@@ -379,6 +416,9 @@ class Trainer:
         # and the learner's shaping potential (ppo.cost_to_go_shaping)
         uses_cost_to_go = self.model_cfg.critic_cost_to_go or self.cfg.ppo.cost_to_go_shaping > 0
         self.cost_to_go = CostToGoCache(self.world) if uses_cost_to_go else None
+        self.branch_envs: dict[int, BatchedEnv] = {}  # ppo.vine_states: branch envs by slot count, this stage's scenario
+        self.vine_batch: vine.VineBatch | None = None  # the last rollout's branch samples
+        self.csv_fields = CSV_FIELDS + (VINE_FIELDS if cfg.ppo.vine_states else ())
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -387,6 +427,9 @@ class Trainer:
     def _open_env(self, stage_idx: int, env_state: dict | None = None) -> None:
         if self.env is not None:
             self.env.close()
+        for branch_env in self.branch_envs.values():
+            branch_env.close()
+        self.branch_envs = {}
         stage = self.cfg.stages[stage_idx]
         self.env = BatchedEnv(stage.scenario, num_envs=self.cfg.num_envs, backend=self.cfg.backend,
                               world=self.world, nthread=self.cfg.threads, scene_pool=self.cfg.scene_pool or None,
@@ -499,9 +542,18 @@ class Trainer:
         if self.critic_recurrent:
             critic_h0 = self.critic_h.clone()
         episodes, std_sum = [], 0.0
+        branching = self.cfg.ppo.vine_states > 0
+        snaps, scenes, near, t_env, means, log_stds = [], [], [], [], [], []  # per step, for the vine's branches
         for t in range(t_len):
             obs = self.obs
             o = [obs[k] for k in OBSERVATION_KEYS]
+            if branching:
+                snaps.append(env.snapshot())
+                scenes.append(list(env.slot_scenes))
+                clear, closing = vine.nearest(env)
+                fast = True if self.cfg.ppo.vine_closing_m_s is None else closing >= self.cfg.ppo.vine_closing_m_s
+                near.append((clear <= self.cfg.ppo.vine_near_m) & fast)
+                t_env.append(env.t.copy())
             starts[t] = self.prev_done
             keep = (~self.prev_done).float()[:, None, None]
             if self.critic_recurrent:
@@ -524,6 +576,9 @@ class Trainer:
             actions[t], values[t] = action, value
             log_probs[t] = mappo.gaussian_log_prob(action, mean, log_std)
             std_sum += float(log_std.exp().mean())
+            if branching:
+                means.append(mean)
+                log_stds.append(log_std.expand_as(mean))
             # a sampled velocity command goes to the environment as the action its tracking law makes of it
             action_env = self.actor.action_of(action, o[0]) if self.commands else action
             obs_np, reward, done, info = self._env_step(action_env.clamp(-1.0, 1.0).numpy())
@@ -546,6 +601,9 @@ class Trainer:
                 next_values[t] = final_value  # used only where ends[t]; see below
                 episodes.append(info.episodes)
         self.rollout_std = std_sum / t_len  # the mean action std it sampled with (logged as action_std)
+        if branching:
+            self.vine_batch = self._branch(snaps, scenes, np.stack(near), np.stack(t_env), store,
+                                           torch.stack(means), torch.stack(log_stds))
         boot, _ = self._value(self.obs, self.critic_h)
         following = torch.cat([values[1:], boot[None]])
         end_mask = ends.reshape(ends.shape + (1,) * (next_values.dim() - ends.dim()))
@@ -555,6 +613,30 @@ class Trainer:
             ends = ends[..., None] | crashed
         return Rollout(store, actions, log_probs, values, next_values, rewards, ends, starts,
                        actor_h0, critic_h0, episodes)
+
+    def _branch(self, snaps: list[dict], scenes: list[list], near: np.ndarray, t_env: np.ndarray,
+                store: dict[str, torch.Tensor], means: torch.Tensor, log_stds: torch.Tensor) -> vine.VineBatch | None:
+        """ppo.vine_states: the antithetic branch pairs of up to M of the rollout's states where a UAV was near
+        something (near [T, B, N], t_env [T, B], means / log_stds [T, B, N, 3]); None when there was none."""
+        p = self.cfg.ppo
+        picks = vine.choose(near, t_env, p.vine_horizon, self.world.time.episode_steps, p.vine_states, self.gen)
+        if not len(picks):
+            return None
+        m = len(picks)
+        size = min(1 << (m - 1).bit_length(), p.vine_states)  # envs of 2, 4, 8, ... 2M slots, each built once
+        picks = picks[np.resize(np.arange(m), size)]  # repeats fill the env's slots
+        ti, bi = picks[:, 0], picks[:, 1]
+        snap = {k: np.stack([s[k] for s in snaps])[ti, bi] for k in snaps[0]}
+        if size not in self.branch_envs:
+            self.branch_envs[size] = BatchedEnv(self.env.scenario, num_envs=2 * size, backend=self.cfg.backend,
+                                                world=self.world, nthread=self.cfg.threads)
+        policy = lambda o: self.actor.dist(*[o[k] for k in OBSERVATION_KEYS])  # noqa: E731
+        value = lambda o: self._value(o, None)[0]  # noqa: E731
+        batch = vine.branch(self.branch_envs[size], snap, [scenes[t][b] for t, b in picks],
+                            {k: store[k][ti, bi] for k in OBSERVATION_KEYS}, means[ti, bi], log_stds[ti, bi],
+                            torch.from_numpy(near[ti, bi]), policy, value, p.vine_horizon, p.gamma, self.gen,
+                            to_torch, hold=p.vine_hold)
+        return batch.first(m)
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):
@@ -617,7 +699,8 @@ class Trainer:
         adv, returns = self.advantages(ro)
         self.value_norm.update(returns)
         ret_n, old_v_n = self.value_norm.normalize(returns), self.value_norm.normalize(ro.values)
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        adv_scale = adv.std() + 1e-8
+        adv = (adv - adv.mean()) / adv_scale
         total_ret, total_v = (returns.sum(-1), ro.values.sum(-1)) if self.value_split else (returns, ro.values)
         explained = 1.0 - float((total_ret - total_v).var() / (total_ret.var() + 1e-8))
         t_len, b = ro.rewards.shape[:2]
@@ -635,12 +718,16 @@ class Trainer:
         data = {k: flat(v) for k, v in data.items()}
         size = math.ceil(count / p.minibatches)
         warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
+        vb = self.vine_batch if p.vine_states and not warming else None
+        if vb is not None:  # on the rollout's advantage scale (their mean is 0 by construction: antithetic pairs)
+            vine_adv = vb.advantages / adv_scale
         sums: dict[str, float] = {}
         n_mb = 0
         for _ in range(p.epochs):
             perm = torch.randperm(count, generator=self.gen)
+            vine_perm = torch.randperm(len(vb), generator=self.gen) if vb is not None else None
             epoch_kl, epoch_mb = 0.0, 0
-            for start in range(0, count, size):
+            for k, start in enumerate(range(0, count, size)):
                 idx = perm[start:start + size]
                 logp, ent, v, mean = self._evaluate_actions(ro, obs, data["actions"], idx)
                 parts = mappo.ppo_loss(logp, pick(data["logp"], idx), pick(data["adv"], idx), v,
@@ -648,6 +735,10 @@ class Trainer:
                                        value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
                                        huber_delta=p.huber_delta)
                 loss = p.vf_coef * parts.value if warming else parts.total
+                if vb is not None:  # this minibatch's share of the branch samples, each weighing vine_coef rollout samples
+                    vine_size = math.ceil(len(vb) / p.minibatches)
+                    vine_idx = vine_perm[k * vine_size:(k + 1) * vine_size]
+                    loss = loss + p.vine_coef * self._vine_loss(vb, vine_adv, vine_idx) / logp.numel()
                 if self.q is not None:
                     q_fit, q_climb = self._q_terms({k: x[idx] for k, x in obs.items()}, data["actions"][idx], mean,
                                                    data["q_ret"][idx], warming)
@@ -670,7 +761,21 @@ class Trainer:
         out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
         out["action_std"] = self.rollout_std
+        if p.vine_states:
+            vb = self.vine_batch
+            near_adv = vb.advantages[vb.mask].abs() if vb is not None else torch.zeros(0)
+            out["vine_states"] = len(vb) // 2 if vb is not None else 0
+            out["vine_adv"] = float(near_adv.mean()) if len(near_adv) else 0.0
+            out["vine_decisive"] = float((near_adv > 25.0).float().mean()) if len(near_adv) else 0.0
         return out
+
+    def _vine_loss(self, vb: vine.VineBatch, adv: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """PPO's clipped surrogate on branch samples idx, summed over the UAVs that were near."""
+        mean, log_std = self.actor.dist(*[vb.obs[k][idx] for k in OBSERVATION_KEYS])
+        ratio = (mappo.gaussian_log_prob(vb.actions[idx], mean, log_std) - vb.log_probs[idx]).exp()
+        a, mask = adv[idx], vb.mask[idx].float()
+        surrogate = torch.min(ratio * a, ratio.clamp(1.0 - self.cfg.ppo.clip, 1.0 + self.cfg.ppo.clip) * a)
+        return -(surrogate * mask).sum()
 
     # ------------------------------------------------------------------ checkpoints
     def payload(self) -> dict:
@@ -818,7 +923,7 @@ class Trainer:
                 self.log(f"distill: student initialised from {self.cfg.distill.init_from}; its {self.step:,} "
                          f"environment steps count in this run's budget")
         # the log drops what an interrupted run wrote after its checkpoint before anything is trained again
-        logger = _Logs(self.out, self.use_tb, from_step=self.step)
+        logger = _Logs(self.out, self.use_tb, fields=self.csv_fields, from_step=self.step)
         bar = None
         try:
             # written first, so that a run interrupted even during distillation resumes with `--resume` alone
@@ -836,14 +941,15 @@ class Trainer:
                 t0 = time.perf_counter()
                 ro = self.collect()
                 diag_rows.append(self.learn(ro))
-                self.step += self.cfg.steps_per_update
+                flown = self.cfg.steps_per_update + (self.vine_batch.env_steps if self.vine_batch is not None else 0)
+                self.step += flown
                 self.update += 1
                 updates += 1
-                since_ckpt += self.cfg.steps_per_update
+                since_ckpt += flown
                 episodes += ro.episodes
                 self.wall_s += time.perf_counter() - t0
                 if bar is not None:
-                    bar.update(self.cfg.steps_per_update)
+                    bar.update(flown)
                 if not bool(self.prev_done.all()):
                     continue  # mid-episode: log, checkpoint and change stage only on episode ends
                 now = time.perf_counter()
@@ -876,7 +982,7 @@ class Trainer:
     def _row(self, stats: EpisodeStats, diags: list[dict], sps: float) -> dict:
         row = episode_row(stats, self.step, self.update, self.stage_idx, self.cfg.stages[self.stage_idx].scenario,
                           self.wall_s, sps)
-        for k in CSV_FIELDS[len(row):]:
+        for k in self.csv_fields[len(row):]:
             row[k] = float(np.mean([d[k] for d in diags]))
         return row
 
@@ -884,6 +990,9 @@ class Trainer:
         if self.env is not None:
             self.env.close()
             self.env = None
+        for branch_env in self.branch_envs.values():
+            branch_env.close()
+        self.branch_envs = {}
 
 
 def stage_checkpoint_name(index: int, scenario: str) -> str:

@@ -1,0 +1,126 @@
+"""Vine advantages: branch short rollouts from states the rollout visited, with common random numbers.
+
+Schulman et al. 2015 (TRPO, §5.2 "vine"): from a state s_t of the rollout, fly several actions and compare
+what follows, with the same random numbers after the branch, so that the difference of the returns is the
+difference the action made and not the noise of the flights that followed. Here two actions per state,
+antithetic around the policy's mean, a = mu(s) +- sigma xi, each followed for H control steps by the policy
+with the same noise draws in both branches, and bootstrapped by the critic:
+
+    G_+- = sum_{h<H} gamma^h r_h + gamma^H V(s_H),    A_+ = (G_+ - G_-) / 2 = -A_-.
+
+Why: before a collision PPO's GAE advantage of a sampled action is dominated by whether the flight that
+followed happened to hit (README, "Where PPO's signal goes": correlation +0.002 with the noise that would have
+avoided it), and no baseline of the observation removes that. The pair's difference does: same state, same
+later noise, only the action differs. Branch states are drawn where a UAV is within `near_m` of a box, wall
+or UAV (where avoidance is decided); every branch step is an environment step and counts in the budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from flightgnn import mappo
+from flightgnn.env import BatchedEnv
+from flightgnn.geometry import uav_clearance
+from flightgnn.observation import OBSERVATION_KEYS
+from flightgnn.scene import Scene
+
+
+@dataclass
+class VineBatch:
+    """2M branch samples (pairs interleaved: +, -), [2M, N, ...]; `mask` marks the UAVs that were near."""
+
+    obs: dict[str, torch.Tensor]
+    actions: torch.Tensor  # [2M, N, 3] unclipped samples
+    log_probs: torch.Tensor  # [2M, N] under the policy that flew the rollout
+    advantages: torch.Tensor  # [2M, N] raw reward units
+    mask: torch.Tensor  # [2M, N] bool
+    env_steps: int  # control steps of one scene flown by the branches
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    def first(self, states: int) -> "VineBatch":
+        """The pairs of the first `states` branch states (the rest repeated them to fill the env); every
+        branch flown still counts in env_steps."""
+        n = 2 * states
+        return VineBatch({k: v[:n] for k, v in self.obs.items()}, self.actions[:n], self.log_probs[:n],
+                         self.advantages[:n], self.mask[:n], self.env_steps)
+
+
+def nearest(env: BatchedEnv) -> tuple[np.ndarray, np.ndarray]:
+    """(clearance, closing speed), (B, N) each: every UAV's smallest surface-to-surface clearance to a box,
+    wall or other UAV now, and the rate [m/s] at which the distance to that nearest thing falls."""
+    radius = env.world.uav.radius_m
+    b, n = env.pos.shape[:2]
+    j = env.obstacle_dist.argmin(axis=-1)  # (B, N)
+    offset = np.take_along_axis(env.obstacle_offset, j[..., None, None], axis=2)[:, :, 0]  # to the closest point
+    dist = np.take_along_axis(env.obstacle_dist, j[..., None], axis=2)[..., 0]
+    c = dist - radius
+    closing = (env.vel * offset).sum(-1) / np.maximum(dist, 1e-9)
+    if n > 1:
+        pair = uav_clearance(env.pos, radius)  # (B, N, N)
+        k = pair.argmin(axis=-1)
+        cu = np.take_along_axis(pair, k[..., None], axis=-1)[..., 0]
+        rel_p = np.take_along_axis(env.pos, k[..., None], axis=1) - env.pos  # (B, N, 3) to the nearest UAV
+        rel_v = env.vel - np.take_along_axis(env.vel, k[..., None], axis=1)
+        cu_closing = (rel_v * rel_p).sum(-1) / np.maximum(np.linalg.norm(rel_p, axis=-1), 1e-9)
+        closer = cu < c
+        c, closing = np.where(closer, cu, c), np.where(closer, cu_closing, closing)
+    return c, closing
+
+
+def choose(near: np.ndarray, t_env: np.ndarray, horizon: int, episode_steps: int, count: int,
+           gen: torch.Generator) -> np.ndarray:
+    """Up to `count` distinct (t, b) scene-steps of a rollout, uniformly among those where a UAV is near
+    (near [T, B, N]) and whose branches end inside the episode (t_env [T, B] + horizon < episode_steps).
+    Returns an int array [M, 2]."""
+    ok = near.any(axis=-1) & (t_env + horizon < episode_steps)
+    cand = np.argwhere(ok)
+    if len(cand) > count:
+        cand = cand[torch.randperm(len(cand), generator=gen)[:count].numpy()]
+    return cand
+
+
+@torch.no_grad()
+def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], obs: dict[str, torch.Tensor],
+           mean: torch.Tensor, log_std: torch.Tensor, near: torch.Tensor,
+           policy: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
+           value: Callable[[dict[str, torch.Tensor]], torch.Tensor], horizon: int, gamma: float,
+           gen: torch.Generator, to_torch: Callable[[dict], dict], hold: int = 1) -> VineBatch:
+    """Fly the antithetic pair of every branch state in `env` (2M slots) and return its samples.
+
+    snaps: env snapshots whose rows are the M branch states (`BatchedEnv.snapshot`, rows 0..M-1), scenes
+    their M scenes; obs [M, N, ...] / mean, log_std [M, N, 3] / near [M, N] the rollout's observation, policy
+    and near mask there; policy: the actor's (mean, log_std) of an observation; value: the critic's raw-unit
+    value of one.
+    """
+    m = mean.shape[0]
+    if env.num_envs != 2 * m:
+        raise ValueError(f"branch: the env needs 2 slots per branch state ({2 * m}), has {env.num_envs}")
+    pair = lambda x: x.repeat_interleave(2, dim=0)  # noqa: E731  (M, ...) -> (2M, ...): +, - of each state
+    sign = torch.tensor([1.0, -1.0]).repeat(m)[:, None, None]  # (2M, 1, 1)
+    log_std = log_std.expand_as(mean)
+    xi = torch.randn(mean.shape, generator=gen)
+    first = pair(mean) + sign * pair(log_std.exp() * xi)  # a_+- = mu +- sigma xi
+    rows = np.repeat(np.arange(m), 2)
+    env.restore(snaps, rows, [scenes[i] for i in rows])
+    o, r, _, _ = env.step(first.clamp(-1.0, 1.0).numpy())
+    g = torch.from_numpy(r).float()
+    for h in range(1, horizon):
+        o = to_torch(o)
+        z = pair(torch.randn(mean.shape, generator=gen))  # the same later noise in both branches
+        mu, ls = policy(o)
+        a = mu + ls.exp() * (sign * pair(xi) if h < hold else z)  # the pair's deviation held for `hold` steps
+        o, r, _, _ = env.step(a.clamp(-1.0, 1.0).numpy())
+        g += gamma ** h * torch.from_numpy(r).float()
+    g += gamma ** horizon * value(to_torch(o))
+    half = 0.5 * (g[0::2] - g[1::2])  # (M, N)
+    adv = torch.stack([half, -half], dim=1).reshape(2 * m, -1)
+    return VineBatch(obs={k: pair(obs[k]) for k in OBSERVATION_KEYS}, actions=first,
+                     log_probs=mappo.gaussian_log_prob(first, pair(mean), pair(log_std)), advantages=adv,
+                     mask=pair(near), env_steps=2 * m * horizon)

@@ -499,3 +499,21 @@ def test_actor_chase_refuses_bad_input_before_flying(load_tool, tmp_path, capsys
         with pytest.raises(SystemExit):
             tool.main(argv)
         assert msg in capsys.readouterr().err, argv
+
+
+def test_vine_probe_reads_a_ppo_run_and_accounts_for_every_closing_pair(load_tool, tmp_path):
+    probe = load_tool("vine_probe")
+    from flightgnn.train import Stage, Trainer, load_train_config
+
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=4000, seed=0, threads=1, num_envs=16,
+                            rollout_steps=50, scenario_overrides={"num_uavs": 1, "num_obstacles": 15},
+                            model={"hidden": 16, "heads": 2, "entity_mlp": 16, "head_ego": True},
+                            checkpoint_every_steps=4000)
+    Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None).run()  # one episode: last.pt
+    trainer = probe.load_trainer(tmp_path)
+    got = probe.probe(trainer, "one-uav-easy", hold=3, envs=16, horizon=5, every=4)
+    assert got["states"] > 0 and got["hold"] == 3 and -1.0 <= got["corr_adv_away"] <= 1.0
+    pairs = got["closing_pairs"]
+    assert pairs["n"] > 0  # an untrained policy among 15 boxes flies at some of them
+    shares = pairs["both_collide"] + pairs["neither"] + pairs["away_avoids_other_hits"] + pairs["away_hits_other_avoids"]
+    assert shares == pytest.approx(1.0)

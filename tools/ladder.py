@@ -72,6 +72,15 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              action gradient that makes RMATD3's graph actor learn, beside PPO's clipped likelihood ratio
     qgrad, qgrad1  the same with Q fitted to 5-step / 1-step returns bootstrapped on the critic's V (less noise
              than the lambda-returns, so dQ/da can show an action's own effect) and eta = 10; qgrad-eta1: 5-step, eta = 1
+    vine     encoder, and each update also flies antithetic branch pairs a = mu +- sigma xi from 200 of the
+             rollout's states where the UAV is within 0.5 m of something, 20 steps each with the same later noise
+             in both (flightgnn.vine; TRPO's vine with common random numbers): their return difference is the
+             action's own effect, added to the surrogate, each branch sample weighing 10 rollout samples; the
+             branch steps (up to 8,000 an update) count in --steps
+    vine-hold10  vine within 0.6 m, the pair's deviation held for 10 steps (a 0.5 s manoeuvre, not one step's
+             nudge); vine-closing-w10: within 0.8 m and closing on the nearest thing at over 0.5 m/s (where a
+             collision is decided); encoder-then-vine: that, --extend-ed from the encoder's 300k run
+    wide     encoder at the shipped feed-forward student's widths (128): is it the network's capacity?
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -118,6 +127,7 @@ RUNGS = {
     "hard": ("hard", {}),
 }
 ENCODER = {"hidden": 64, "heads": 4, "log_std_init": -0.5, "entity_mlp": 64, "head_ego": True}
+WIDE = {**ENCODER, "hidden": 128, "entity_mlp": 128}  # the shipped feed-forward student's widths
 FROM_DISTILLED = {  # the shipped feed-forward student's network, 2 DAgger rounds on the rung, then PPO
     "model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
     "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
@@ -166,6 +176,15 @@ VARIANTS = {
     "qgrad": {"model": ENCODER, "ppo_q_gradient": 10.0, "ppo_q_steps": 5},
     "qgrad1": {"model": ENCODER, "ppo_q_gradient": 10.0, "ppo_q_steps": 1},
     "qgrad-eta1": {"model": ENCODER, "ppo_q_gradient": 1.0, "ppo_q_steps": 5},
+    "vine": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_coef": 10.0},
+    "vine-hold10": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.6, "ppo_vine_coef": 10.0,
+                    "ppo_vine_hold": 10},
+    "wide": {"model": WIDE},
+    "vine-closing-w10": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
+                         "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5},
+    # vine-closing-w10 on from the encoder's 300k run (which arrives and collides): --extend that run
+    "encoder-then-vine": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
+                          "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

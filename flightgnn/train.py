@@ -97,6 +97,7 @@ class PPOConfig:
     vine_coef: float = 1.0
     vine_hold: int = 1  # the pair's deviation +- sigma xi is held (on the policy's mean) for this many steps
     vine_closing_m_s: float | None = None  # ... and, if set, only where the UAV closes on its nearest thing this fast
+    vine_credit_hold: bool = False  # every held step of a pair's deviation is a sample, with the pair's advantage
 
     def __post_init__(self) -> None:  # a TOML or JSON list reads back as the same config
         object.__setattr__(self, "value_split", tuple(self.value_split))
@@ -632,11 +633,10 @@ class Trainer:
                                                 world=self.world, nthread=self.cfg.threads)
         policy = lambda o: self.actor.dist(*[o[k] for k in OBSERVATION_KEYS])  # noqa: E731
         value = lambda o: self._value(o, None)[0]  # noqa: E731
-        batch = vine.branch(self.branch_envs[size], snap, [scenes[t][b] for t, b in picks],
+        return vine.branch(self.branch_envs[size], snap, [scenes[t][b] for t, b in picks],
                             {k: store[k][ti, bi] for k in OBSERVATION_KEYS}, means[ti, bi], log_stds[ti, bi],
                             torch.from_numpy(near[ti, bi]), policy, value, p.vine_horizon, p.gamma, self.gen,
-                            to_torch, hold=p.vine_hold)
-        return batch.first(m)
+                            to_torch, hold=p.vine_hold, credit_hold=p.vine_credit_hold, keep=m)
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):
@@ -764,7 +764,7 @@ class Trainer:
         if p.vine_states:
             vb = self.vine_batch
             near_adv = vb.advantages[vb.mask].abs() if vb is not None else torch.zeros(0)
-            out["vine_states"] = len(vb) // 2 if vb is not None else 0
+            out["vine_states"] = vb.states if vb is not None else 0
             out["vine_adv"] = float(near_adv.mean()) if len(near_adv) else 0.0
             out["vine_decisive"] = float((near_adv > 25.0).float().mean()) if len(near_adv) else 0.0
         return out

@@ -32,24 +32,19 @@ from flightgnn.scene import Scene
 
 @dataclass
 class VineBatch:
-    """2M branch samples (pairs interleaved: +, -), [2M, N, ...]; `mask` marks the UAVs that were near."""
+    """Branch samples, pairs interleaved (+, -), [2M, N, ...] (times the held steps with credit_hold); `mask`
+    marks the UAVs that were near."""
 
     obs: dict[str, torch.Tensor]
     actions: torch.Tensor  # [2M, N, 3] unclipped samples
     log_probs: torch.Tensor  # [2M, N] under the policy that flew the rollout
     advantages: torch.Tensor  # [2M, N] raw reward units
     mask: torch.Tensor  # [2M, N] bool
+    states: int  # M, the branch states
     env_steps: int  # control steps of one scene flown by the branches
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
-
-    def first(self, states: int) -> "VineBatch":
-        """The pairs of the first `states` branch states (the rest repeated them to fill the env); every
-        branch flown still counts in env_steps."""
-        n = 2 * states
-        return VineBatch({k: v[:n] for k, v in self.obs.items()}, self.actions[:n], self.log_probs[:n],
-                         self.advantages[:n], self.mask[:n], self.env_steps)
 
 
 def nearest(env: BatchedEnv) -> tuple[np.ndarray, np.ndarray]:
@@ -91,13 +86,16 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
            mean: torch.Tensor, log_std: torch.Tensor, near: torch.Tensor,
            policy: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
            value: Callable[[dict[str, torch.Tensor]], torch.Tensor], horizon: int, gamma: float,
-           gen: torch.Generator, to_torch: Callable[[dict], dict], hold: int = 1) -> VineBatch:
+           gen: torch.Generator, to_torch: Callable[[dict], dict], hold: int = 1, credit_hold: bool = False,
+           keep: int | None = None) -> VineBatch:
     """Fly the antithetic pair of every branch state in `env` (2M slots) and return its samples.
 
     snaps: env snapshots whose rows are the M branch states (`BatchedEnv.snapshot`, rows 0..M-1), scenes
     their M scenes; obs [M, N, ...] / mean, log_std [M, N, 3] / near [M, N] the rollout's observation, policy
     and near mask there; policy: the actor's (mean, log_std) of an observation; value: the critic's raw-unit
-    value of one.
+    value of one. With credit_hold every held step of a pair's deviation is a sample too (its state, its
+    action, the pair's advantage: the manoeuvre's); `keep` returns the samples of the first `keep` states only
+    (the rest filled the env's slots).
     """
     m = mean.shape[0]
     if env.num_envs != 2 * m:
@@ -107,6 +105,8 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     log_std = log_std.expand_as(mean)
     xi = torch.randn(mean.shape, generator=gen)
     first = pair(mean) + sign * pair(log_std.exp() * xi)  # a_+- = mu +- sigma xi
+    steps = [({k: pair(obs[k]) for k in OBSERVATION_KEYS}, first,
+              mappo.gaussian_log_prob(first, pair(mean), pair(log_std)))]  # (obs, action, log-prob) per held step
     rows = np.repeat(np.arange(m), 2)
     env.restore(snaps, rows, [scenes[i] for i in rows])
     o, r, _, _ = env.step(first.clamp(-1.0, 1.0).numpy())
@@ -116,11 +116,16 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
         z = pair(torch.randn(mean.shape, generator=gen))  # the same later noise in both branches
         mu, ls = policy(o)
         a = mu + ls.exp() * (sign * pair(xi) if h < hold else z)  # the pair's deviation held for `hold` steps
+        if credit_hold and h < hold:
+            steps.append(({k: o[k] for k in OBSERVATION_KEYS}, a, mappo.gaussian_log_prob(a, mu, ls.expand_as(mu))))
         o, r, _, _ = env.step(a.clamp(-1.0, 1.0).numpy())
         g += gamma ** h * torch.from_numpy(r).float()
     g += gamma ** horizon * value(to_torch(o))
     half = 0.5 * (g[0::2] - g[1::2])  # (M, N)
     adv = torch.stack([half, -half], dim=1).reshape(2 * m, -1)
-    return VineBatch(obs={k: pair(obs[k]) for k in OBSERVATION_KEYS}, actions=first,
-                     log_probs=mappo.gaussian_log_prob(first, pair(mean), pair(log_std)), advantages=adv,
-                     mask=pair(near), env_steps=2 * m * horizon)
+    n = 2 * (m if keep is None else keep)
+    cat = lambda xs: torch.cat([x[:n] for x in xs])  # noqa: E731
+    return VineBatch(obs={k: cat([s[0][k] for s in steps]) for k in OBSERVATION_KEYS},
+                     actions=cat([s[1] for s in steps]), log_probs=cat([s[2] for s in steps]),
+                     advantages=cat([adv] * len(steps)), mask=cat([pair(near)] * len(steps)), states=n // 2,
+                     env_steps=2 * m * horizon)

@@ -98,8 +98,18 @@ def test_branch_pairs_are_antithetic_and_their_advantage_is_half_the_return_diff
                     g += gamma ** h * r
                 returns.append(g)
         np.testing.assert_allclose(vb.advantages[0::2].numpy(), 0.5 * (returns[0] - returns[1]), rtol=1e-5, atol=1e-4)
-        assert vb.env_steps == 6 * horizon
-        assert torch.equal(vb.first(2).actions, vb.actions[:4])
+        assert vb.env_steps == 6 * horizon and vb.states == 3
+        kept = vine.branch(br, snap, scenes, obs, mean, log_std, torch.ones(3, 1, dtype=torch.bool), drift,
+                           _zero_value, horizon, gamma, torch.Generator().manual_seed(7), to_torch, keep=2)
+        assert kept.states == 2 and kept.env_steps == vb.env_steps  # every flown branch counts
+        assert torch.equal(kept.actions, vb.actions[:4]) and torch.equal(kept.advantages, vb.advantages[:4])
+        held = vine.branch(br, snap, scenes, obs, mean, log_std, torch.ones(3, 1, dtype=torch.bool), drift,
+                           _zero_value, horizon, gamma, torch.Generator().manual_seed(7), to_torch, hold=3,
+                           credit_hold=True)
+        assert len(held) == 3 * 6  # the 3 held steps of each of the 6 branches
+        np.testing.assert_allclose(held.actions[6:12], 0.3 + (held.actions[:6] - mean.repeat_interleave(2, 0)),
+                                   atol=1e-6)  # the drift policy's mean 0.3, the same deviation +- sigma xi
+        assert torch.equal(held.advantages[6:12], held.advantages[:6])
 
 
 def test_near_a_box_the_vine_advantage_follows_the_noise_that_turns_away_from_it():

@@ -79,7 +79,8 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              branch steps (up to 8,000 an update) count in --steps
     vine-hold10  vine within 0.6 m, the pair's deviation held for 10 steps (a 0.5 s manoeuvre, not one step's
              nudge); vine-closing-w10: within 0.8 m and closing on the nearest thing at over 0.5 m/s (where a
-             collision is decided); encoder-then-vine: that, --extend-ed from the encoder's 300k run
+             collision is decided); encoder-then-vine: that, --extend-ed from the encoder's 300k run;
+             encoder-then-vine-credit: that with every held step of a pair's manoeuvre a sample with its advantage
     wide     encoder at the shipped feed-forward student's widths (128): is it the network's capacity?
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
@@ -185,6 +186,10 @@ VARIANTS = {
     # vine-closing-w10 on from the encoder's 300k run (which arrives and collides): --extend that run
     "encoder-then-vine": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
                           "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5},
+    # ... with every held step of a pair's manoeuvre a sample (ppo.vine_credit_hold)
+    "encoder-then-vine-credit": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8,
+                                 "ppo_vine_coef": 10.0, "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5,
+                                 "ppo_vine_credit_hold": True},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

@@ -215,13 +215,16 @@ class BatchedEnv:
     def snapshot(self) -> dict[str, np.ndarray]:
         """Copies of every slot's dynamic state, (B, ...) each: `restore` puts any of its rows back, in this
         env or in another of the same scenario (with the scenes those slots flew), and the flight goes on
-        exactly as it would have from here — for branching rollouts from states a rollout visited."""
+        exactly as it would have from here to its episode's end (the next scene comes from the restoring
+        env's own source) — for branching rollouts from states a rollout visited."""
         if self._actuation is not None:
             raise ConfigError("snapshot: the arducopter vehicle model's autopilot state is not captured")
         return {"physics": self.physics.get_state(), **{k: getattr(self, k).copy() for k in _DYNAMIC}}
 
     def restore(self, snap: dict[str, np.ndarray], rows: np.ndarray, scenes: list[Scene]) -> dict[str, np.ndarray]:
         """Slot k flies scenes[k] from the state snap[...][rows[k]] (one row per slot). Returns the observation."""
+        if self._actuation is not None:
+            raise ConfigError("restore: the arducopter vehicle model's autopilot state is not captured")
         rows = np.asarray(rows)
         if rows.shape != (self.num_envs,):
             raise ValueError(f"restore: need one snapshot row per slot ({self.num_envs}), got shape {rows.shape}")

@@ -8,7 +8,7 @@ value of its final observation instead of zero — `gae` takes that value explic
 - `gae`: generalised advantage estimation with explicit next-state values and episode ends.
 - `n_step_returns`: n-step bootstrapped returns on the same inputs (the targets of train.py's Q, ppo.q_gradient).
 - `gaussian_log_prob` / `gaussian_entropy`: the diagonal Gaussian policy over 3 acceleration ratios.
-- `ppo_loss`: the clipped surrogate, clipped value loss, entropy bonus, and diagnostics.
+- `clipped_surrogate` / `ppo_loss`: the clipped surrogate; with the clipped value loss, entropy bonus and diagnostics.
 - `ValueNorm`: MAPPO's running normalisation of value targets (debiased EMA of mean and mean square).
 """
 
@@ -95,6 +95,11 @@ def value_error(e: torch.Tensor, huber_delta: float | None = None) -> torch.Tens
     return nn.functional.huber_loss(e, torch.zeros_like(e), reduction="none", delta=huber_delta)
 
 
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's per-sample objective min(r A, clip(r, 1 - clip, 1 + clip) A) (to be maximised)."""
+    return torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
+
+
 def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor,
              new_values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, entropy: torch.Tensor,
              clip: float = 0.2, value_clip: float | None = 0.2, vf_coef: float = 0.5,
@@ -111,8 +116,7 @@ def ppo_loss(new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages:
     """
     log_ratio = new_log_prob - old_log_prob
     ratio = log_ratio.exp()
-    surrogate = torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
-    policy = -surrogate.mean()
+    policy = -clipped_surrogate(ratio, advantages, clip).mean()
     err = value_error(new_values - returns, huber_delta)
     if value_clip is not None:
         clipped = old_values + (new_values - old_values).clamp(-value_clip, value_clip)

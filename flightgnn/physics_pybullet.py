@@ -284,7 +284,8 @@ class PybulletBackend:
     def get_state(self) -> np.ndarray:
         raise ConfigError("state snapshots (BatchedEnv.snapshot, vine rollouts) need the mujoco backend")
 
-    set_state = get_state
+    def set_state(self, state: np.ndarray) -> None:
+        raise ConfigError("state snapshots (BatchedEnv.snapshot, vine rollouts) need the mujoco backend")
 
     def close(self) -> None:
         for slot in self._slots:

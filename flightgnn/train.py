@@ -53,7 +53,7 @@ CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "e
               "success_rate", "collision_rate", "avg_collision_count", "policy_loss", "value_loss", "entropy",
               "approx_kl", "clip_fraction", "explained_variance", "action_std")
 # with ppo.vine_states: branch states per update, mean |A| of their near UAVs' samples (raw reward units), and the
-# share of those pairs whose returns differ by a collision's worth (|G+ - G-| > 50)
+# share of those whose pair's returns differ by more than half a collision's -100 (|G+ - G-| > 50)
 VINE_FIELDS = ("vine_states", "vine_adv", "vine_decisive")
 
 
@@ -209,6 +209,8 @@ class TrainConfig:
             value = getattr(p, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"ppo.{name} must be an integer >= {low}, got {value!r}")
+        if p.vine_closing_m_s is not None and not math.isfinite(p.vine_closing_m_s):
+            raise ConfigError(f"ppo.vine_closing_m_s must be a finite speed (or absent), got {p.vine_closing_m_s!r}")
         if p.vine_hold > p.vine_horizon:
             raise ConfigError(f"ppo.vine_hold ({p.vine_hold}) must not exceed ppo.vine_horizon ({p.vine_horizon})")
         if not (p.vine_near_m > 0 and p.vine_coef >= 0 and math.isfinite(p.vine_near_m + p.vine_coef)):
@@ -543,7 +545,8 @@ class Trainer:
         if self.critic_recurrent:
             critic_h0 = self.critic_h.clone()
         episodes, std_sum = [], 0.0
-        branching = self.cfg.ppo.vine_states > 0
+        # ppo.vine_states: not while only the critic trains (critic_warmup_updates), whose updates would not use them
+        branching = self.cfg.ppo.vine_states > 0 and self.update >= self.cfg.ppo.critic_warmup_updates
         snaps, scenes, near, t_env, means, log_stds = [], [], [], [], [], []  # per step, for the vine's branches
         for t in range(t_len):
             obs = self.obs
@@ -602,6 +605,7 @@ class Trainer:
                 next_values[t] = final_value  # used only where ends[t]; see below
                 episodes.append(info.episodes)
         self.rollout_std = std_sum / t_len  # the mean action std it sampled with (logged as action_std)
+        self.vine_batch = None
         if branching:
             self.vine_batch = self._branch(snaps, scenes, np.stack(near), np.stack(t_env), store,
                                            torch.stack(means), torch.stack(log_stds))
@@ -723,11 +727,13 @@ class Trainer:
             vine_adv = vb.advantages / adv_scale
         sums: dict[str, float] = {}
         n_mb = 0
+        chunks = math.ceil(count / size)
+        vine_size = math.ceil(len(vb) / chunks) if vb is not None else 0
         for _ in range(p.epochs):
             perm = torch.randperm(count, generator=self.gen)
             vine_perm = torch.randperm(len(vb), generator=self.gen) if vb is not None else None
             epoch_kl, epoch_mb = 0.0, 0
-            for k, start in enumerate(range(0, count, size)):
+            for chunk, start in enumerate(range(0, count, size)):
                 idx = perm[start:start + size]
                 logp, ent, v, mean = self._evaluate_actions(ro, obs, data["actions"], idx)
                 parts = mappo.ppo_loss(logp, pick(data["logp"], idx), pick(data["adv"], idx), v,
@@ -736,8 +742,7 @@ class Trainer:
                                        huber_delta=p.huber_delta)
                 loss = p.vf_coef * parts.value if warming else parts.total
                 if vb is not None:  # this minibatch's share of the branch samples, each weighing vine_coef rollout samples
-                    vine_size = math.ceil(len(vb) / p.minibatches)
-                    vine_idx = vine_perm[k * vine_size:(k + 1) * vine_size]
+                    vine_idx = vine_perm[chunk * vine_size:(chunk + 1) * vine_size]
                     loss = loss + p.vine_coef * self._vine_loss(vb, vine_adv, vine_idx) / logp.numel()
                 if self.q is not None:
                     q_fit, q_climb = self._q_terms({k: x[idx] for k, x in obs.items()}, data["actions"][idx], mean,
@@ -771,11 +776,9 @@ class Trainer:
 
     def _vine_loss(self, vb: vine.VineBatch, adv: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """PPO's clipped surrogate on branch samples idx, summed over the UAVs that were near."""
-        mean, log_std = self.actor.dist(*[vb.obs[k][idx] for k in OBSERVATION_KEYS])
+        mean, log_std = self.actor.dist(*[vb.obs[key][idx] for key in OBSERVATION_KEYS])
         ratio = (mappo.gaussian_log_prob(vb.actions[idx], mean, log_std) - vb.log_probs[idx]).exp()
-        a, mask = adv[idx], vb.mask[idx].float()
-        surrogate = torch.min(ratio * a, ratio.clamp(1.0 - self.cfg.ppo.clip, 1.0 + self.cfg.ppo.clip) * a)
-        return -(surrogate * mask).sum()
+        return -(mappo.clipped_surrogate(ratio, adv[idx], self.cfg.ppo.clip) * vb.mask[idx].float()).sum()
 
     # ------------------------------------------------------------------ checkpoints
     def payload(self) -> dict:

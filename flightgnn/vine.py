@@ -13,6 +13,8 @@ followed happened to hit (README, "Where PPO's signal goes": correlation +0.002 
 avoided it), and no baseline of the observation removes that. The pair's difference does: same state, same
 later noise, only the action differs. Branch states are drawn where a UAV is within `near_m` of a box, wall
 or UAV (where avoidance is decided); every branch step is an environment step and counts in the budget.
+With several UAVs in a scene all of them deviate together, so a UAV's A also carries its neighbours'
+deviations (zero-mean, extra variance): "only the action differs" holds per scene; measured on one UAV only.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ class VineBatch:
     advantages: torch.Tensor  # [2M, N] raw reward units
     mask: torch.Tensor  # [2M, N] bool
     states: int  # M, the branch states
-    env_steps: int  # control steps of one scene flown by the branches
+    env_steps: int  # environment steps (slot-steps) the branches flew, the unused repeats included
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -94,8 +96,9 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     their M scenes; obs [M, N, ...] / mean, log_std [M, N, 3] / near [M, N] the rollout's observation, policy
     and near mask there; policy: the actor's (mean, log_std) of an observation; value: the critic's raw-unit
     value of one. With credit_hold every held step of a pair's deviation is a sample too (its state, its
-    action, the pair's advantage: the manoeuvre's); `keep` returns the samples of the first `keep` states only
-    (the rest filled the env's slots).
+    action, the pair's advantage: the manoeuvre's), each at full weight, so the pairs weigh `hold` times as
+    much in the loss; `keep` returns the samples of the first `keep` states only (the rest repeated them to
+    fill the env's slots; flown and counted in env_steps, not used).
     """
     m = mean.shape[0]
     if env.num_envs != 2 * m:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from flightgnn import vine
+from flightgnn import mappo, vine
 from flightgnn.config import ConfigError
 from flightgnn.env import BatchedEnv
 from flightgnn.train import VINE_FIELDS, Stage, Trainer, load_train_config, to_torch
@@ -36,19 +36,24 @@ def _zero_value(o: dict) -> torch.Tensor:
     return torch.zeros(o["ego"].shape[:-1])
 
 
-def test_a_restored_flight_goes_on_exactly_as_the_original_in_another_env():
+def test_a_restored_flight_goes_on_exactly_as_the_original_in_another_used_env():
+    """The snapshot is a copy: the original flies on for 40 steps (with contacts) and a used env, restored
+    from it afterwards, flies the same 40 steps again."""
     with BatchedEnv("easy", num_envs=4) as a, BatchedEnv("easy", num_envs=3) as b:
         a.reset(seed=3)
         _flown(a, 30)
+        snap, scenes, before = a.snapshot(), list(a.slot_scenes), a.observe()
         rows = np.array([2, 0, 2])
-        ob = b.restore(a.snapshot(), rows, [a.slot_scenes[i] for i in rows])
-        oa = a.observe()
-        for k in oa:
-            np.testing.assert_array_equal(ob[k], oa[k][rows])
         rng = np.random.default_rng(1)
-        for _ in range(40):
-            act = rng.uniform(-1, 1, (4, 5, 3))
-            oa, ra, _, ia = a.step(act)
+        acts = rng.uniform(-1, 1, (40, 4, 5, 3))
+        recorded = [a.step(act) for act in acts]
+        assert sum(int(info.collision_events.sum()) for _, _, _, info in recorded) > 0  # contacts happen
+        b.reset(seed=99)
+        _flown(b, 10, seed=5)  # b's slots hold other scenes and states first
+        ob = b.restore(snap, rows, [scenes[i] for i in rows])
+        for k in before:
+            np.testing.assert_array_equal(ob[k], before[k][rows])
+        for act, (oa, ra, _, ia) in zip(acts, recorded):
             ob, rb, _, ib = b.step(act[rows])
             np.testing.assert_array_equal(rb, ra[rows])
             np.testing.assert_array_equal(ib.collision_events, ia.collision_events[rows])
@@ -87,6 +92,9 @@ def test_branch_pairs_are_antithetic_and_their_advantage_is_half_the_return_diff
         np.testing.assert_allclose(vb.actions[0::2], mean + 0.5 * xi, atol=1e-6)
         np.testing.assert_allclose(vb.actions[1::2], mean - 0.5 * xi, atol=1e-6)
         np.testing.assert_allclose(vb.advantages[0::2], -vb.advantages[1::2])
+        pair = lambda x: x.repeat_interleave(2, 0)  # noqa: E731
+        np.testing.assert_allclose(vb.log_probs, mappo.gaussian_log_prob(vb.actions, pair(mean), pair(log_std)))
+        assert vb.mask.all() and vb.mask.shape == (6, 1)
         returns = []
         for sign in (1.0, -1.0):
             with BatchedEnv("easy", num_envs=3, **ONE_BOX) as one:
@@ -107,7 +115,7 @@ def test_branch_pairs_are_antithetic_and_their_advantage_is_half_the_return_diff
                            _zero_value, horizon, gamma, torch.Generator().manual_seed(7), to_torch, hold=3,
                            credit_hold=True)
         assert len(held) == 3 * 6  # the 3 held steps of each of the 6 branches
-        np.testing.assert_allclose(held.actions[6:12], 0.3 + (held.actions[:6] - mean.repeat_interleave(2, 0)),
+        np.testing.assert_allclose(held.actions[6:12], 0.3 + (held.actions[:6] - pair(mean)),
                                    atol=1e-6)  # the drift policy's mean 0.3, the same deviation +- sigma xi
         assert torch.equal(held.advantages[6:12], held.advantages[:6])
 
@@ -147,11 +155,12 @@ def test_nearest_gives_the_clearance_and_the_closing_speed_on_the_nearest_box_wa
         env.reset(seed=1)
         _flown(env, 20)
         clear, closing = vine.nearest(env)
-        np.testing.assert_allclose(clear, min_clearance(env.pos, env.obstacle_center, env.obstacle_half, 0.1))
+        radius = env.world.uav.radius_m
+        np.testing.assert_allclose(clear, min_clearance(env.pos, env.obstacle_center, env.obstacle_half, radius))
         # the closing speed is the rate at which that clearance falls: check it against a short free flight
         dt = 1e-4
         moved = env.pos + dt * env.vel
-        later = min_clearance(moved, env.obstacle_center, env.obstacle_half, 0.1)
+        later = min_clearance(moved, env.obstacle_center, env.obstacle_half, radius)
         rate = (clear - later) / dt
         np.testing.assert_allclose(closing, rate, atol=1e-2)
 
@@ -182,8 +191,24 @@ def test_ppo_with_vine_states_trains_counts_the_branch_steps_and_logs_them(tmp_p
     assert header[-len(VINE_FIELDS):] == list(VINE_FIELDS)
 
 
+def test_without_vine_states_ppo_takes_no_snapshot(tmp_path, monkeypatch):
+    def refuse(self):
+        raise AssertionError("snapshot taken with ppo.vine_states = 0")
+
+    monkeypatch.setattr(BatchedEnv, "snapshot", refuse)
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=800, seed=0, threads=1, num_envs=16,
+                            rollout_steps=50, scenario_overrides=ONE_BOX, model=ENCODER)
+    trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+    trainer.run(max_updates=1)
+    assert trainer.step == 800 and trainer.vine_batch is None
+
+
 @pytest.mark.parametrize("over, what", [
     ({"ppo_vine_states": -1}, "vine_states"),
+    ({"ppo_vine_states": True}, "vine_states"),
+    ({"ppo_vine_states": 8, "ppo_vine_hold": 30}, "must not exceed"),
+    ({"ppo_vine_states": 8, "ppo_vine_coef": -1.0}, "vine_coef"),
+    ({"ppo_vine_states": 8, "ppo_vine_closing_m_s": float("nan")}, "vine_closing_m_s"),
     ({"ppo_vine_states": 8, "ppo_vine_horizon": 0}, "vine_horizon"),
     ({"ppo_vine_states": 8, "ppo_vine_near_m": 0.0}, "vine_near_m"),
     ({"ppo_vine_states": 8, "model": {**ENCODER, "memory": 16}}, "feed-forward"),

@@ -129,6 +129,9 @@ RUNGS = {
 }
 ENCODER = {"hidden": 64, "heads": 4, "log_std_init": -0.5, "entity_mlp": 64, "head_ego": True}
 WIDE = {**ENCODER, "hidden": 128, "entity_mlp": 128}  # the shipped feed-forward student's widths
+# branch pairs from states closing at > 0.5 m/s within 0.8 m, the deviation held 10 steps, each sample 10 rollout ones
+VINE_CLOSING = {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
+                "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5}
 FROM_DISTILLED = {  # the shipped feed-forward student's network, 2 DAgger rounds on the rung, then PPO
     "model": {"hidden": 128, "heads": 4, "entity_mlp": 128, "head_ego": True, "log_std_init": -0.5},
     "distill": {"rounds": 2, "beta": [0.0], "init_from": "models/policies/ec_informappo_distilled_ff.pt"},
@@ -181,15 +184,9 @@ VARIANTS = {
     "vine-hold10": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.6, "ppo_vine_coef": 10.0,
                     "ppo_vine_hold": 10},
     "wide": {"model": WIDE},
-    "vine-closing-w10": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
-                         "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5},
-    # vine-closing-w10 on from the encoder's 300k run (which arrives and collides): --extend that run
-    "encoder-then-vine": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8, "ppo_vine_coef": 10.0,
-                          "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5},
-    # ... with every held step of a pair's manoeuvre a sample (ppo.vine_credit_hold)
-    "encoder-then-vine-credit": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.8,
-                                 "ppo_vine_coef": 10.0, "ppo_vine_hold": 10, "ppo_vine_closing_m_s": 0.5,
-                                 "ppo_vine_credit_hold": True},
+    "vine-closing-w10": VINE_CLOSING,
+    "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
+    "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,8 @@ def load_trainer(run: Path) -> Trainer:
     folder = run if run.is_dir() else run.parent
     ckpt = run / "last.pt" if run.is_dir() else run
     cfg = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
-    trainer = Trainer(cfg, Path("/tmp") / "vine_probe", progress=False, tensorboard=False, log=lambda s: None)
+    trainer = Trainer(cfg, Path(tempfile.mkdtemp(prefix="vine_probe_")), progress=False, tensorboard=False,
+                      log=lambda s: None)
     trainer.restore(ckpt)
     return trainer
 
@@ -87,13 +89,14 @@ def probe(trainer: Trainer, rung: str, hold: int, envs: int = 80, horizon: int =
                               "corr_adv_away": float(np.corrcoef(adv[m], along[m])[0, 1]),
                               "mean_abs_adv": float(np.abs(adv[m]).mean())})
     m = (clear < 0.5) & (closing > 0.5)
+    out = {"rung": rung, "hold": hold, "horizon": horizon, "near_m": near_m, "states": len(r),
+           "corr_adv_away": float(np.corrcoef(adv, along)[0, 1]), "bands": bands, "closing_pairs": {"n": 0}}
     if not m.any():
-        return {"rung": rung, "hold": hold, "horizon": horizon, "near_m": near_m, "states": len(r),
-                "corr_adv_away": float(np.corrcoef(adv, along)[0, 1]), "bands": bands, "closing_pairs": {"n": 0}}
+        return out
     away_hit = np.where(along > 0, hit_plus, hit_minus)[m]
     other_hit = np.where(along > 0, hit_minus, hit_plus)[m]
     away_adv = np.where(along > 0, adv, -adv)[m]
-    closing_pairs = {
+    out["closing_pairs"] = {
         "n": int(m.sum()),
         "both_collide": float((away_hit * other_hit).mean()),
         "neither": float(((1 - away_hit) * (1 - other_hit)).mean()),
@@ -101,8 +104,7 @@ def probe(trainer: Trainer, rung: str, hold: int, envs: int = 80, horizon: int =
         "away_hits_other_avoids": float(((away_hit == 1) & (other_hit == 0)).mean()),
         "mean_adv_away_branch": float(away_adv.mean()),
     }
-    return {"rung": rung, "hold": hold, "horizon": horizon, "near_m": near_m, "states": len(r),
-            "corr_adv_away": float(np.corrcoef(adv, along)[0, 1]), "bands": bands, "closing_pairs": closing_pairs}
+    return out
 
 
 def main() -> None:
@@ -111,10 +113,14 @@ def main() -> None:
     ap.add_argument("--rung", default="one-uav-easy", choices=list(RUNGS))
     ap.add_argument("--hold", type=int, nargs="+", default=[1, 10])
     ap.add_argument("--envs", type=int, default=80)
+    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--near", type=float, default=1.0, help="branch from UAVs within this clearance [m]")
+    ap.add_argument("--every", type=int, default=3, help="branch every k control steps")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     trainer = load_trainer(args.run)
-    out = {"run": str(args.run), "probes": [probe(trainer, args.rung, h, envs=args.envs) for h in args.hold]}
+    out = {"run": str(args.run), "probes": [probe(trainer, args.rung, h, envs=args.envs, horizon=args.horizon,
+                                                  near_m=args.near, every=args.every) for h in args.hold]}
     for p in out["probes"]:
         c = p["closing_pairs"]
         if not c["n"]:

@@ -430,9 +430,7 @@ class Trainer:
     def _open_env(self, stage_idx: int, env_state: dict | None = None) -> None:
         if self.env is not None:
             self.env.close()
-        for branch_env in self.branch_envs.values():
-            branch_env.close()
-        self.branch_envs = {}
+        self._close_branch_envs()
         stage = self.cfg.stages[stage_idx]
         self.env = BatchedEnv(stage.scenario, num_envs=self.cfg.num_envs, backend=self.cfg.backend,
                               world=self.world, nthread=self.cfg.threads, scene_pool=self.cfg.scene_pool or None,
@@ -449,6 +447,11 @@ class Trainer:
             self.actor_h = self.actor.initial_state(b, n)
         if self.critic_recurrent:
             self.critic_h = self.critic.initial_state(b, n)
+
+    def _close_branch_envs(self) -> None:
+        for branch_env in self.branch_envs.values():
+            branch_env.close()
+        self.branch_envs = {}
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()
@@ -993,9 +996,7 @@ class Trainer:
         if self.env is not None:
             self.env.close()
             self.env = None
-        for branch_env in self.branch_envs.values():
-            branch_env.close()
-        self.branch_envs = {}
+        self._close_branch_envs()
 
 
 def stage_checkpoint_name(index: int, scenario: str) -> str:

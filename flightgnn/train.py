@@ -218,14 +218,14 @@ class TrainConfig:
                               f"{p.vine_coef!r}")
         if p.vine_states and (self.algo == "rmappo" or self.model.get("memory", 0) or self.model.get("sde")
                               or self.model.get("velocity_gain", 0) or self.model.get("critic_cost_to_go")
-                              or self.distill is not None or self.warm_start is not None or self.action_repeat > 1
+                              or self.distill is not None or self.warm_start is not None
                               or p.value_split or p.collision_terminal or p.cost_to_go_shaping or p.q_gradient
                               or p.noise_correlation or self.backend != "mujoco" or self.vehicle_model != "ideal"):
             raise ConfigError("ppo.vine_states is for the feed-forward graph actors trained by PPO from scratch on the "
                               "mujoco backend and the ideal vehicle, with white exploration noise and the Table 1 "
                               "reward as it is (not rmappo, memory, sde, velocity_gain, critic_cost_to_go, [distill], "
-                              "[warm_start], action_repeat > 1, value_split, collision_terminal, shaping, q_gradient "
-                              "or noise_correlation)")
+                              "[warm_start], value_split, collision_terminal, shaping, q_gradient or "
+                              "noise_correlation)")
 
     @property
     def steps_per_update(self) -> int:
@@ -627,7 +627,8 @@ class Trainer:
         """ppo.vine_states: the antithetic branch pairs of up to M of the rollout's states where a UAV was near
         something (near [T, B, N], t_env [T, B], means / log_stds [T, B, N, 3]); None when there was none."""
         p = self.cfg.ppo
-        picks = vine.choose(near, t_env, p.vine_horizon, self.world.time.episode_steps, p.vine_states, self.gen)
+        k = self.cfg.action_repeat  # the branches' decisions, like the rollout's, hold k control steps
+        picks = vine.choose(near, t_env, p.vine_horizon * k, self.world.time.episode_steps, p.vine_states, self.gen)
         if not len(picks):
             return None
         m = len(picks)
@@ -643,7 +644,7 @@ class Trainer:
         return vine.branch(self.branch_envs[size], snap, [scenes[t][b] for t, b in picks],
                             {k: store[k][ti, bi] for k in OBSERVATION_KEYS}, means[ti, bi], log_stds[ti, bi],
                             torch.from_numpy(near[ti, bi]), policy, value, p.vine_horizon, p.gamma, self.gen,
-                            to_torch, hold=p.vine_hold, credit_hold=p.vine_credit_hold, keep=m)
+                            to_torch, hold=p.vine_hold, credit_hold=p.vine_credit_hold, keep=m, repeat=k)
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):

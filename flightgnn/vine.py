@@ -74,8 +74,8 @@ def nearest(env: BatchedEnv) -> tuple[np.ndarray, np.ndarray]:
 def choose(near: np.ndarray, t_env: np.ndarray, horizon: int, episode_steps: int, count: int,
            gen: torch.Generator) -> np.ndarray:
     """Up to `count` distinct (t, b) scene-steps of a rollout, uniformly among those where a UAV is near
-    (near [T, B, N]) and whose branches end inside the episode (t_env [T, B] + horizon < episode_steps).
-    Returns an int array [M, 2]."""
+    (near [T, B, N]) and whose branches, `horizon` control steps long, end inside the episode (t_env [T, B] +
+    horizon < episode_steps). Returns an int array [M, 2]."""
     ok = near.any(axis=-1) & (t_env + horizon < episode_steps)
     cand = np.argwhere(ok)
     if len(cand) > count:
@@ -89,7 +89,7 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
            policy: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
            value: Callable[[dict[str, torch.Tensor]], torch.Tensor], horizon: int, gamma: float,
            gen: torch.Generator, to_torch: Callable[[dict], dict], hold: int = 1, credit_hold: bool = False,
-           keep: int | None = None) -> VineBatch:
+           keep: int | None = None, repeat: int = 1) -> VineBatch:
     """Fly the antithetic pair of every branch state in `env` (2M slots) and return its samples.
 
     snaps: env snapshots whose rows are the M branch states (`BatchedEnv.snapshot`, rows 0..M-1), scenes
@@ -98,7 +98,9 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     value of one. With credit_hold every held step of a pair's deviation is a sample too (its state, its
     action, the pair's advantage: the manoeuvre's), each at full weight, so the pairs weigh `hold` times as
     much in the loss; `keep` returns the samples of the first `keep` states only (the rest repeated them to
-    fill the env's slots; flown and counted in env_steps, not used).
+    fill the env's slots; flown and counted in env_steps, not used). With `repeat` = k (a policy deciding every
+    k control steps, train.py's action_repeat) every branch step is a decision held k control steps, its reward
+    the discounted sum of theirs, and `horizon`, `hold` and the discount count decisions.
     """
     m = mean.shape[0]
     if env.num_envs != 2 * m:
@@ -112,8 +114,7 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
               mappo.gaussian_log_prob(first, pair(mean), pair(log_std)))]  # (obs, action, log-prob) per held step
     rows = np.repeat(np.arange(m), 2)
     env.restore(snaps, rows, [scenes[i] for i in rows])
-    o, r, _, _ = env.step(first.clamp(-1.0, 1.0).numpy())
-    g = torch.from_numpy(r).float()
+    o, g = decide(env, first, repeat, gamma)
     for h in range(1, horizon):
         o = to_torch(o)
         z = pair(torch.randn(mean.shape, generator=gen))  # the same later noise in both branches
@@ -121,9 +122,9 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
         a = mu + ls.exp() * (sign * pair(xi) if h < hold else z)  # the pair's deviation held for `hold` steps
         if credit_hold and h < hold:
             steps.append(({k: o[k] for k in OBSERVATION_KEYS}, a, mappo.gaussian_log_prob(a, mu, ls.expand_as(mu))))
-        o, r, _, _ = env.step(a.clamp(-1.0, 1.0).numpy())
-        g += gamma ** h * torch.from_numpy(r).float()
-    g += gamma ** horizon * value(to_torch(o))
+        o, r = decide(env, a, repeat, gamma)
+        g += gamma ** (repeat * h) * r
+    g += gamma ** (repeat * horizon) * value(to_torch(o))
     half = 0.5 * (g[0::2] - g[1::2])  # (M, N)
     adv = torch.stack([half, -half], dim=1).reshape(2 * m, -1)
     n = 2 * (m if keep is None else keep)
@@ -131,4 +132,14 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     return VineBatch(obs={k: cat([s[0][k] for s in steps]) for k in OBSERVATION_KEYS},
                      actions=cat([s[1] for s in steps]), log_probs=cat([s[2] for s in steps]),
                      advantages=cat([adv] * len(steps)), mask=cat([pair(near)] * len(steps)), states=n // 2,
-                     env_steps=2 * m * horizon)
+                     env_steps=2 * m * horizon * repeat)
+
+
+def decide(env: BatchedEnv, action: torch.Tensor, repeat: int, gamma: float) -> tuple[dict, torch.Tensor]:
+    """One decision: `action` (clipped) for `repeat` control steps; (the last observation, sum_i gamma^i r_i)."""
+    a = action.clamp(-1.0, 1.0).numpy()
+    total = 0.0
+    for i in range(repeat):
+        o, r, _, _ = env.step(a)
+        total = total + gamma ** i * r
+    return o, torch.from_numpy(np.asarray(total)).float()

@@ -120,6 +120,37 @@ def test_branch_pairs_are_antithetic_and_their_advantage_is_half_the_return_diff
         assert torch.equal(held.advantages[6:12], held.advantages[:6])
 
 
+def test_with_decisions_held_several_steps_a_branch_step_is_a_decision():
+    """repeat = 2: every branch action flies two control steps and its reward is r_0 + gamma r_1; the horizon,
+    the hold and the discount count decisions (recomputed by hand as above)."""
+    horizon, gamma, repeat = 3, 0.9, 2
+    with BatchedEnv("easy", num_envs=2, **ONE_BOX) as env, BatchedEnv("easy", num_envs=4, **ONE_BOX) as br:
+        env.reset(seed=4)
+        _flown(env, 15)
+        snap, scenes, obs = env.snapshot(), list(env.slot_scenes), to_torch(env.observe())
+        mean = torch.tensor([[[0.4, 0.1, 0.0]], [[-0.2, 0.3, 0.1]]])
+        log_std = torch.full_like(mean, np.log(0.5))
+        still = lambda o: (torch.zeros(o["ego"].shape[:-1] + (3,)), torch.full(o["ego"].shape[:-1] + (3,), np.log(0.5)))  # noqa: E731
+        vb = vine.branch(br, snap, scenes, obs, mean, log_std, torch.ones(2, 1, dtype=torch.bool), still,
+                         _zero_value, horizon, gamma, torch.Generator().manual_seed(3), to_torch, repeat=repeat)
+        assert vb.env_steps == 4 * horizon * repeat
+        gen = torch.Generator().manual_seed(3)
+        xi = torch.randn(mean.shape, generator=gen)
+        later = [torch.randn(mean.shape, generator=gen) for _ in range(1, horizon)]
+        returns = []
+        for sign in (1.0, -1.0):
+            with BatchedEnv("easy", num_envs=2, **ONE_BOX) as one:
+                one.restore(snap, np.arange(2), scenes)
+                actions = [mean + sign * 0.5 * xi] + [0.5 * z for z in later]
+                g, k = 0.0, 0
+                for a in actions:
+                    for _ in range(repeat):
+                        _, r, _, _ = one.step(a.clamp(-1, 1).numpy())
+                        g, k = g + gamma ** k * r, k + 1
+                returns.append(g)
+        np.testing.assert_allclose(vb.advantages[0::2].numpy(), 0.5 * (returns[0] - returns[1]), rtol=1e-5, atol=1e-4)
+
+
 def test_near_a_box_the_vine_advantage_follows_the_noise_that_turns_away_from_it():
     """Greedy flights at a box on the straight line: the + branch's advantage is positively correlated with
     its first noise's component away from the nearest box point (measured +0.16 on 532 branch states; GAE's
@@ -175,15 +206,16 @@ def test_choose_takes_near_states_whose_branches_end_inside_the_episode():
     assert len(picks) == 1
 
 
-def test_ppo_with_vine_states_trains_counts_the_branch_steps_and_logs_them(tmp_path):
-    cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=10_000, seed=0, threads=1, num_envs=8,
-                            rollout_steps=50, scenario_overrides=ONE_BOX, model=ENCODER, ppo_vine_states=16,
-                            ppo_vine_horizon=10, checkpoint_every_steps=10_000)
+@pytest.mark.parametrize("repeat", [1, 5])
+def test_ppo_with_vine_states_trains_counts_the_branch_steps_and_logs_them(tmp_path, repeat):
+    cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=10_000 * repeat, seed=0, threads=1,
+                            num_envs=8, rollout_steps=50, scenario_overrides=ONE_BOX, model=ENCODER, ppo_vine_states=16,
+                            ppo_vine_horizon=10, checkpoint_every_steps=10_000 * repeat, action_repeat=repeat)
     trainer = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
     before = [p.detach().clone() for p in trainer.actor.parameters()]
     row = trainer.run(max_updates=5)
-    branched = trainer.step - 5 * 8 * 50  # beyond the updates' own steps: the branches'
-    assert row["step"] == trainer.step and branched > 0 and branched % (2 * 10) == 0  # 2 x slots x horizon
+    branched = trainer.step - 5 * 8 * 50 * repeat  # beyond the updates' own steps: the branches'
+    assert row["step"] == trainer.step and branched > 0 and branched % (2 * 10 * repeat) == 0  # 2 x slots x horizon
     assert row["vine_states"] > 0 and row["vine_adv"] > 0
     assert any(not torch.equal(a, b) for a, b in zip(before, trainer.actor.parameters()))
     with open(tmp_path / "progress.csv") as f:
@@ -212,6 +244,7 @@ def test_without_vine_states_ppo_takes_no_snapshot(tmp_path, monkeypatch):
     ({"ppo_vine_states": 8, "ppo_vine_horizon": 0}, "vine_horizon"),
     ({"ppo_vine_states": 8, "ppo_vine_near_m": 0.0}, "vine_near_m"),
     ({"ppo_vine_states": 8, "model": {**ENCODER, "memory": 16}}, "feed-forward"),
+    ({"ppo_vine_states": 8, "ppo_value_split": ("collision",)}, "feed-forward"),
     ({"ppo_vine_states": 8, "backend": "pybullet"}, "mujoco"),
 ])
 def test_vine_options_that_cannot_work_are_refused(over, what):

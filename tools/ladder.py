@@ -81,6 +81,8 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              nudge); vine-closing-w10: within 0.8 m and closing on the nearest thing at over 0.5 m/s (where a
              collision is decided); encoder-then-vine: that, --extend-ed from the encoder's 300k run;
              encoder-then-vine-credit: that with every held step of a pair's manoeuvre a sample with its advantage
+    repeat5-vine, repeat5-vine-closing  repeat5's decisions (every 5 control steps) with vine-hold10's /
+             vine-closing-w10's branch pairs at them: the policy's own action is the 0.25 s manoeuvre
     wide     encoder at the shipped feed-forward student's widths (128): is it the network's capacity?
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
@@ -187,6 +189,11 @@ VARIANTS = {
     "vine-closing-w10": VINE_CLOSING,
     "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
     "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample
+    # decisions every 5 control steps (repeat5), branch pairs at them: a decision is the manoeuvre, held 2
+    # decisions (10 control steps), 4 decisions (20 control steps) a branch
+    "repeat5-vine": {"model": ENCODER, "action_repeat": 5, "ppo_vine_states": 200, "ppo_vine_near_m": 0.6,
+                     "ppo_vine_coef": 10.0, "ppo_vine_hold": 2, "ppo_vine_horizon": 4},
+    "repeat5-vine-closing": {**VINE_CLOSING, "action_repeat": 5, "ppo_vine_hold": 2, "ppo_vine_horizon": 4},
 }
 OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")

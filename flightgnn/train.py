@@ -557,7 +557,7 @@ class Trainer:
             if branching:
                 snaps.append(env.snapshot())
                 scenes.append(list(env.slot_scenes))
-                clear, closing = vine.nearest(env)
+                clear, closing, _ = vine.nearest(env)
                 fast = True if self.cfg.ppo.vine_closing_m_s is None else closing >= self.cfg.ppo.vine_closing_m_s
                 near.append((clear <= self.cfg.ppo.vine_near_m) & fast)
                 t_env.append(env.t.copy())
@@ -635,7 +635,7 @@ class Trainer:
         size = min(1 << (m - 1).bit_length(), p.vine_states)  # envs of 2, 4, 8, ... 2M slots, each built once
         picks = picks[np.resize(np.arange(m), size)]  # repeats fill the env's slots
         ti, bi = picks[:, 0], picks[:, 1]
-        snap = {k: np.stack([s[k] for s in snaps])[ti, bi] for k in snaps[0]}
+        snap = {key: np.stack([snaps[t][key][b] for t, b in picks]) for key in snaps[0]}
         if size not in self.branch_envs:
             self.branch_envs[size] = BatchedEnv(self.env.scenario, num_envs=2 * size, backend=self.cfg.backend,
                                                 world=self.world, nthread=self.cfg.threads)

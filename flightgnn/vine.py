@@ -49,26 +49,29 @@ class VineBatch:
         return int(self.actions.shape[0])
 
 
-def nearest(env: BatchedEnv) -> tuple[np.ndarray, np.ndarray]:
-    """(clearance, closing speed), (B, N) each: every UAV's smallest surface-to-surface clearance to a box,
-    wall or other UAV now, and the rate [m/s] at which the distance to that nearest thing falls."""
+def nearest(env: BatchedEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(clearance (B, N), closing speed (B, N), away (B, N, 3)): every UAV's smallest surface-to-surface
+    clearance to a box, wall or other UAV now, the rate [m/s] at which the distance to that nearest thing
+    falls, and the unit vector pointing away from it."""
     radius = env.world.uav.radius_m
-    b, n = env.pos.shape[:2]
     j = env.obstacle_dist.argmin(axis=-1)  # (B, N)
-    offset = np.take_along_axis(env.obstacle_offset, j[..., None, None], axis=2)[:, :, 0]  # to the closest point
+    toward = np.take_along_axis(env.obstacle_offset, j[..., None, None], axis=2)[:, :, 0]  # to the closest point
     dist = np.take_along_axis(env.obstacle_dist, j[..., None], axis=2)[..., 0]
     c = dist - radius
-    closing = (env.vel * offset).sum(-1) / np.maximum(dist, 1e-9)
-    if n > 1:
+    if env.num_uavs > 1:
         pair = uav_clearance(env.pos, radius)  # (B, N, N)
         k = pair.argmin(axis=-1)
         cu = np.take_along_axis(pair, k[..., None], axis=-1)[..., 0]
         rel_p = np.take_along_axis(env.pos, k[..., None], axis=1) - env.pos  # (B, N, 3) to the nearest UAV
-        rel_v = env.vel - np.take_along_axis(env.vel, k[..., None], axis=1)
-        cu_closing = (rel_v * rel_p).sum(-1) / np.maximum(np.linalg.norm(rel_p, axis=-1), 1e-9)
         closer = cu < c
-        c, closing = np.where(closer, cu, c), np.where(closer, cu_closing, closing)
-    return c, closing
+        c = np.where(closer, cu, c)
+        toward = np.where(closer[..., None], rel_p, toward)
+        dist = np.where(closer, np.linalg.norm(rel_p, axis=-1), dist)
+        vel = env.vel - np.where(closer[..., None], np.take_along_axis(env.vel, k[..., None], axis=1), 0.0)
+    else:
+        vel = env.vel
+    unit = toward / np.maximum(dist, 1e-9)[..., None]
+    return c, (vel * unit).sum(-1), -unit
 
 
 def choose(near: np.ndarray, t_env: np.ndarray, horizon: int, episode_steps: int, count: int,

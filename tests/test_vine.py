@@ -185,7 +185,7 @@ def test_nearest_gives_the_clearance_and_the_closing_speed_on_the_nearest_box_wa
     with BatchedEnv("easy", num_envs=3) as env:
         env.reset(seed=1)
         _flown(env, 20)
-        clear, closing = vine.nearest(env)
+        clear, closing, away = vine.nearest(env)
         radius = env.world.uav.radius_m
         np.testing.assert_allclose(clear, min_clearance(env.pos, env.obstacle_center, env.obstacle_half, radius))
         # the closing speed is the rate at which that clearance falls: check it against a short free flight
@@ -194,6 +194,11 @@ def test_nearest_gives_the_clearance_and_the_closing_speed_on_the_nearest_box_wa
         later = min_clearance(moved, env.obstacle_center, env.obstacle_half, radius)
         rate = (clear - later) / dt
         np.testing.assert_allclose(closing, rate, atol=1e-2)
+        # where the nearest thing is a box or wall, a step away from it raises the clearance by that step
+        solid = np.isclose(clear, env.obstacle_dist.min(-1) - radius)
+        farther = min_clearance(env.pos + dt * away, env.obstacle_center, env.obstacle_half, radius)
+        assert solid.sum() >= 5
+        np.testing.assert_allclose(((farther - clear) / dt)[solid], 1.0, atol=1e-2)
 
 
 def test_choose_takes_near_states_whose_branches_end_inside_the_episode():

@@ -61,12 +61,9 @@ def probe(trainer: Trainer, rung: str, hold: int, envs: int = 80, horizon: int =
             o = to_torch(obs)
             mean, log_std = policy(o)
             log_std = log_std.expand_as(mean)
-            clear, closing = vine.nearest(env)
+            clear, closing, away = vine.nearest(env)
             near = clear <= near_m
             if t % every == 0 and near.any():
-                j = env.obstacle_dist.argmin(-1)  # the nearest box or wall point (other UAVs are not looked at)
-                away = -np.take_along_axis(env.obstacle_offset, j[..., None, None], axis=2)[:, :, 0]
-                away /= np.linalg.norm(away, axis=-1, keepdims=True)
                 xi = torch.randn(mean.shape, generator=torch.Generator().manual_seed(t))
                 before = env.ep_collisions.copy()
                 vb = vine.branch(branches, env.snapshot(), list(env.slot_scenes), o, mean, log_std,

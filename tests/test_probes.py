@@ -517,3 +517,24 @@ def test_vine_probe_reads_a_ppo_run_and_accounts_for_every_closing_pair(load_too
     assert pairs["n"] > 0  # an untrained policy among 15 boxes flies at some of them
     shares = pairs["both_collide"] + pairs["neither"] + pairs["away_avoids_other_hits"] + pairs["away_hits_other_avoids"]
     assert shares == pytest.approx(1.0)
+
+
+def test_tune_reactive_flies_every_setting_on_the_uav_count_asked_and_writes_them(load_tool, tmp_path, capsys):
+    tool = load_tool("tune_reactive")
+    out = tmp_path / "fast.json"
+    tool.main(["--vehicle-model", "ideal", "--scenario", "easy", "--num-uavs", "1", "--episodes", "3",
+               "--grid", "v_max_m_s=1.0,2.5", "--set", "a_brake_m_s2=2.0", "--json", str(out)])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("success")]
+    assert len(lines) == 2 and all(" reward " in line for line in lines)
+    saved = json.loads(out.read_text())
+    assert saved["num_uavs"] == 1 and saved["episodes"] == 3
+    settings = sorted(saved["settings"].values(), key=lambda m: m["setting"]["v_max_m_s"])
+    assert [m["setting"] for m in settings] == [{"a_brake_m_s2": 2.0, "v_max_m_s": 1.0},
+                                                {"a_brake_m_s2": 2.0, "v_max_m_s": 2.5}]
+    assert all(m["uavs_per_episode"] == 1 and m["episodes"] == 3 for m in settings)
+    assert settings[0]["avg_reward"] != settings[1]["avg_reward"]  # the setting reached the controller
+
+
+def test_tune_reactive_refuses_a_name_that_is_not_a_reactive_field(load_tool):
+    with pytest.raises(SystemExit, match="v_maxx"):
+        load_tool("tune_reactive").main(["--grid", "v_maxx=1,2"])

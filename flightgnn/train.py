@@ -98,6 +98,7 @@ class PPOConfig:
     vine_hold: int = 1  # the pair's deviation +- sigma xi is held (on the policy's mean) for this many steps
     vine_closing_m_s: float | None = None  # ... and, if set, only where the UAV closes on its nearest thing this fast
     vine_credit_hold: bool = False  # every held step of a pair's deviation is a sample, with the pair's advantage
+    vine_tangential: bool = False  # the pair's deviation only across the direction to the nearest thing (no braking)
 
     def __post_init__(self) -> None:  # a TOML or JSON list reads back as the same config
         object.__setattr__(self, "value_split", tuple(self.value_split))
@@ -644,7 +645,8 @@ class Trainer:
         return vine.branch(self.branch_envs[size], snap, [scenes[t][b] for t, b in picks],
                             {k: store[k][ti, bi] for k in OBSERVATION_KEYS}, means[ti, bi], log_stds[ti, bi],
                             torch.from_numpy(near[ti, bi]), policy, value, p.vine_horizon, p.gamma, self.gen,
-                            to_torch, hold=p.vine_hold, credit_hold=p.vine_credit_hold, keep=m, repeat=k)
+                            to_torch, hold=p.vine_hold, credit_hold=p.vine_credit_hold, keep=m, repeat=k,
+                            tangential=p.vine_tangential)
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):

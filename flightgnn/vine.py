@@ -92,7 +92,7 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
            policy: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]],
            value: Callable[[dict[str, torch.Tensor]], torch.Tensor], horizon: int, gamma: float,
            gen: torch.Generator, to_torch: Callable[[dict], dict], hold: int = 1, credit_hold: bool = False,
-           keep: int | None = None, repeat: int = 1) -> VineBatch:
+           keep: int | None = None, repeat: int = 1, tangential: bool = False) -> VineBatch:
     """Fly the antithetic pair of every branch state in `env` (2M slots) and return its samples.
 
     snaps: env snapshots whose rows are the M branch states (`BatchedEnv.snapshot`, rows 0..M-1), scenes
@@ -103,7 +103,9 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     much in the loss; `keep` returns the samples of the first `keep` states only (the rest repeated them to
     fill the env's slots; flown and counted in env_steps, not used). With `repeat` = k (a policy deciding every
     k control steps, train.py's action_repeat) every branch step is a decision held k control steps, its reward
-    the discounted sum of theirs, and `horizon`, `hold` and the discount count decisions.
+    the discounted sum of theirs, and `horizon`, `hold` and the discount count decisions. With `tangential`
+    the deviation sigma xi loses its component along the direction to each UAV's nearest box, wall or UAV
+    (`nearest`), so a pair compares passing it on one side with the other, never braking with speeding up.
     """
     m = mean.shape[0]
     if env.num_envs != 2 * m:
@@ -111,18 +113,21 @@ def branch(env: BatchedEnv, snaps: dict[str, np.ndarray], scenes: list[Scene], o
     pair = lambda x: x.repeat_interleave(2, dim=0)  # noqa: E731  (M, ...) -> (2M, ...): +, - of each state
     sign = torch.tensor([1.0, -1.0]).repeat(m)[:, None, None]  # (2M, 1, 1)
     log_std = log_std.expand_as(mean)
-    xi = torch.randn(mean.shape, generator=gen)
-    first = pair(mean) + sign * pair(log_std.exp() * xi)  # a_+- = mu +- sigma xi
-    steps = [({k: pair(obs[k]) for k in OBSERVATION_KEYS}, first,
-              mappo.gaussian_log_prob(first, pair(mean), pair(log_std)))]  # (obs, action, log-prob) per held step
     rows = np.repeat(np.arange(m), 2)
     env.restore(snaps, rows, [scenes[i] for i in rows])
+    dev = log_std.exp() * torch.randn(mean.shape, generator=gen)  # (M, N, 3) sigma xi
+    if tangential:
+        n = torch.from_numpy(nearest(env)[2][0::2]).to(dev.dtype)  # (M, N, 3) unit, away from the nearest thing
+        dev = dev - (dev * n).sum(-1, keepdim=True) * n
+    first = pair(mean) + sign * pair(dev)  # a_+- = mu +- sigma xi
+    steps = [({k: pair(obs[k]) for k in OBSERVATION_KEYS}, first,
+              mappo.gaussian_log_prob(first, pair(mean), pair(log_std)))]  # (obs, action, log-prob) per held step
     o, g = decide(env, first, repeat, gamma)
     for h in range(1, horizon):
         o = to_torch(o)
         z = pair(torch.randn(mean.shape, generator=gen))  # the same later noise in both branches
         mu, ls = policy(o)
-        a = mu + ls.exp() * (sign * pair(xi) if h < hold else z)  # the pair's deviation held for `hold` steps
+        a = mu + (sign * pair(dev) if h < hold else ls.exp() * z)  # the pair's deviation held for `hold` steps
         if credit_hold and h < hold:
             steps.append(({k: o[k] for k in OBSERVATION_KEYS}, a, mappo.gaussian_log_prob(a, mu, ls.expand_as(mu))))
         o, r = decide(env, a, repeat, gamma)

@@ -120,6 +120,29 @@ def test_branch_pairs_are_antithetic_and_their_advantage_is_half_the_return_diff
         assert torch.equal(held.advantages[6:12], held.advantages[:6])
 
 
+def test_a_tangential_pair_deviates_only_across_the_direction_to_the_nearest_thing():
+    """tangential: the pair's deviation is sigma xi less its component along the unit vector away from each
+    UAV's nearest box, wall or UAV at the branch state (measured on the restored env by hand), held alike."""
+    with BatchedEnv("easy", num_envs=3, num_uavs=2) as env, BatchedEnv("easy", num_envs=6, num_uavs=2) as br:
+        env.reset(seed=3)
+        _flown(env, 20)
+        snap, scenes, obs = env.snapshot(), list(env.slot_scenes), to_torch(env.observe())
+        away = torch.from_numpy(vine.nearest(env)[2]).float()  # (3, 2, 3)
+        mean = torch.tensor([[[0.2, -0.1, 0.0], [0.1, 0.1, 0.1]]] * 3)
+        log_std = torch.tensor([np.log(0.5), np.log(0.3), np.log(0.4)]).float().expand_as(mean)
+        drift = lambda o: (torch.full(o["ego"].shape[:-1] + (3,), 0.3), log_std[:1].expand(o["ego"].shape[:-1] + (3,)))  # noqa: E731
+        vb = vine.branch(br, snap, scenes, obs, mean, log_std, torch.ones(3, 2, dtype=torch.bool), drift,
+                         _zero_value, 5, 0.9, torch.Generator().manual_seed(11), to_torch, hold=2, credit_hold=True,
+                         tangential=True)
+        dev = log_std.exp() * torch.randn(mean.shape, generator=torch.Generator().manual_seed(11))
+        tangent = dev - (dev * away).sum(-1, keepdim=True) * away
+        np.testing.assert_allclose(vb.actions[0:6:2], mean + tangent, atol=1e-6)
+        np.testing.assert_allclose(vb.actions[1:6:2], mean - tangent, atol=1e-6)
+        assert (vb.actions[:6] - mean.repeat_interleave(2, 0)).mul(away.repeat_interleave(2, 0)).sum(-1).abs().max() < 1e-6
+        assert tangent.norm(dim=-1).min() > 0.01  # a deviation is left
+        np.testing.assert_allclose(vb.actions[6:], 0.3 + (vb.actions[:6] - mean.repeat_interleave(2, 0)), atol=1e-6)
+
+
 def test_with_decisions_held_several_steps_a_branch_step_is_a_decision():
     """repeat = 2: every branch action flies two control steps and its reward is r_0 + gamma r_1; the horizon,
     the hold and the discount count decisions (recomputed by hand as above)."""

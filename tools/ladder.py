@@ -81,6 +81,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              nudge); vine-closing-w10: within 0.8 m and closing on the nearest thing at over 0.5 m/s (where a
              collision is decided); encoder-then-vine: that, --extend-ed from the encoder's 300k run;
              encoder-then-vine-credit: that with every held step of a pair's manoeuvre a sample with its advantage
+    vine-closing-tangent, encoder-then-vine-tangent  vine-closing-w10 / encoder-then-vine with the pair's
+             deviation only across the direction to the nearest thing: a pair compares passing it on one side
+             with the other, never braking with speeding up (does the caution come from braking?)
     repeat5-vine, repeat5-vine-closing  repeat5's decisions (every 5 control steps) with vine-hold10's /
              vine-closing-w10's branch pairs at them: the policy's own action is the 0.25 s manoeuvre
     wide     encoder at the shipped feed-forward student's widths (128): is it the network's capacity?
@@ -189,6 +192,8 @@ VARIANTS = {
     "vine-closing-w10": VINE_CLOSING,
     "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
     "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample
+    "vine-closing-tangent": {**VINE_CLOSING, "ppo_vine_tangential": True},
+    "encoder-then-vine-tangent": {**VINE_CLOSING, "ppo_vine_tangential": True},  # --extend the encoder's 300k run
     # decisions every 5 control steps (repeat5), branch pairs at them: a decision is the manoeuvre, held 2
     # decisions (10 control steps), 4 decisions (20 control steps) a branch
     "repeat5-vine": {"model": ENCODER, "action_repeat": 5, "ppo_vine_states": 200, "ppo_vine_near_m": 0.6,

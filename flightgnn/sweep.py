@@ -22,8 +22,9 @@ being retried never stops the others.
 
 Progress. Every event (a cell's start, checkpoints and end, or its failure) is an `Event` handed to
 `on_event` in this process as it happens; `progress_line` formats it as one line. Start events are
-numbered: attempt 2 is the first retry. On Ray the events travel through a `ray.util.queue.Queue` (an
-actor that holds no CPU).
+numbered: attempt 2 is the first retry. On Ray the events travel through `_Reports`, an actor that holds no
+CPU; a cell hands them over without waiting, because a task blocked in `ray.get` gives its CPUs back to
+Ray, which would start another cell on them (measured: two 2-CPU cells at once on a 2-CPU node).
 """
 
 from __future__ import annotations
@@ -148,14 +149,36 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
 
 
 # ---------------------------------------------------------------------------------------------- on Ray
-def _ray_task(work: Work, key: str, cell: Any, queue) -> Any:
-    """What runs in a Ray worker: the work, with its reports sent to the driver through the queue."""
+class _Reports:
+    """The events of every cell, in the order each cell sent them (a synchronous actor runs one caller's calls
+    in order); the driver takes them as they come."""
+
+    def __init__(self) -> None:
+        self.events: list[Event] = []
+
+    def put(self, event: Event) -> None:
+        self.events.append(event)
+
+    def take(self) -> list[Event]:
+        events, self.events = self.events, []
+        return events
+
+
+def _ray_task(work: Work, key: str, cell: Any, reports) -> Any:
+    """What runs in a Ray worker: the work, with its reports sent to the driver through `reports`."""
+    import ray
+
     pid, host = os.getpid(), socket.gethostname()
+    last = []  # the latest report's ref: waited for once, at the end, so every report is in before the end
 
     def report(kind: str, message: str = "", **data) -> None:
-        queue.put(Event(key, kind, message, time.time(), pid, host, 0, data))
+        last[:] = [reports.put.remote(Event(key, kind, message, time.time(), pid, host, 0, data))]
 
-    return work(cell, report)
+    try:
+        return work(cell, report)
+    finally:
+        if last:
+            ray.get(last[0])
 
 
 def connect_ray(ray_address: str, local_cpus: int | None = None) -> bool:
@@ -182,28 +205,23 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
                 local_cpus: int | None, time_limit_s: float | None, on_event: Callable[[Event], None],
                 on_outcome: Callable[[str, Outcome], None]) -> dict[str, Outcome]:
     import ray
-    from ray.util.queue import Empty, Queue
 
     started = connect_ray(ray_address, local_cpus)
-    queue = None
+    reports = None
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < cpus_per_cell:  # the tasks would wait forever
             raise ValueError(f"cpus_per_cell={cpus_per_cell}, but the Ray cluster has {cpus:g} CPUs")
-        queue = Queue(actor_options={"num_cpus": 0})
+        reports = ray.remote(_Reports).options(num_cpus=0).remote()
         task = ray.remote(_ray_task).options(num_cpus=cpus_per_cell, max_retries=retries, retry_exceptions=False,
                                              runtime_env={"env_vars": thread_env(cpus_per_cell)})
-        pending = {task.remote(work, key, cell, queue): key for key, cell in cells.items()}
+        pending = {task.remote(work, key, cell, reports): key for key, cell in cells.items()}
         attempts: dict[str, int] = defaultdict(int)
         outcomes: dict[str, Outcome] = {}
         deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
 
         def drain() -> None:
-            while True:
-                try:
-                    ev = queue.get_nowait()
-                except Empty:
-                    return
+            for ev in ray.get(reports.take.remote()):
                 attempts[ev.cell] += ev.kind == "start"
                 on_event(Event(ev.cell, ev.kind, ev.message, ev.time, ev.pid, ev.host, attempts[ev.cell], ev.data))
 
@@ -218,7 +236,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=_POLL_S, fetch_local=False)
-                drain()  # a task's reports are queued before it returns: they come before its end
+                drain()  # a task's reports are in before it returns: they come before its end
                 for ref in ready:
                     key = pending.pop(ref)
                     outcomes[key] = o = _collect(ray, ref, attempts[key], retries)
@@ -233,8 +251,8 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
             stop("interrupted", INTERRUPTED)
         return outcomes
     finally:
-        if queue is not None:
-            queue.shutdown(force=True)
+        if reports is not None:
+            ray.kill(reports)
         if started:
             ray.shutdown()
 

@@ -6,7 +6,8 @@ dashboard, shut down at the end; every sweep is bounded by a time limit.
 - a worker killed (SIGKILL, by its pid) mid-cell is retried, and its cell resumes from its own checkpoint
   to the same weights and the same evaluation as an undisturbed run of that cell;
 - a cell that fails for good (a bad preset) is not retried, is reported in the table, and the other cells
-  finish.
+  finish;
+- cells that ask for every CPU run one at a time while they report progress.
 """
 
 import json
@@ -149,3 +150,28 @@ def test_a_cell_that_fails_for_good_is_reported_and_the_others_finish(local_ray,
 def test_cells_that_ask_for_more_cpus_than_the_cluster_has_are_refused(local_ray):
     with pytest.raises(ValueError, match="cpus_per_cell=4, but the Ray cluster has 2 CPUs"):
         run_cells({"a": 1}, lambda cell, report: pytest.fail("ran"), ray="local", cpus_per_cell=4)
+
+
+def test_cells_that_ask_for_every_cpu_run_one_at_a_time_while_they_report(local_ray):
+    """A task blocked in ray.get gives its CPUs back to Ray; reports must not block, or a cell's progress
+    line would let the next cell start on the CPUs it is still using."""
+
+    def work(cell, report):
+        import time as clock
+
+        start = clock.time()
+        for i in range(30):
+            report("checkpoint", f"step {i}")
+            clock.sleep(0.05)
+        return {"start": start, "end": clock.time()}
+
+    events = []
+    outcomes = run_cells({"a": 0, "b": 1}, work, ray="local", cpus_per_cell=2, time_limit_s=LIMIT_S,
+                         on_event=events.append)
+    spans = sorted((o.result["start"], o.result["end"]) for o in outcomes.values())
+    assert all(o.status == "done" for o in outcomes.values())
+    assert spans[0][1] <= spans[1][0], f"the cells overlapped: {spans}"
+    for key in ("a", "b"):  # every report arrives, in order, before the cell's end
+        kinds = [e.kind for e in events if e.cell == key]
+        assert kinds == ["checkpoint"] * 30 + ["end"], kinds
+        assert [e.message for e in events if e.cell == key][:30] == [f"step {i}" for i in range(30)]

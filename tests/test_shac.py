@@ -1,0 +1,123 @@
+"""flightgnn.shac: the differentiable model observes, flies and pays as BatchedEnv does where nothing is
+touched, its contacts slide and count one event, its gradient reaches the window's first action (checked
+against finite differences), and a short run writes a checkpoint the evaluator flies."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from flightgnn import shac
+from flightgnn.controllers import get_controller
+from flightgnn.env import BatchedEnv
+from flightgnn.policy import load_policy
+
+ENCODER = {"hidden": 32, "heads": 2, "log_std_init": -0.5, "entity_mlp": 32, "head_ego": True}
+
+
+def test_the_model_observes_as_the_environment_after_flights_with_contacts():
+    with BatchedEnv("easy", num_envs=4) as env:
+        env.reset(seed=3)
+        rng = np.random.default_rng(0)
+        for _ in range(30):
+            env.step(rng.uniform(-1, 1, (4, 5, 3)))
+        o = shac.ModelState.of(env).observe(env.world.sensing)
+        ref = env.observe()
+        for key in ref:
+            np.testing.assert_allclose(o[key].numpy().astype(float), ref[key].astype(float), atol=1e-6, err_msg=key)
+
+
+def test_a_flight_that_touches_nothing_equals_the_environment_step_for_step():
+    with BatchedEnv("easy", num_envs=3, num_uavs=1, num_obstacles=0) as env:
+        env.reset(seed=5)
+        obs, state, greedy = env.observe(), shac.ModelState.of(env), get_controller("greedy")
+        for _ in range(150):
+            u = greedy(obs)
+            state, r, terms = shac.step(state, torch.as_tensor(u), env.world)
+            obs, r_env, _, info = env.step(u)
+            assert not info.collision_events.any() and not state.touching.any()
+            np.testing.assert_allclose(state.pos.numpy(), env.pos, atol=1e-9)
+            np.testing.assert_allclose(state.vel.numpy(), env.vel, atol=1e-9)
+            np.testing.assert_allclose(r.numpy(), r_env, atol=1e-7)
+            for name, value in info.reward_terms.items():
+                np.testing.assert_allclose(terms[name].numpy(), value, atol=1e-7, err_msg=name)
+        assert state.arrived.any()  # the flights reached their targets: arrival and wait were compared too
+
+
+def test_a_uav_driven_into_a_wall_slides_along_it_and_pays_one_event():
+    with BatchedEnv("easy", num_envs=1, num_uavs=1, num_obstacles=0) as env:
+        env.reset(seed=1)
+        state = shac.ModelState.of(env)
+        state.pos = torch.tensor([[[3.5, 0.0, 2.0]]], dtype=torch.float64)
+        events = 0.0
+        for _ in range(40):  # full thrust east, into the x = 4 wall, and north along it
+            state, r, terms = shac.step(state, torch.tensor([[[1.0, 1.0, 0.0]]]), env.world)
+            events += float(-terms["collision"].sum() / env.world.reward.collision_penalty)
+            assert float(shac.clearance(state.pos, state, env.world.uav.radius_m).min()) > -1e-9
+        assert events == 1.0
+        assert abs(float(state.vel[0, 0, 0])) < 1e-9 and float(state.vel[0, 0, 1]) > 1.5  # sliding north
+
+
+def test_the_windows_return_has_the_gradient_of_its_first_action():
+    """d(sum of rewards over 8 steps)/d(u_0), by autograd and by central differences, near a box."""
+    with BatchedEnv("easy", num_envs=2, num_uavs=1, num_obstacles=1, boxes_on_path=1) as env:
+        env.reset(seed=2)
+        start = shac.ModelState.of(env)
+        world = env.world
+
+        def window(u0: torch.Tensor) -> torch.Tensor:
+            state, total = start, 0.0
+            for t in range(8):
+                u = u0 if t == 0 else torch.full_like(u0, 0.2)
+                state, r, _ = shac.step(state, u, world)
+                total = total + r
+            return total.sum()
+
+        u0 = torch.tensor([[[0.5, -0.3, 0.1]], [[0.2, 0.4, -0.2]]], dtype=torch.float64, requires_grad=True)
+        (grad,) = torch.autograd.grad(window(u0), u0)
+        eps = 1e-6
+        for idx in [(0, 0, 0), (0, 0, 1), (1, 0, 2)]:
+            up, down = u0.detach().clone(), u0.detach().clone()
+            up[idx] += eps
+            down[idx] -= eps
+            numeric = (window(up) - window(down)) / (2 * eps)
+            assert float(grad[idx]) == pytest.approx(float(numeric), rel=1e-4, abs=1e-6)
+        assert grad.abs().sum() > 0
+
+
+def test_a_short_run_writes_a_checkpoint_the_evaluator_flies(tmp_path):
+    cfg = shac.ShacConfig(scenario="easy", scenario_overrides={"num_uavs": 2}, model=ENCODER, total_steps=500,
+                          num_envs=2, horizon=25, critic_iters=2, threads=1)
+    row = shac.train(cfg, tmp_path, log=lambda s: None)
+    assert row["step"] == 500 and np.isfinite(row["actor_loss"]) and np.isfinite(row["critic_loss"])
+    with open(tmp_path / "progress.csv") as f:
+        assert len(list(csv.DictReader(f))) == 1
+    policy = load_policy(tmp_path / "final.pt")
+    with BatchedEnv("easy", num_envs=2, num_uavs=2) as env:
+        action = policy(env.reset(seed=0))
+    assert action.shape == (2, 2, 3) and np.all(np.abs(action) <= 1)
+
+
+def test_a_horizon_that_does_not_divide_the_episode_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="horizon"):
+        shac.train(shac.ShacConfig(scenario="easy", scenario_overrides={"num_uavs": 1}, model=ENCODER,
+                                   horizon=24, total_steps=10), tmp_path, log=lambda s: None)
+
+
+def test_shac_ladder_trains_on_a_rung_and_flies_the_result_in_mujoco(load_tool, tmp_path):
+    tool = load_tool("shac_ladder")
+    out = tmp_path / "run"
+    result = tool.main(["--rung", "one-box", "--steps", "500", "--set", "num_envs=2", "critic_iters=1", "threads=1",
+                        "contacts=false", "--out", str(out), "--episodes", "2", "--json", str(tmp_path / "r.json")])
+    assert result["config"]["contacts"] is False and result["config"]["scenario_overrides"]["boxes_on_path"] == 1
+    assert result["metrics"]["episodes"] == 2 and (out / "final.pt").is_file()
+    assert json.loads((tmp_path / "r.json").read_text())["rung"] == "one-box"
+
+
+def test_shac_ladder_refuses_a_field_it_does_not_have(load_tool, tmp_path):
+    with pytest.raises(SystemExit, match="horizn"):
+        load_tool("shac_ladder").main(["--set", "horizn=5", "--out", str(tmp_path)])

@@ -34,7 +34,8 @@ import torch
 from flightgnn.checkpoint import save_checkpoint
 from flightgnn.config import SensingConfig, WorldConfig
 from flightgnn.env import BatchedEnv
-from flightgnn.nets import ModelConfig, build_critic, build_actor
+from flightgnn.evaluate import EVAL_SEED_BASE
+from flightgnn.nets import ModelConfig, build_actor, build_critic
 from flightgnn.observation import EDGE_COLUMNS, F_NODE
 
 _REL_POS, _REL_VEL, _ATTR, _DIST = slice(4, 7), slice(7, 10), slice(10, 13), 13
@@ -118,7 +119,7 @@ class ModelState:
     @classmethod
     def of(cls, env: BatchedEnv) -> "ModelState":
         """The state of `env`'s scenes as they are now (after a reset)."""
-        t = lambda x: torch.as_tensor(np.asarray(x, np.float64))  # noqa: E731
+        t = lambda x: torch.tensor(np.asarray(x, np.float64))  # noqa: E731  (a copy: the env overwrites its arrays)
         return cls(t(env.pos), t(env.vel), t(env.dist), torch.as_tensor(env.arrived.copy()),
                    torch.as_tensor(env.touching.copy()), t(env.targets), t(env.obstacle_center),
                    t(env.obstacle_half), torch.as_tensor(np.asarray(env._is_wall, bool)))
@@ -149,7 +150,8 @@ def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
     """Inelastic contact: a UAV that penetrates a box, wall or another UAV is moved back onto its surface
     along the normal and loses its velocity into it (it slides). (pos, vel, touching (B, N) bool: clearance
     <= 0 at this physics step.) MuJoCo's soft contact bounces a little instead; flights that touch nothing
-    are unchanged."""
+    are unchanged. Between two UAVs each moves back half the overlap and loses its own velocity towards the
+    other (not the relative velocity: a simplification for contacts the policy is meant to avoid anyway)."""
     lo, hi = (state.center - state.half)[:, None], (state.center + state.half)[:, None]  # (B, 1, M, 3)
     away = pos[:, :, None, :] - torch.maximum(lo, torch.minimum(pos[:, :, None, :], hi))  # (B, N, M, 3)
     dist = _norm(away)
@@ -194,11 +196,11 @@ def step(state: ModelState, u: torch.Tensor, world: WorldConfig,
     cos = (vel * to_target).sum(-1) / torch.clamp(speed * dist, min=1e-12)
     events = (touching & ~state.touching).to(pos.dtype)
     terms = {
-        "arrival": torch.where(at & ~state.arrived, cfg.arrival_bonus, 0.0).to(pos.dtype),
+        "arrival": cfg.arrival_bonus * (at & ~state.arrived).to(pos.dtype),
         "movement": state.dist - dist,
         "orientation": torch.where((speed > 1e-6) & ~at, cos, torch.zeros_like(cos)),
-        "time": torch.where(at, 0.0, -cfg.time_penalty).to(pos.dtype),
-        "wait": torch.where(at, cfg.wait_bonus, 0.0).to(pos.dtype),
+        "time": -cfg.time_penalty * (~at).to(pos.dtype),
+        "wait": cfg.wait_bonus * at.to(pos.dtype),
         "collision": -cfg.collision_penalty * events,
         "safety": -torch.clamp((cfg.d_safe_m - c_end) / cfg.d_safe_m, min=0.0),
     }
@@ -239,73 +241,107 @@ def _td_lambda(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: f
     return out
 
 
+OBS_KEYS = ("ego", "nodes", "edges", "mask")
+
+
+@dataclass
+class Window:
+    """One window of H control steps flown in the model: the actor's loss (with its graph) and what the critic
+    fits and the log reports."""
+
+    loss: torch.Tensor  # -(1/H) mean [sum_t gamma^t r_t + gamma^H V(o_H)] / value_scale
+    state: ModelState  # after the window (still attached to the graph)
+    obs: dict[str, torch.Tensor]  # (H + 1, B, N, ...) detached observations o_0 .. o_H
+    rewards: torch.Tensor  # (H, B, N) detached
+    events: torch.Tensor  # (B, N) bool: a collision event in the window
+
+
+def fly_window(actor: torch.nn.Module, critic: torch.nn.Module, state: ModelState, world: WorldConfig,
+               cfg: ShacConfig, gen: torch.Generator) -> Window:
+    """Fly H steps from `state` with the actor's reparameterised samples u = mu + sigma eps; the loss's
+    gradient reaches every action through the dynamics, the observation and the reward, and through V at the
+    end (whose own weights are frozen here)."""
+    obs, rewards, total = [], [], 0.0
+    events = torch.zeros_like(state.arrived)
+    for t in range(cfg.horizon):
+        o = state.observe(world.sensing)
+        obs.append({key: o[key].detach() for key in OBS_KEYS})
+        mean, log_std = actor.dist(*[o[key] for key in OBS_KEYS])
+        u = mean + log_std.exp() * torch.randn(mean.shape, generator=gen)
+        before = state.touching
+        state, r, _ = step(state, u, world, cfg.contacts)
+        total = total + cfg.gamma ** t * r
+        rewards.append(r.detach())
+        events |= state.touching & ~before
+    o_end = state.observe(world.sensing)
+    obs.append({key: o_end[key].detach() for key in OBS_KEYS})
+    critic.requires_grad_(False)
+    v_end = critic(*[o_end[key] for key in OBS_KEYS]) * cfg.value_scale
+    critic.requires_grad_(True)
+    loss = -(total + cfg.gamma ** cfg.horizon * v_end).mean() / (cfg.horizon * cfg.value_scale)
+    return Window(loss, state, {key: torch.stack([x[key] for x in obs]) for key in OBS_KEYS},
+                  torch.stack(rewards), events)
+
+
+def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, w: Window, cfg: ShacConfig) -> float:
+    """`critic_iters` full-batch steps of V(o_t) towards the window's TD(lambda) targets (in value_scale units)."""
+    inputs = [w.obs[key][:-1] for key in OBS_KEYS]
+    with torch.no_grad():
+        values = critic(*[w.obs[key] for key in OBS_KEYS]).double() * cfg.value_scale
+        targets = _td_lambda(w.rewards, values, cfg.gamma, cfg.lam) / cfg.value_scale
+    for _ in range(cfg.critic_iters):
+        loss = (critic(*inputs).double() - targets).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
+        opt.step()
+    return float(loss.detach())
+
+
 def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dict:
     """Train an EC actor by SHAC in the model; writes OUT/final.pt (a checkpoint `flightgnn evaluate` reads)
-    and OUT/progress.csv (one row per episode batch). Returns the last row."""
+    and OUT/progress.csv (one row per batch of episodes). Returns the last row."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     model_cfg = ModelConfig(algo="ec-informappo", **cfg.model)
+    if model_cfg.memory or model_cfg.velocity_gain or model_cfg.sde or model_cfg.std_head:
+        raise ValueError("shac trains the feed-forward EC actor whose action is its Gaussian's sample (no memory, "
+                         "velocity_gain, sde or std_head)")
     actor, critic = build_actor(model_cfg), build_critic(model_cfg)
     a_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
     c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
     gen = torch.Generator().manual_seed(cfg.seed)
-    obs_keys = ("ego", "nodes", "edges", "mask")
     steps, batch, row = 0, 0, {}
     start = time.perf_counter()
     with BatchedEnv(cfg.scenario, num_envs=cfg.num_envs, nthread=1, **cfg.scenario_overrides) as env:
         world, episode = env.world, env.world.time.episode_steps
         if episode % cfg.horizon:
             raise ValueError(f"horizon ({cfg.horizon}) must divide the episode's {episode} steps")
+        first = cfg.seed * 1000  # training scenes as train.py's, one per slot and episode, below the evaluation seeds
+        if first + cfg.num_envs * math.ceil(cfg.total_steps / (cfg.num_envs * episode)) > EVAL_SEED_BASE:
+            raise ValueError(f"seed {cfg.seed} with {cfg.total_steps:,} steps would train on evaluation scenes")
         fields = ("step", "batch", "wall_s", "ep_reward", "success_rate", "collision_rate", "arrival_rate",
                   "actor_loss", "critic_loss", "action_std", "grad_norm")
         with open(out / "progress.csv", "w") as f:
             f.write(",".join(fields) + "\n")
-        env.reset(seed=cfg.seed * 1000)  # training scenes, below the evaluation seeds (as train.py's)
+        env.reset(seed=first)
         while steps < cfg.total_steps:
             state = ModelState.of(env)
             ep_return = torch.zeros(state.dist.shape, dtype=torch.float64)
-            collided = torch.zeros(state.dist.shape, dtype=torch.bool)
+            collided = torch.zeros_like(state.arrived)
             a_losses, c_losses, norms = [], [], []
             for _ in range(episode // cfg.horizon):
-                obs, rewards = [], []
-                total = 0.0
-                for t in range(cfg.horizon):
-                    o = state.observe(world.sensing)
-                    obs.append({key: o[key].detach() for key in obs_keys})
-                    mean, log_std = actor.dist(*[o[key] for key in obs_keys])
-                    u = mean + log_std.exp() * torch.randn(mean.shape, generator=gen)
-                    state, r, terms = step(state, u, world, cfg.contacts)
-                    total = total + cfg.gamma ** t * r
-                    rewards.append(r.detach())
-                    collided |= terms["collision"] < 0
-                    ep_return += r.detach()
-                o_end = state.observe(world.sensing)
-                for p in critic.parameters():
-                    p.requires_grad_(False)
-                v_end = critic(*[o_end[key] for key in obs_keys]) * cfg.value_scale
-                for p in critic.parameters():
-                    p.requires_grad_(True)
-                loss = -(total + cfg.gamma ** cfg.horizon * v_end).mean() / (cfg.horizon * cfg.value_scale)
+                w = fly_window(actor, critic, state, world, cfg, gen)
                 a_opt.zero_grad()
-                loss.backward()
+                w.loss.backward()
                 norms.append(float(torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)))
                 a_opt.step()
-                a_losses.append(float(loss.detach()))
-                obs.append({key: o_end[key].detach() for key in obs_keys})
-                stacked = {key: torch.stack([x[key] for x in obs]) for key in obs_keys}  # (H + 1, B, N, ...)
-                with torch.no_grad():
-                    values = critic(*[stacked[key] for key in obs_keys]) * cfg.value_scale
-                    targets = _td_lambda(torch.stack(rewards), values.double(), cfg.gamma, cfg.lam) / cfg.value_scale
-                inputs = {key: stacked[key][:-1] for key in obs_keys}
-                for _ in range(cfg.critic_iters):
-                    c_loss = (critic(*[inputs[key] for key in obs_keys]).double() - targets).pow(2).mean()
-                    c_opt.zero_grad()
-                    c_loss.backward()
-                    torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
-                    c_opt.step()
-                c_losses.append(float(c_loss.detach()))
-                state = state.detached()
+                a_losses.append(float(w.loss.detach()))
+                c_losses.append(fit_critic(critic, c_opt, w, cfg))
+                ep_return += w.rewards.sum(0)
+                collided |= w.events
+                state = w.state.detached()
             steps += cfg.num_envs * episode
             batch += 1
             row = {"step": steps, "batch": batch, "wall_s": round(time.perf_counter() - start, 1),
@@ -313,7 +349,7 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
                    "success_rate": float((state.arrived & ~collided).double().mean()),
                    "collision_rate": float(collided.double().mean()), "arrival_rate": float(state.arrived.double().mean()),
                    "actor_loss": float(np.mean(a_losses)), "critic_loss": float(np.mean(c_losses)),
-                   "action_std": float(actor.log_std.exp().mean()), "grad_norm": float(np.median(norms))}
+                   "action_std": float(actor.log_std.detach().exp().mean()), "grad_norm": float(np.median(norms))}
             with open(out / "progress.csv", "a") as f:
                 f.write(",".join(f"{row[k]:.6g}" if isinstance(row[k], float) else str(row[k]) for k in fields) + "\n")
             log(f"step {steps:,} reward {row['ep_reward']:.1f} success {row['success_rate']:.2f} "

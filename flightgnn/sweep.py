@@ -194,7 +194,7 @@ def connect_ray(ray_address: str, local_cpus: int | None = None) -> bool:
     if ray.is_initialized():
         return False
     if ray_address == "local":
-        ray.init(address="local", num_cpus=local_cpus or os.cpu_count(), include_dashboard=False,
+        ray.init(address="local", num_cpus=local_cpus, include_dashboard=False,  # None: Ray counts the cores it may use
                  object_store_memory=LOCAL_OBJECT_STORE_BYTES, log_to_driver=False)
     else:
         ray.init(address=ray_address, log_to_driver=False)
@@ -222,10 +222,13 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
 
         def drain() -> None:
             for ev in ray.get(reports.take.remote()):
+                if ev.cell in outcomes:  # a cancelled cell's last reports: its end has been said
+                    continue
                 attempts[ev.cell] += ev.kind == "start"
                 on_event(Event(ev.cell, ev.kind, ev.message, ev.time, ev.pid, ev.host, attempts[ev.cell], ev.data))
 
         def stop(status: str, reason: str) -> None:
+            drain()
             for ref, key in pending.items():
                 ray.cancel(ref, force=True)
                 outcomes[key] = Outcome(status, reason=reason, attempts=attempts[key])

@@ -48,6 +48,58 @@ def test_a_flight_that_touches_nothing_equals_the_environment_step_for_step():
         assert state.arrived.any()  # the flights reached their targets: arrival and wait were compared too
 
 
+def test_with_five_uavs_and_boxes_every_term_matches_the_environment_on_steps_without_contact():
+    """Box and UAV-UAV clearances in the safety term, collision onsets, arrival and wait: the model is
+    started from the environment's state each step (the environment's contacts bounce) and compared on the
+    UAVs that touched nothing in either."""
+    compared = 0
+    with BatchedEnv("easy", num_envs=8) as env:
+        obs = env.reset(seed=4)
+        reactive = get_controller("reactive")
+        rng = np.random.default_rng(1)
+        for _ in range(120):
+            u = np.clip(reactive(obs) + rng.normal(0, 0.5, (8, 5, 3)), -1, 1)
+            state = shac.ModelState.of(env)
+            nxt, r, terms = shac.step(state, torch.as_tensor(u), env.world)
+            obs, r_env, _, info = env.step(u)
+            free = ~(nxt.touching.numpy() | state.touching.numpy() | env.touching)
+            for name, value in info.reward_terms.items():
+                np.testing.assert_allclose(terms[name].numpy()[free], value[free], atol=1e-9, err_msg=name)
+            np.testing.assert_allclose(r.numpy()[free], r_env[free], atol=1e-9)
+            compared += int(free.sum())
+        assert compared > 4000 and env.arrived.any()
+
+
+def test_one_step_down_the_loss_raises_the_windows_return_with_the_same_noise():
+    cfg = shac.ShacConfig(model=ENCODER, horizon=10, threads=1)
+    world_args = dict(num_envs=4, num_uavs=1, num_obstacles=1, boxes_on_path=1)
+    with BatchedEnv("easy", **world_args) as env:
+        env.reset(seed=7)
+        model = shac.ModelConfig(algo="ec-informappo", **ENCODER)
+        torch.manual_seed(0)
+        actor, critic = shac.build_actor(model), shac.build_critic(model)
+        start = shac.ModelState.of(env)
+        before = shac.fly_window(actor, critic, start, env.world, cfg, torch.Generator().manual_seed(3))
+        opt = torch.optim.SGD(actor.parameters(), lr=0.05)
+        before.loss.backward()
+        opt.step()
+        after = shac.fly_window(actor, critic, start, env.world, cfg, torch.Generator().manual_seed(3))
+        assert float(after.loss.detach()) < float(before.loss.detach())
+        discount = cfg.gamma ** torch.arange(10, dtype=torch.float64)[:, None, None]
+        assert float((after.rewards * discount).sum()) > float((before.rewards * discount).sum())
+        assert before.obs["ego"].shape == (11, 4, 1, 6) and before.rewards.shape == (10, 4, 1)
+
+
+def test_td_lambda_is_the_one_step_target_at_0_and_the_bootstrapped_return_at_1():
+    g = torch.Generator().manual_seed(0)
+    rewards, values, gamma = torch.randn(5, 2, 3, generator=g), torch.randn(6, 2, 3, generator=g), 0.9
+    np.testing.assert_allclose(shac._td_lambda(rewards, values, gamma, 0.0), rewards + gamma * values[1:], rtol=1e-6)
+    ret = [None] * 5
+    for t in reversed(range(5)):
+        ret[t] = rewards[t] + gamma * (values[5] if t == 4 else ret[t + 1])
+    np.testing.assert_allclose(shac._td_lambda(rewards, values, gamma, 1.0), torch.stack(ret), rtol=1e-6)
+
+
 def test_a_uav_driven_into_a_wall_slides_along_it_and_pays_one_event():
     with BatchedEnv("easy", num_envs=1, num_uavs=1, num_obstacles=0) as env:
         env.reset(seed=1)
@@ -102,10 +154,16 @@ def test_a_short_run_writes_a_checkpoint_the_evaluator_flies(tmp_path):
     assert action.shape == (2, 2, 3) and np.all(np.abs(action) <= 1)
 
 
-def test_a_horizon_that_does_not_divide_the_episode_is_refused(tmp_path):
-    with pytest.raises(ValueError, match="horizon"):
-        shac.train(shac.ShacConfig(scenario="easy", scenario_overrides={"num_uavs": 1}, model=ENCODER,
-                                   horizon=24, total_steps=10), tmp_path, log=lambda s: None)
+@pytest.mark.parametrize("over, what", [
+    ({"horizon": 24}, "horizon"),
+    ({"seed": 999, "total_steps": 10_000_000}, "evaluation scenes"),
+    ({"model": {**ENCODER, "velocity_gain": 2.0}}, "feed-forward"),
+    ({"model": {**ENCODER, "memory": 16}}, "feed-forward"),
+])
+def test_what_cannot_train_honestly_is_refused(tmp_path, over, what):
+    with pytest.raises(ValueError, match=what):
+        shac.train(shac.ShacConfig(**{"scenario": "easy", "scenario_overrides": {"num_uavs": 1}, "model": ENCODER,
+                                      "total_steps": 10, **over}), tmp_path, log=lambda s: None)
 
 
 def test_shac_ladder_trains_on_a_rung_and_flies_the_result_in_mujoco(load_tool, tmp_path):

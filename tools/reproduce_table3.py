@@ -79,7 +79,7 @@ def parser() -> argparse.ArgumentParser:
                         "address of a running cluster ('auto', HOST:PORT)")
     p.add_argument("--cpus-per-cell", type=int, default=2,
                    help="CPUs per cell: Ray's num_cpus, torch and physics threads")
-    p.add_argument("--local-cpus", type=int, default=None, help="CPUs of the local Ray (default: all cores)")
+    p.add_argument("--local-cpus", type=int, default=None, help="CPUs of the local Ray (default: the cores Ray finds it may use)")
     p.add_argument("--retries", type=int, default=3, help="retries of a cell whose worker died")
     p.add_argument("--time-limit", default=None, help="cancel the cells still running after this many seconds (Ray)")
     p.add_argument("--preset", action="append", default=[], metavar="ROW=TOML",

@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from flightgnn.checkpoint import save_checkpoint
+from flightgnn.checkpoint import load_checkpoint, save_checkpoint
 from flightgnn.config import SensingConfig, WorldConfig
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
@@ -228,6 +228,7 @@ class ShacConfig:
     grad_clip: float = 1.0
     value_scale: float = 100.0  # the critic predicts returns / value_scale
     contacts: bool = True  # False: the model's boxes do not block (a UAV flies through them)
+    init_from: str | None = None  # a SHAC run's final.pt whose actor and critic this run starts from (a curriculum)
     seed: int = 0
     threads: int = 2
 
@@ -309,6 +310,12 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
         raise ValueError("shac trains the feed-forward EC actor whose action is its Gaussian's sample (no memory, "
                          "velocity_gain, sde or std_head)")
     actor, critic = build_actor(model_cfg), build_critic(model_cfg)
+    if cfg.init_from is not None:
+        start_from = load_checkpoint(cfg.init_from)
+        if "critic" not in start_from or start_from["model"] != model_cfg.to_dict():
+            raise ValueError(f"init_from {cfg.init_from}: not a SHAC checkpoint of this network ({model_cfg.to_dict()})")
+        actor.load_state_dict(start_from["actor"])
+        critic.load_state_dict(start_from["critic"])
     a_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
     c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -356,6 +363,6 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
                 f"collisions {row['collision_rate']:.2f} arrival {row['arrival_rate']:.2f} std {row['action_std']:.2f}")
             env.reset()  # the next batch of scenes
             save_checkpoint(out / "final.pt", {"algo": "ec-informappo", "model": model_cfg.to_dict(),
-                                               "actor": actor.state_dict(), "step": steps,
+                                               "actor": actor.state_dict(), "critic": critic.state_dict(), "step": steps,
                                                "train_config": {"shac": asdict(cfg)}})
     return row

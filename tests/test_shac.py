@@ -166,6 +166,20 @@ def test_what_cannot_train_honestly_is_refused(tmp_path, over, what):
                                       "total_steps": 10, **over}), tmp_path, log=lambda s: None)
 
 
+def test_a_run_can_start_from_another_runs_actor_and_critic(tmp_path):
+    base = dict(scenario="easy", scenario_overrides={"num_uavs": 1}, model=ENCODER, total_steps=500, num_envs=2,
+                critic_iters=1, threads=1)
+    shac.train(shac.ShacConfig(**base), tmp_path / "a", log=lambda s: None)
+    frozen = dict(base, actor_lr=0.0, critic_lr=0.0, seed=1, init_from=str(tmp_path / "a" / "final.pt"))
+    shac.train(shac.ShacConfig(**frozen), tmp_path / "b", log=lambda s: None)
+    a, b = (torch.load(tmp_path / k / "final.pt", weights_only=True) for k in "ab")
+    for part in ("actor", "critic"):
+        assert all(torch.equal(a[part][name], b[part][name]) for name in a[part])
+    other = dict(base, model={**ENCODER, "hidden": 64}, init_from=str(tmp_path / "a" / "final.pt"))
+    with pytest.raises(ValueError, match="not a SHAC checkpoint of this network"):
+        shac.train(shac.ShacConfig(**other), tmp_path / "c", log=lambda s: None)
+
+
 def test_shac_ladder_trains_on_a_rung_and_flies_the_result_in_mujoco(load_tool, tmp_path):
     tool = load_tool("shac_ladder")
     out = tmp_path / "run"

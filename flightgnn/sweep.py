@@ -10,9 +10,9 @@ Two executors, the same contract:
   next cell runs.
 - `ray="local"` (a Ray started here on 127.0.0.1 with `local_cpus` CPUs, or the cores Ray finds it may
   use; a small object store, no dashboard) or `ray=ADDRESS` (an existing cluster: "auto", "HOST:PORT"):
-  each cell is a Ray task that asks for `cpus_per_cell` CPUs, so Ray never runs more cells on a node than it has cores, with the thread
-  environment to match (`thread_env`; torch's own thread count is the work's to set). A Ray that this
-  process has already started or joined is used as it is.
+  each cell is a Ray task that asks for `cpus_per_cell` CPUs, so Ray never runs more cells on a node than
+  it has cores, with the thread environment to match (`thread_env`; torch's own thread count is the work's
+  to set). A Ray that this process has already started or joined is used as it is.
 
 Fault tolerance. A task whose worker process dies (killed, out of memory, its node lost) is retried by
 Ray up to `retries` times; the work is written to resume — a Table 3 cell continues from its own last

@@ -38,12 +38,14 @@ from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.nets import ModelConfig, build_actor, build_critic
 from flightgnn.observation import EDGE_COLUMNS, F_NODE
 
-_REL_POS, _REL_VEL, _ATTR, _DIST = slice(4, 7), slice(7, 10), slice(10, 13), 13
-
-
 def _norm(v: torch.Tensor) -> torch.Tensor:
     """Euclidean norm over the last axis with a finite gradient at 0."""
     return torch.sqrt((v * v).sum(-1) + 1e-18)
+
+
+def _pick(x: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+    """x (B, N, M, 3) at the slots j (B, N, k) along M -> (B, N, k, 3)."""
+    return torch.gather(x, 2, j[..., None].expand(-1, -1, -1, 3))
 
 
 def observe(pos: torch.Tensor, vel: torch.Tensor, target: torch.Tensor, center: torch.Tensor, half: torch.Tensor,
@@ -62,10 +64,9 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, target: torch.Tensor, center: 
         rel = pos[:, None, :, :] - pos[:, :, None, :]  # [b, i, j] = p_j - p_i
         dist = _norm(rel) + torch.diag(torch.full((n,), math.inf, dtype=pos.dtype))
         d, j = torch.topk(dist, ku_eff, dim=-1, largest=False, sorted=True)  # (B, N, ku)
-        take = lambda x: torch.gather(x[:, None].expand(b, n, n, 3), 2, j[..., None].expand(-1, -1, -1, 3))  # noqa: E731
+        other = lambda x: _pick(x[:, None].expand(b, n, n, 3), j)  # noqa: E731  (UAV j's own vector)
         block = torch.cat([torch.ones_like(d)[..., None], torch.zeros(b, n, ku_eff, 3, dtype=pos.dtype),
-                           torch.gather(rel, 2, j[..., None].expand(-1, -1, -1, 3)),
-                           take(vel) - vel[:, :, None, :], take(goal), d[..., None]], dim=-1)
+                           _pick(rel, j), other(vel) - vel[:, :, None, :], other(goal), d[..., None]], dim=-1)
         parts.append(block)
         masks.append(d <= radius)
         if ku_eff < ku:
@@ -81,9 +82,9 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, target: torch.Tensor, center: 
     ko_eff = min(ko, center.shape[1])
     d, j = torch.topk(dist_o, ko_eff, dim=-1, largest=False, sorted=True)  # (B, N, ko)
     wall = is_wall[j].to(pos.dtype)  # (B, N, ko)
-    halves = torch.gather(half[:, None].expand(b, n, -1, 3), 2, j[..., None].expand(-1, -1, -1, 3))
+    halves = _pick(half[:, None].expand(b, n, -1, 3), j)
     block = torch.cat([torch.zeros_like(d)[..., None], (1 - wall)[..., None], wall[..., None],
-                       torch.zeros_like(d)[..., None], torch.gather(offset, 2, j[..., None].expand(-1, -1, -1, 3)),
+                       torch.zeros_like(d)[..., None], _pick(offset, j),
                        (-vel)[:, :, None, :].expand(-1, -1, ko_eff, -1), halves * (1 - wall)[..., None], d[..., None]],
                       dim=-1)
     parts.append(block)

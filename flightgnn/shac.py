@@ -43,6 +43,13 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((v * v).sum(-1) + 1e-18)
 
 
+def _to_boxes(pos: torch.Tensor, center: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """Offsets from each UAV to each box's closest point: pos (..., B, N, 3), center / half (B, M, 3) ->
+    (..., B, N, M, 3) (geometry.closest_point_on_boxes minus the position, in torch)."""
+    p = pos[..., :, :, None, :]
+    return torch.maximum((center - half)[:, None], torch.minimum(p, (center + half)[:, None])) - p
+
+
 def _pick(x: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
     """x (B, N, M, 3) at the slots j (B, N, k) along M -> (B, N, k, 3)."""
     return torch.gather(x, 2, j[..., None].expand(-1, -1, -1, 3))
@@ -76,8 +83,7 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, target: torch.Tensor, center: 
         parts.append(torch.zeros(b, n, ku, F_NODE, dtype=pos.dtype))
         masks.append(torch.zeros(b, n, ku, dtype=torch.bool))
 
-    closest = torch.maximum((center - half)[:, None], torch.minimum(pos[:, :, None, :], (center + half)[:, None]))
-    offset = closest - pos[:, :, None, :]
+    offset = _to_boxes(pos, center, half)
     dist_o = _norm(offset)  # (B, N, M)
     ko_eff = min(ko, center.shape[1])
     d, j = torch.topk(dist_o, ko_eff, dim=-1, largest=False, sorted=True)  # (B, N, ko)
@@ -135,9 +141,7 @@ class ModelState:
 
 def clearance(pos: torch.Tensor, state: ModelState, radius: float) -> torch.Tensor:
     """c_min of DESIGN §4: (..., B, N, 3) positions -> (..., B, N) smallest clearance to a box, wall or UAV."""
-    lo, hi = (state.center - state.half)[:, None], (state.center + state.half)[:, None]  # (B, 1, M, 3)
-    closest = torch.maximum(lo, torch.minimum(pos[..., :, :, None, :], hi))
-    c = (_norm(closest - pos[..., :, :, None, :]) - radius).amin(-1)
+    c = (_norm(_to_boxes(pos, state.center, state.half)) - radius).amin(-1)
     n = pos.shape[-2]
     if n > 1:
         pair = _norm(pos[..., None, :, :] - pos[..., :, None, :]) - 2 * radius
@@ -153,8 +157,7 @@ def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
     <= 0 at this physics step.) MuJoCo's soft contact bounces a little instead; flights that touch nothing
     are unchanged. Between two UAVs each moves back half the overlap and loses its own velocity towards the
     other (not the relative velocity: a simplification for contacts the policy is meant to avoid anyway)."""
-    lo, hi = (state.center - state.half)[:, None], (state.center + state.half)[:, None]  # (B, 1, M, 3)
-    away = pos[:, :, None, :] - torch.maximum(lo, torch.minimum(pos[:, :, None, :], hi))  # (B, N, M, 3)
+    away = -_to_boxes(pos, state.center, state.half)  # (B, N, M, 3) from each box's closest point
     dist = _norm(away)
     normal, depth = away / dist[..., None].clamp(min=1e-9), radius - dist  # outward; > 0: penetration
     n_uav = pos.shape[1]

@@ -18,6 +18,11 @@ the UAV slides along the face where MuJoCo's soft contact bounces it a little), 
 paid at the onset of contact, as in the environment. The indicator terms (arrival, wait, time, collision) enter as constants:
 only movement, orientation and safety have a gradient. Scenes come from `BatchedEnv`'s generator; the
 trained actor is an ordinary checkpoint, evaluated in MuJoCo.
+
+Two options change the learner's signal, never the world or its reward: `cost_to_go_shaping` adds the
+potential-based shaping of the scene's cost-to-go (privileged, training only), whose window sum telescopes to
+w (c(s_0) - gamma^H c(s_H)), so the actor's gradient points the window's end along the way round the boxes;
+`collision_surrogate_m` gives the collision event the gradient of its penetration (straight-through).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import torch
 
 from flightgnn.checkpoint import load_checkpoint, save_checkpoint
 from flightgnn.config import SensingConfig, WorldConfig
+from flightgnn.cost_to_go import CostToGo, CostToGoCache
 from flightgnn.env import BatchedEnv
 from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.nets import ModelConfig, build_actor, build_critic
@@ -151,12 +157,13 @@ def clearance(pos: torch.Tensor, state: ModelState, radius: float) -> torch.Tens
 
 
 def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
-                     radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Inelastic contact: a UAV that penetrates a box, wall or another UAV is moved back onto its surface
     along the normal and loses its velocity into it (it slides). (pos, vel, touching (B, N) bool: clearance
     <= 0 at this physics step.) MuJoCo's soft contact bounces a little instead; flights that touch nothing
     are unchanged. Between two UAVs each moves back half the overlap and loses its own velocity towards the
-    other (not the relative velocity: a simplification for contacts the policy is meant to avoid anyway)."""
+    other (not the relative velocity: a simplification for contacts the policy is meant to avoid anyway).
+    Also returns the deepest penetration (B, N) before the push, in metres, with its gradient."""
     away = -_to_boxes(pos, state.center, state.half)  # (B, N, M, 3) from each box's closest point
     dist = _norm(away)
     normal, depth = away / dist[..., None].clamp(min=1e-9), radius - dist  # outward; > 0: penetration
@@ -168,26 +175,34 @@ def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
         depth = torch.cat([depth, 0.5 * (2 * radius - d)], dim=2)  # each UAV moves half the overlap
     touching = (depth >= 0.0).any(-1)
     push = depth.clamp(min=0.0)[..., None]
+    deepest = push[..., 0].amax(-1)
     if not bool((push > 0).any()):
-        return pos, vel, touching
+        return pos, vel, touching, deepest
     inward = ((vel[:, :, None, :] * normal).sum(-1, keepdim=True)).clamp(max=0.0) * (push > 0)
-    return pos + (push * normal).sum(2), vel - (inward * normal).sum(2), touching
+    return pos + (push * normal).sum(2), vel - (inward * normal).sum(2), touching, deepest
 
 
-def step(state: ModelState, u: torch.Tensor, world: WorldConfig,
-         contacts: bool = True) -> tuple[ModelState, torch.Tensor, dict]:
+def step(state: ModelState, u: torch.Tensor, world: WorldConfig, contacts: bool = True,
+         collision_surrogate_m: float = 0.0) -> tuple[ModelState, torch.Tensor, dict]:
     """One control step of the model under acceleration ratios u (B, N, 3): (next state, reward (B, N),
     unweighted terms). The reward is Table 1's, as `BatchedEnv.step` computes it for a flight without contact.
-    contacts=False: boxes, walls and UAVs do not block (a UAV passes through; contact still counts)."""
+    contacts=False: boxes, walls and UAVs do not block (a UAV passes through; contact still counts).
+
+    The collision event is an indicator, without a gradient. collision_surrogate_m = delta > 0 gives it one
+    (contacts only): its value stays exact, its gradient is that of penalty x (deepest penetration before the
+    push) / delta at the event's step (a straight-through estimate: the deeper the step would have gone into
+    the box, the more the event is paid for, in the gradient only)."""
     h, k, a_max = world.time.physics_step_s, world.uav.drag_1_s, world.uav.accel_max_m_s2
     radius, cfg = world.uav.radius_m, world.reward
     accel = a_max * u.clamp(-1.0, 1.0).to(state.pos.dtype)
     pos, vel, touching = state.pos, state.vel, torch.zeros_like(state.arrived)
+    penetration = torch.zeros_like(state.dist)
     for _ in range(world.time.substeps):
         vel = (vel + h * accel) / (1.0 + h * k)
         pos = pos + h * vel
         if contacts:
-            pos, vel, touched = resolve_contacts(pos, vel, state, radius)
+            pos, vel, touched, deepest = resolve_contacts(pos, vel, state, radius)
+            penetration = torch.maximum(penetration, deepest)
         else:
             with torch.no_grad():
                 touched = clearance(pos, state, radius) <= 0.0
@@ -199,6 +214,8 @@ def step(state: ModelState, u: torch.Tensor, world: WorldConfig,
     at = dist < cfg.d_min_m
     cos = (vel * to_target).sum(-1) / torch.clamp(speed * dist, min=1e-12)
     events = (touching & ~state.touching).to(pos.dtype)
+    if collision_surrogate_m > 0.0:
+        events = events + events * (penetration - penetration.detach()) / collision_surrogate_m
     terms = {
         "arrival": cfg.arrival_bonus * (at & ~state.arrived).to(pos.dtype),
         "movement": state.dist - dist,
@@ -212,6 +229,27 @@ def step(state: ModelState, u: torch.Tensor, world: WorldConfig,
     nxt = ModelState(pos, vel, dist, state.arrived | at, touching, state.target, state.center, state.half,
                      state.is_wall)
     return nxt, reward, terms
+
+
+class CostToGoField:
+    """The scenes' cost-to-go fields (`flightgnn.cost_to_go`) in torch: c (B, N) of each UAV in its own field,
+    interpolated trilinearly as `CostToGo.at` does, with the gradient in the positions."""
+
+    def __init__(self, fields: list[CostToGo]):
+        first = fields[0]
+        self.values = torch.tensor(np.stack([f.fields for f in fields]), dtype=torch.float64)  # (B, N, X, Y, Z)
+        self.low, self.scale = torch.tensor(first.low), first.voxel / first.spacing
+        self.voxel, self.size = first.voxel, torch.tensor(self.values.shape[2:], dtype=torch.float64)
+
+    def at(self, pos: torch.Tensor) -> torch.Tensor:
+        """pos (B, N, 3) -> (B, N)."""
+        b, n = pos.shape[:2]
+        lattice = ((pos - self.low) / self.voxel - 0.5) * self.scale  # (B, N, 3) in lattice index units
+        grid = (2 * lattice / (self.size - 1) - 1).flip(-1)  # grid_sample's (z, y, x) order, in [-1, 1]
+        sampled = torch.nn.functional.grid_sample(self.values.reshape(b * n, 1, *self.values.shape[2:]),
+                                                  grid.reshape(b * n, 1, 1, 1, 3), mode="bilinear",
+                                                  padding_mode="border", align_corners=True)
+        return sampled.reshape(b, n)
 
 
 @dataclass
@@ -232,6 +270,10 @@ class ShacConfig:
     grad_clip: float = 1.0
     value_scale: float = 100.0  # the critic predicts returns / value_scale
     contacts: bool = True  # False: the model's boxes do not block (a UAV flies through them)
+    collision_surrogate_m: float = 0.0  # delta > 0: the collision event's gradient is that of its penetration / delta
+    cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
+    # cost-to-go through its scene (privileged, training only; potential-based, so the optimum is unchanged,
+    # Ng et al. 1999); the actor's gradient then carries -w gamma^H grad c at the window's end
     init_from: str | None = None  # a SHAC run's final.pt whose actor and critic this run starts from (a curriculum)
     seed: int = 0
     threads: int = 2
@@ -257,24 +299,32 @@ class Window:
     loss: torch.Tensor  # -(1/H) mean [sum_t gamma^t r_t + gamma^H V(o_H)] / value_scale
     state: ModelState  # after the window (still attached to the graph)
     obs: dict[str, torch.Tensor]  # (H + 1, B, N, ...) detached observations o_0 .. o_H
-    rewards: torch.Tensor  # (H, B, N) detached
+    rewards: torch.Tensor  # (H, B, N) detached: the learner's (shaped, with cost_to_go_shaping)
+    world_rewards: torch.Tensor  # (H, B, N) detached: Table 1's
     events: torch.Tensor  # (B, N) bool: a collision event in the window
 
 
 def fly_window(actor: torch.nn.Module, critic: torch.nn.Module, state: ModelState, world: WorldConfig,
-               cfg: ShacConfig, gen: torch.Generator) -> Window:
+               cfg: ShacConfig, gen: torch.Generator, ctg: CostToGoField | None = None) -> Window:
     """Fly H steps from `state` with the actor's reparameterised samples u = mu + sigma eps; the loss's
     gradient reaches every action through the dynamics, the observation and the reward, and through V at the
-    end (whose own weights are frozen here)."""
-    obs, rewards, total = [], [], 0.0
+    end (whose own weights are frozen here). With `ctg`, the learner's reward is shaped by it
+    (cfg.cost_to_go_shaping)."""
+    obs, rewards, world_rewards, total = [], [], [], 0.0
     events = torch.zeros_like(state.arrived)
+    c_before = ctg.at(state.pos) if ctg is not None else None
     for t in range(cfg.horizon):
         o = state.observe(world.sensing)
         obs.append({key: o[key].detach() for key in OBS_KEYS})
         mean, log_std = actor.dist(*[o[key] for key in OBS_KEYS])
         u = mean + log_std.exp() * torch.randn(mean.shape, generator=gen)
         before = state.touching
-        state, r, _ = step(state, u, world, cfg.contacts)
+        state, r, _ = step(state, u, world, cfg.contacts, cfg.collision_surrogate_m)
+        world_rewards.append(r.detach())
+        if ctg is not None:
+            c_after = ctg.at(state.pos)
+            r = r + cfg.cost_to_go_shaping * (c_before - cfg.gamma * c_after)
+            c_before = c_after
         total = total + cfg.gamma ** t * r
         rewards.append(r.detach())
         events |= state.touching & ~before
@@ -285,7 +335,7 @@ def fly_window(actor: torch.nn.Module, critic: torch.nn.Module, state: ModelStat
     critic.requires_grad_(True)
     loss = -(total + cfg.gamma ** cfg.horizon * v_end).mean() / (cfg.horizon * cfg.value_scale)
     return Window(loss, state, {key: torch.stack([x[key] for x in obs]) for key in OBS_KEYS},
-                  torch.stack(rewards), events)
+                  torch.stack(rewards), torch.stack(world_rewards), events)
 
 
 def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, w: Window, cfg: ShacConfig) -> float:
@@ -323,6 +373,10 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
     a_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
     c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
     gen = torch.Generator().manual_seed(cfg.seed)
+    if not cfg.cost_to_go_shaping >= 0.0:
+        raise ValueError(f"cost_to_go_shaping must be >= 0, got {cfg.cost_to_go_shaping!r}")
+    if not cfg.collision_surrogate_m >= 0.0 or (cfg.collision_surrogate_m and not cfg.contacts):
+        raise ValueError(f"collision_surrogate_m must be >= 0 and needs contacts, got {cfg.collision_surrogate_m!r}")
     steps, batch, row = 0, 0, {}
     start = time.perf_counter()
     with BatchedEnv(cfg.scenario, num_envs=cfg.num_envs, nthread=1, **cfg.scenario_overrides) as env:
@@ -337,20 +391,22 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
         with open(out / "progress.csv", "w") as f:
             f.write(",".join(fields) + "\n")
         env.reset(seed=first)
+        fields_of = CostToGoCache(world, capacity=cfg.num_envs) if cfg.cost_to_go_shaping else None
         while steps < cfg.total_steps:
             state = ModelState.of(env)
+            ctg = CostToGoField(fields_of.fields(env)) if fields_of is not None else None
             ep_return = torch.zeros(state.dist.shape, dtype=torch.float64)
             collided = torch.zeros_like(state.arrived)
             a_losses, c_losses, norms = [], [], []
             for _ in range(episode // cfg.horizon):
-                w = fly_window(actor, critic, state, world, cfg, gen)
+                w = fly_window(actor, critic, state, world, cfg, gen, ctg)
                 a_opt.zero_grad()
                 w.loss.backward()
                 norms.append(float(torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.grad_clip)))
                 a_opt.step()
                 a_losses.append(float(w.loss.detach()))
                 c_losses.append(fit_critic(critic, c_opt, w, cfg))
-                ep_return += w.rewards.sum(0)
+                ep_return += w.world_rewards.sum(0)
                 collided |= w.events
                 state = w.state.detached()
             steps += cfg.num_envs * episode

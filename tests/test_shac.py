@@ -13,7 +13,9 @@ import torch
 
 from flightgnn import shac
 from flightgnn.controllers import get_controller
+from flightgnn.cost_to_go import CostToGoCache
 from flightgnn.env import BatchedEnv
+from flightgnn.nets import ModelConfig, build_actor, build_critic
 from flightgnn.policy import load_policy
 
 ENCODER = {"hidden": 32, "heads": 2, "log_std_init": -0.5, "entity_mlp": 32, "head_ego": True}
@@ -114,6 +116,26 @@ def test_a_uav_driven_into_a_wall_slides_along_it_and_pays_one_event():
         assert abs(float(state.vel[0, 0, 0])) < 1e-9 and float(state.vel[0, 0, 1]) > 1.5  # sliding north
 
 
+def test_the_collision_surrogate_keeps_the_events_value_and_pays_the_impacts_speed_in_the_gradient(tmp_path):
+    with BatchedEnv("easy", num_envs=1, num_uavs=1, num_obstacles=0) as env:
+        env.reset(seed=1)
+        start = shac.ModelState.of(env)
+        world = env.world
+    start.pos = torch.tensor([[[3.85, 0.0, 2.0]]], dtype=torch.float64)
+    start.vel = torch.tensor([[[1.5, 0.0, 0.0]]], dtype=torch.float64)  # into the x = 4 wall within the step
+    u = torch.tensor([[[0.5, 0.0, 0.0]]], dtype=torch.float64, requires_grad=True)
+    grads = {}
+    for delta in (0.0, 0.01):
+        _, r, terms = shac.step(start, u, world, collision_surrogate_m=delta)
+        assert float(terms["collision"].detach()) == -world.reward.collision_penalty  # the event's value, exact
+        (grads[delta],) = torch.autograd.grad(r.sum(), u)
+    extra = grads[0.01] - grads[0.0]
+    assert float(extra[0, 0, 0]) < -1.0 and abs(float(extra[0, 0, 1])) < 1e-12  # pushing into the wall costs more
+    with pytest.raises(ValueError, match="needs contacts"):
+        shac.train(shac.ShacConfig(scenario_overrides={"num_uavs": 1}, model=ENCODER, total_steps=10, contacts=False,
+                                   collision_surrogate_m=0.01), tmp_path, log=lambda s: None)
+
+
 def test_the_windows_return_has_the_gradient_of_its_first_action():
     """d(sum of rewards over 8 steps)/d(u_0), by autograd and by central differences, near a box."""
     with BatchedEnv("easy", num_envs=2, num_uavs=1, num_obstacles=1, boxes_on_path=1) as env:
@@ -154,11 +176,44 @@ def test_a_short_run_writes_a_checkpoint_the_evaluator_flies(tmp_path):
     assert action.shape == (2, 2, 3) and np.all(np.abs(action) <= 1)
 
 
+def test_the_cost_to_go_field_interpolates_as_the_numpy_one_with_its_gradient_along_the_way_round():
+    with BatchedEnv("easy", num_envs=2, num_uavs=2) as env:
+        env.reset(seed=4)
+        fields = CostToGoCache(env.world).fields(env)
+    rng = np.random.default_rng(1)
+    pos = rng.uniform([-4.5, -4.5, -0.5], [4.5, 4.5, 4.5], size=(2, 2, 3))  # beyond the lattice too
+    ctg = shac.CostToGoField(fields)
+    p = torch.tensor(pos, requires_grad=True)
+    c = ctg.at(p)
+    np.testing.assert_allclose(c.detach().numpy(), np.stack([f.at(x) for f, x in zip(fields, pos)]), atol=1e-5)
+    c.sum().backward()
+    step = 1e-3 * rng.standard_normal((2, 2, 3))  # the gradient predicts a small move's change
+    moved = ctg.at(torch.tensor(pos + step)).detach().numpy() - c.detach().numpy()
+    np.testing.assert_allclose(moved, (p.grad.numpy() * step).sum(-1), atol=1e-5)
+
+
+def test_the_shaped_window_pays_the_world_reward_plus_the_telescoped_potential():
+    with BatchedEnv("easy", num_envs=2, num_uavs=1) as env:
+        env.reset(seed=2)
+        state = shac.ModelState.of(env)
+        ctg = shac.CostToGoField(CostToGoCache(env.world).fields(env))
+        world = env.world
+    model = ModelConfig(algo="ec-informappo", **ENCODER)
+    actor, critic = build_actor(model), build_critic(model)
+    cfg = shac.ShacConfig(horizon=5, gamma=0.9, cost_to_go_shaping=30.0)
+    w = shac.fly_window(actor, critic, state, world, cfg, torch.Generator().manual_seed(0), ctg)
+    discount = cfg.gamma ** torch.arange(5, dtype=torch.float64)[:, None, None]
+    shaping = 30.0 * (ctg.at(state.pos) - cfg.gamma ** 5 * ctg.at(w.state.pos.detach()))
+    torch.testing.assert_close((discount * (w.rewards - w.world_rewards)).sum(0), shaping.detach())
+    assert not torch.equal(w.rewards, w.world_rewards)
+
+
 @pytest.mark.parametrize("over, what", [
     ({"horizon": 24}, "horizon"),
     ({"seed": 999, "total_steps": 10_000_000}, "evaluation scenes"),
     ({"model": {**ENCODER, "velocity_gain": 2.0}}, "feed-forward"),
     ({"model": {**ENCODER, "memory": 16}}, "feed-forward"),
+    ({"cost_to_go_shaping": -1.0}, "cost_to_go_shaping"),
 ])
 def test_what_cannot_train_honestly_is_refused(tmp_path, over, what):
     with pytest.raises(ValueError, match=what):

@@ -19,9 +19,12 @@ paid at the onset of contact, as in the environment. The indicator terms (arriva
 only movement, orientation and safety have a gradient. Scenes come from `BatchedEnv`'s generator; the
 trained actor is an ordinary checkpoint, evaluated in MuJoCo.
 
-Two options change the learner's signal, never the world or its reward: `cost_to_go_shaping` adds the
+Two options change the learner's signal, never the world or its reward. `cost_to_go_shaping` adds the
 potential-based shaping of the scene's cost-to-go (privileged, training only), whose window sum telescopes to
-w (c(s_0) - gamma^H c(s_H)), so the actor's gradient points the window's end along the way round the boxes;
+w (c(s_0) - gamma^H c(s_H)). A critic fitted to the shaped returns learns V + w c-hat(o), so the actor's
+gradient keeps only -w gamma^H grad (c - c-hat)(s_H), the part of the way round the critic cannot tell from
+the observation; with `shaping_in_critic = False` the critic fits Table 1's returns and the actor gets all
+of -w gamma^H grad c(s_H) (a guide at each window's end, no longer policy-invariant).
 `collision_surrogate_m` gives the collision event the gradient of its penetration (straight-through).
 """
 
@@ -189,9 +192,11 @@ def step(state: ModelState, u: torch.Tensor, world: WorldConfig, contacts: bool 
     contacts=False: boxes, walls and UAVs do not block (a UAV passes through; contact still counts).
 
     The collision event is an indicator, without a gradient. collision_surrogate_m = delta > 0 gives it one
-    (contacts only): its value stays exact, its gradient is that of penalty x (deepest penetration before the
-    push) / delta at the event's step (a straight-through estimate: the deeper the step would have gone into
-    the box, the more the event is paid for, in the gradient only)."""
+    (contacts only): its value stays exact, its gradient is that of penalty x (the deepest overshoot of one
+    physics sub-step into a box, a wall or the half-overlap with a UAV, before the push) / delta at the event's
+    step: a straight-through estimate that prices how deep the hit goes; a near miss gets nothing."""
+    if collision_surrogate_m and not contacts:
+        raise ValueError("collision_surrogate_m needs contacts (it prices the penetration the contact resolves)")
     h, k, a_max = world.time.physics_step_s, world.uav.drag_1_s, world.uav.accel_max_m_s2
     radius, cfg = world.uav.radius_m, world.reward
     accel = a_max * u.clamp(-1.0, 1.0).to(state.pos.dtype)
@@ -272,8 +277,8 @@ class ShacConfig:
     contacts: bool = True  # False: the model's boxes do not block (a UAV flies through them)
     collision_surrogate_m: float = 0.0  # delta > 0: the collision event's gradient is that of its penetration / delta
     cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
-    # cost-to-go through its scene (privileged, training only; potential-based, so the optimum is unchanged,
-    # Ng et al. 1999); the actor's gradient then carries -w gamma^H grad c at the window's end
+    # cost-to-go through its scene (privileged, training only; potential-based, Ng et al. 1999)
+    shaping_in_critic: bool = True  # the critic fits the shaped returns (False: Table 1's; the shaping is the actor's)
     init_from: str | None = None  # a SHAC run's final.pt whose actor and critic this run starts from (a curriculum)
     seed: int = 0
     threads: int = 2
@@ -339,11 +344,13 @@ def fly_window(actor: torch.nn.Module, critic: torch.nn.Module, state: ModelStat
 
 
 def fit_critic(critic: torch.nn.Module, opt: torch.optim.Optimizer, w: Window, cfg: ShacConfig) -> float:
-    """`critic_iters` full-batch steps of V(o_t) towards the window's TD(lambda) targets (in value_scale units)."""
+    """`critic_iters` full-batch steps of V(o_t) towards the window's TD(lambda) targets (in value_scale units)
+    of the learner's rewards, or of Table 1's where the shaping stays out of the critic."""
     inputs = [w.obs[key][:-1] for key in OBS_KEYS]
+    rewards = w.rewards if cfg.shaping_in_critic else w.world_rewards
     with torch.no_grad():
         values = critic(*[w.obs[key] for key in OBS_KEYS]).double() * cfg.value_scale
-        targets = _td_lambda(w.rewards, values, cfg.gamma, cfg.lam) / cfg.value_scale
+        targets = _td_lambda(rewards, values, cfg.gamma, cfg.lam) / cfg.value_scale
     for _ in range(cfg.critic_iters):
         loss = (critic(*inputs).double() - targets).pow(2).mean()
         opt.zero_grad()

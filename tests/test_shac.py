@@ -4,7 +4,9 @@ against finite differences), and a short run writes a checkpoint the evaluator f
 
 from __future__ import annotations
 
+import copy
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -131,6 +133,14 @@ def test_the_collision_surrogate_keeps_the_events_value_and_pays_the_impacts_spe
         (grads[delta],) = torch.autograd.grad(r.sum(), u)
     extra = grads[0.01] - grads[0.0]
     assert float(extra[0, 0, 0]) < -1.0 and abs(float(extra[0, 0, 1])) < 1e-12  # pushing into the wall costs more
+    touching, _, _ = shac.step(start, u.detach(), world)
+    _, r_on, terms_on = shac.step(touching, u, world, collision_surrogate_m=0.01)  # still in contact: no event
+    assert float(terms_on["collision"].detach()) == 0.0
+    (on_surrogate,) = torch.autograd.grad(r_on.sum(), u)
+    (on_plain,) = torch.autograd.grad(shac.step(touching, u, world)[1].sum(), u)
+    torch.testing.assert_close(on_surrogate, on_plain)
+    with pytest.raises(ValueError, match="needs contacts"):
+        shac.step(start, u, world, contacts=False, collision_surrogate_m=0.01)
     with pytest.raises(ValueError, match="needs contacts"):
         shac.train(shac.ShacConfig(scenario_overrides={"num_uavs": 1}, model=ENCODER, total_steps=10, contacts=False,
                                    collision_surrogate_m=0.01), tmp_path, log=lambda s: None)
@@ -176,36 +186,68 @@ def test_a_short_run_writes_a_checkpoint_the_evaluator_flies(tmp_path):
     assert action.shape == (2, 2, 3) and np.all(np.abs(action) <= 1)
 
 
-def test_the_cost_to_go_field_interpolates_as_the_numpy_one_with_its_gradient_along_the_way_round():
+def test_the_cost_to_go_field_interpolates_as_the_numpy_one_with_its_gradient():
     with BatchedEnv("easy", num_envs=2, num_uavs=2) as env:
         env.reset(seed=4)
         fields = CostToGoCache(env.world).fields(env)
     rng = np.random.default_rng(1)
-    pos = rng.uniform([-4.5, -4.5, -0.5], [4.5, 4.5, 4.5], size=(2, 2, 3))  # beyond the lattice too
+    inside = rng.uniform([-3.5, -3.5, 0.3], [3.5, 3.5, 3.5], size=(2, 2, 3))
+    outside = rng.uniform([-4.5, -4.5, -0.5], [4.5, 4.5, 4.5], size=(2, 2, 3))  # beyond the lattice on some axes
     ctg = shac.CostToGoField(fields)
-    p = torch.tensor(pos, requires_grad=True)
-    c = ctg.at(p)
-    np.testing.assert_allclose(c.detach().numpy(), np.stack([f.at(x) for f, x in zip(fields, pos)]), atol=1e-5)
-    c.sum().backward()
-    step = 1e-3 * rng.standard_normal((2, 2, 3))  # the gradient predicts a small move's change
-    moved = ctg.at(torch.tensor(pos + step)).detach().numpy() - c.detach().numpy()
-    np.testing.assert_allclose(moved, (p.grad.numpy() * step).sum(-1), atol=1e-5)
+    for pos in (inside, outside):
+        c = ctg.at(torch.tensor(pos))
+        np.testing.assert_allclose(c.numpy(), np.stack([f.at(x) for f, x in zip(fields, pos)]), atol=1e-5)
+    p = torch.tensor(inside, requires_grad=True)
+    ctg.at(p).sum().backward()
+    assert p.grad.abs().sum() > 0
+    eps = 1e-4
+    for axis in range(3):  # against the numpy field's central differences
+        up, down = inside.copy(), inside.copy()
+        up[..., axis] += eps
+        down[..., axis] -= eps
+        numeric = np.stack([(f.at(u) - f.at(d)) / (2 * eps) for f, u, d in zip(fields, up, down)])
+        np.testing.assert_allclose(p.grad[..., axis].numpy(), numeric, atol=2e-2)
 
 
-def test_the_shaped_window_pays_the_world_reward_plus_the_telescoped_potential():
-    with BatchedEnv("easy", num_envs=2, num_uavs=1) as env:
+def _window_parts(num_uavs: int = 1):
+    with BatchedEnv("easy", num_envs=2, num_uavs=num_uavs) as env:
         env.reset(seed=2)
         state = shac.ModelState.of(env)
         ctg = shac.CostToGoField(CostToGoCache(env.world).fields(env))
         world = env.world
     model = ModelConfig(algo="ec-informappo", **ENCODER)
-    actor, critic = build_actor(model), build_critic(model)
+    torch.manual_seed(0)
+    return state, ctg, world, build_actor(model), build_critic(model)
+
+
+def test_the_shaped_window_pays_the_world_reward_plus_the_telescoped_potential_and_its_gradient():
+    state, ctg, world, actor, critic = _window_parts()
     cfg = shac.ShacConfig(horizon=5, gamma=0.9, cost_to_go_shaping=30.0)
     w = shac.fly_window(actor, critic, state, world, cfg, torch.Generator().manual_seed(0), ctg)
     discount = cfg.gamma ** torch.arange(5, dtype=torch.float64)[:, None, None]
     shaping = 30.0 * (ctg.at(state.pos) - cfg.gamma ** 5 * ctg.at(w.state.pos.detach()))
     torch.testing.assert_close((discount * (w.rewards - w.world_rewards)).sum(0), shaping.detach())
     assert not torch.equal(w.rewards, w.world_rewards)
+    plain = shac.fly_window(actor, critic, state, world, cfg, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(plain.rewards, w.world_rewards)  # the same flight, unshaped
+    shaped_grad = torch.autograd.grad(w.loss, actor.parameters(), allow_unused=True)
+    plain_grad = torch.autograd.grad(plain.loss, actor.parameters(), allow_unused=True)
+    assert any(a is not None and not torch.allclose(a, b) for a, b in zip(shaped_grad, plain_grad))  # it reaches the actor
+
+
+def test_the_critic_fits_the_shaped_returns_or_table_1s():
+    state, ctg, world, actor, critic = _window_parts()
+    cfg = shac.ShacConfig(horizon=5, cost_to_go_shaping=30.0, critic_iters=2)
+    w = shac.fly_window(actor, critic, state, world, cfg, torch.Generator().manual_seed(0), ctg)
+    unshaped = dataclasses.replace(w, rewards=w.world_rewards)
+    fitted = {}
+    for name, window, in_critic in (("world", w, False), ("as_world", unshaped, True), ("shaped", w, True)):
+        c = copy.deepcopy(critic)
+        shac.fit_critic(c, torch.optim.Adam(c.parameters(), lr=1e-2), window,
+                        dataclasses.replace(cfg, shaping_in_critic=in_critic))
+        fitted[name] = torch.cat([x.flatten() for x in c.parameters()])
+    torch.testing.assert_close(fitted["world"], fitted["as_world"])
+    assert not torch.allclose(fitted["world"], fitted["shaped"])
 
 
 @pytest.mark.parametrize("over, what", [

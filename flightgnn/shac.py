@@ -13,7 +13,7 @@ that have no gradient. Then the state is detached and the next window starts the
 
 The model is DESIGN's world: the dynamics of `flightgnn.dynamics` (MuJoCo's Euler step, implicit in the
 drag), the observation of `flightgnn.observation` and Table 1's reward of `flightgnn.reward`, in float64.
-Where no UAV touches anything it equals `BatchedEnv` (tested); a contact is inelastic (`resolve_contacts`:
+Where no UAV touches anything it equals `BatchedEnv` (tested); a contact is inelastic by default (`resolve_contacts`:
 the UAV slides along the face where MuJoCo's soft contact bounces it a little), and the collision event is
 paid at the onset of contact, as in the environment. The indicator terms (arrival, wait, time, collision) enter as constants:
 only movement, orientation and safety have a gradient. Scenes come from `BatchedEnv`'s generator; the
@@ -159,10 +159,11 @@ def clearance(pos: torch.Tensor, state: ModelState, radius: float) -> torch.Tens
     return c
 
 
-def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
-                     radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState, radius: float,
+                     restitution: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Inelastic contact: a UAV that penetrates a box, wall or another UAV is moved back onto its surface
-    along the normal and loses its velocity into it (it slides). (pos, vel, touching (B, N) bool: clearance
+    along the normal and loses its velocity into it (it slides; with restitution e > 0 it bounces back
+    with e times that velocity). (pos, vel, touching (B, N) bool: clearance
     <= 0 at this physics step.) MuJoCo's soft contact bounces a little instead; flights that touch nothing
     are unchanged. Between two UAVs each moves back half the overlap and loses its own velocity towards the
     other (not the relative velocity: a simplification for contacts the policy is meant to avoid anyway).
@@ -182,14 +183,15 @@ def resolve_contacts(pos: torch.Tensor, vel: torch.Tensor, state: ModelState,
     if not bool((push > 0).any()):
         return pos, vel, touching, deepest
     inward = ((vel[:, :, None, :] * normal).sum(-1, keepdim=True)).clamp(max=0.0) * (push > 0)
-    return pos + (push * normal).sum(2), vel - (inward * normal).sum(2), touching, deepest
+    return pos + (push * normal).sum(2), vel - (1.0 + restitution) * (inward * normal).sum(2), touching, deepest
 
 
 def step(state: ModelState, u: torch.Tensor, world: WorldConfig, contacts: bool = True,
-         collision_surrogate_m: float = 0.0) -> tuple[ModelState, torch.Tensor, dict]:
+         collision_surrogate_m: float = 0.0, restitution: float = 0.0) -> tuple[ModelState, torch.Tensor, dict]:
     """One control step of the model under acceleration ratios u (B, N, 3): (next state, reward (B, N),
     unweighted terms). The reward is Table 1's, as `BatchedEnv.step` computes it for a flight without contact.
-    contacts=False: boxes, walls and UAVs do not block (a UAV passes through; contact still counts).
+    contacts=False: boxes, walls and UAVs do not block (a UAV passes through; contact still counts);
+    restitution: see `resolve_contacts`.
 
     The collision event is an indicator, without a gradient. collision_surrogate_m = delta > 0 gives it one
     (contacts only): its value stays exact, its gradient is that of penalty x (the deepest overshoot of one
@@ -206,7 +208,7 @@ def step(state: ModelState, u: torch.Tensor, world: WorldConfig, contacts: bool 
         vel = (vel + h * accel) / (1.0 + h * k)
         pos = pos + h * vel
         if contacts:
-            pos, vel, touched, deepest = resolve_contacts(pos, vel, state, radius)
+            pos, vel, touched, deepest = resolve_contacts(pos, vel, state, radius, restitution)
             penetration = torch.maximum(penetration, deepest)
         else:
             with torch.no_grad():
@@ -275,6 +277,7 @@ class ShacConfig:
     grad_clip: float = 1.0
     value_scale: float = 100.0  # the critic predicts returns / value_scale
     contacts: bool = True  # False: the model's boxes do not block (a UAV flies through them)
+    restitution: float = 0.0  # e > 0: a contact bounces the UAV back with e times its velocity into the face
     collision_surrogate_m: float = 0.0  # delta > 0: the collision event's gradient is that of its penetration / delta
     cost_to_go_shaping: float = 0.0  # w > 0: the learner's reward gains F = w (c(s) - gamma c(s')), c each UAV's
     # cost-to-go through its scene (privileged, training only; potential-based, Ng et al. 1999)
@@ -324,7 +327,7 @@ def fly_window(actor: torch.nn.Module, critic: torch.nn.Module, state: ModelStat
         mean, log_std = actor.dist(*[o[key] for key in OBS_KEYS])
         u = mean + log_std.exp() * torch.randn(mean.shape, generator=gen)
         before = state.touching
-        state, r, _ = step(state, u, world, cfg.contacts, cfg.collision_surrogate_m)
+        state, r, _ = step(state, u, world, cfg.contacts, cfg.collision_surrogate_m, cfg.restitution)
         world_rewards.append(r.detach())
         if ctg is not None:
             c_after = ctg.at(state.pos)
@@ -382,6 +385,8 @@ def train(cfg: ShacConfig, out: Path, log: Callable[[str], None] = print) -> dic
     gen = torch.Generator().manual_seed(cfg.seed)
     if not cfg.cost_to_go_shaping >= 0.0:
         raise ValueError(f"cost_to_go_shaping must be >= 0, got {cfg.cost_to_go_shaping!r}")
+    if not 0.0 <= cfg.restitution <= 1.0:
+        raise ValueError(f"restitution must be in [0, 1], got {cfg.restitution!r}")
     if not cfg.collision_surrogate_m >= 0.0 or (cfg.collision_surrogate_m and not cfg.contacts):
         raise ValueError(f"collision_surrogate_m must be >= 0 and needs contacts, got {cfg.collision_surrogate_m!r}")
     steps, batch, row = 0, 0, {}

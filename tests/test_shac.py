@@ -118,6 +118,20 @@ def test_a_uav_driven_into_a_wall_slides_along_it_and_pays_one_event():
         assert abs(float(state.vel[0, 0, 0])) < 1e-9 and float(state.vel[0, 0, 1]) > 1.5  # sliding north
 
 
+def test_with_restitution_a_uav_bounces_back_off_the_wall():
+    with BatchedEnv("easy", num_envs=1, num_uavs=1, num_obstacles=0) as env:
+        env.reset(seed=1)
+        start = shac.ModelState.of(env)
+        world = env.world
+    start.pos = torch.tensor([[[3.88, 0.0, 2.0]]], dtype=torch.float64)
+    start.vel = torch.tensor([[[1.5, 0.0, 0.0]]], dtype=torch.float64)
+    slid, _, _ = shac.step(start, torch.zeros(1, 1, 3), world)
+    bounced, _, terms = shac.step(start, torch.zeros(1, 1, 3), world, restitution=0.5)
+    assert abs(float(slid.vel[0, 0, 0])) < 1e-9
+    assert float(bounced.vel[0, 0, 0]) < -0.3 and float(bounced.pos[0, 0, 0]) < float(slid.pos[0, 0, 0])
+    assert float(terms["collision"]) == -world.reward.collision_penalty
+
+
 def test_the_collision_surrogate_keeps_the_events_value_and_pays_the_impacts_speed_in_the_gradient(tmp_path):
     with BatchedEnv("easy", num_envs=1, num_uavs=1, num_obstacles=0) as env:
         env.reset(seed=1)
@@ -256,6 +270,7 @@ def test_the_critic_fits_the_shaped_returns_or_table_1s():
     ({"model": {**ENCODER, "velocity_gain": 2.0}}, "feed-forward"),
     ({"model": {**ENCODER, "memory": 16}}, "feed-forward"),
     ({"cost_to_go_shaping": -1.0}, "cost_to_go_shaping"),
+    ({"restitution": 1.5}, "restitution"),
 ])
 def test_what_cannot_train_honestly_is_refused(tmp_path, over, what):
     with pytest.raises(ValueError, match=what):

@@ -29,10 +29,13 @@ Ray, which would start another cell on them (measured: two 2-CPU cells at once o
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections import defaultdict
@@ -45,7 +48,7 @@ Work = Callable[[Any, Report], Any]  # work(cell, report) -> result
 LOCAL_OBJECT_STORE_BYTES = 100 * 1024**2  # the cells pass small results only (~100 kB of episode arrays)
 _POLL_S = 0.1  # how often the driver collects events and finished cells
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")  # Ray colours its remote tracebacks
-INTERRUPTED = "interrupted (Ctrl-C) before it finished; run the sweep again to resume it"
+INTERRUPTED = "interrupted (Ctrl-C or SIGTERM) before it finished; run the sweep again to resume it"
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,7 @@ class Event:
 @dataclass(frozen=True)
 class Outcome:
     """How a cell ended: status "done" (with the work's result), "failed" (with the reason and detail) or
-    "interrupted" (the sweep was stopped with Ctrl-C; the cell resumes when it runs again)."""
+    "interrupted" (the sweep was stopped with Ctrl-C or SIGTERM; the cell resumes when it runs again)."""
 
     status: str
     result: Any = None
@@ -111,8 +114,28 @@ def run_cells(cells: Mapping[str, Any], work: Work, *, ray: str | None = None, c
     if not cells:
         return {}
     if ray is None:
-        return _run_here(cells, work, on_event, on_outcome)
+        with stopped_as_by_ctrl_c():
+            return _run_here(cells, work, on_event, on_outcome)
     return _run_on_ray(cells, work, ray, cpus_per_cell, retries, local_cpus, time_limit_s, on_event, on_outcome)
+
+
+@contextlib.contextmanager
+def stopped_as_by_ctrl_c():
+    """SIGTERM (`kill`, a cluster's scheduler) stops the sweep as Ctrl-C does — the running cells are marked
+    interrupted, their checkpoints kept, and the caller writes what finished — and so does SIGINT where the
+    shell that started the sweep in the background set it to be ignored. (Ray's driver installs a SIGTERM
+    handler of its own that exits at once, so on Ray this is entered after `ray.init`.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    for sig in before:
+        signal.signal(sig, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 # ---------------------------------------------------------------------------------------------- in process
@@ -129,7 +152,12 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
             on_event(Event(key, kind, message, time.time(), pid, host, attempt, data))
 
         try:
-            result = work(cell, report)
+            try:
+                result = work(cell, report)
+            except Exception as exc:
+                if _from_interrupt(exc):  # e.g. an extension module's import, turned into an ImportError
+                    raise KeyboardInterrupt from exc
+                raise
         except KeyboardInterrupt:
             for rest in list(cells)[len(outcomes):]:
                 outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
@@ -146,6 +174,17 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
         on_outcome(key, outcomes[key])
         on_event(Event(key, "end", _summary(result), time.time(), attempt=attempt))
     return outcomes
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt (Ctrl-C, or a signal `stopped_as_by_ctrl_c` turned into one) caused exc."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 # ---------------------------------------------------------------------------------------------- on Ray
@@ -236,22 +275,23 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
                 on_event(Event(key, status, reason, time.time(), attempt=attempts[key]))
             pending.clear()
 
-        try:
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=_POLL_S, fetch_local=False)
-                drain()  # a task's reports are in before it returns: they come before its end
-                for ref in ready:
-                    key = pending.pop(ref)
-                    outcomes[key] = o = _collect(ray, ref, attempts[key], retries)
-                    on_outcome(key, o)
-                    on_event(Event(key, "end" if o.status == "done" else "failed",
-                                   _summary(o.result) if o.status == "done" else o.reason, time.time(),
-                                   attempt=attempts[key]))
-                if deadline is not None and time.monotonic() > deadline:
-                    stop("failed", f"time limit of {time_limit_s:g} s reached (run the sweep again to resume it)")
-            drain()
-        except KeyboardInterrupt:
-            stop("interrupted", INTERRUPTED)
+        with stopped_as_by_ctrl_c():
+            try:
+                while pending:
+                    ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=_POLL_S, fetch_local=False)
+                    drain()  # a task's reports are in before it returns: they come before its end
+                    for ref in ready:
+                        key = pending.pop(ref)
+                        outcomes[key] = o = _collect(ray, ref, attempts[key], retries)
+                        on_outcome(key, o)
+                        on_event(Event(key, "end" if o.status == "done" else "failed",
+                                       _summary(o.result) if o.status == "done" else o.reason, time.time(),
+                                       attempt=attempts[key]))
+                    if deadline is not None and time.monotonic() > deadline:
+                        stop("failed", f"time limit of {time_limit_s:g} s reached (run the sweep again to resume it)")
+                drain()
+            except KeyboardInterrupt:
+                stop("interrupted", INTERRUPTED)
         return outcomes
     finally:
         if reports is not None:

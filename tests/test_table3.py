@@ -1,9 +1,13 @@
 """Table 3 (flightgnn.table3, tools/reproduce_table3.py) without Ray: cells and budgets, one cell after
 another at a tiny budget, cached cells never run again, an unfinished run resumed, given checkpoints and
-controllers, the paper column, seeds' mean and spread, missing cells with their reasons. The Ray sweep
-itself: tests/test_table3_ray.py."""
+controllers, the paper column, seeds' mean and spread, missing cells with their reasons, a sweep stopped by
+SIGTERM or SIGINT (also on Ray) as by Ctrl-C. The Ray sweep itself: tests/test_table3_ray.py."""
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -234,3 +238,34 @@ def test_run_cells_in_process_reports_every_cell_and_a_failure_stops_no_other():
     assert line.endswith("RMAPPO/hard/1M/seed0 start (attempt 2, pid 7 on n1): training")
     with pytest.raises(ValueError, match="cpus_per_cell"):
         run_cells({"a": 1}, work, cpus_per_cell=0)
+
+
+@pytest.mark.parametrize("stop, ray", [("SIGTERM", "none"), ("SIGINT, which the starting shell ignored", "none"),
+                                       ("SIGTERM", "local")])  # on Ray: its driver's own SIGTERM handler exits at once
+def test_a_sweep_stopped_by_a_signal_marks_the_running_cell_interrupted_and_writes_the_table(tmp_path, stop, ray):
+    """`kill PID` (SIGTERM), or `kill -INT` of a sweep started in the background, whose SIGINT the shell set
+    to be ignored: the tool stops as on Ctrl-C, exit code 130, the cell interrupted, its run folder kept."""
+    sig = signal.SIGTERM if stop == "SIGTERM" else signal.SIGINT
+    ignore_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sig == signal.SIGINT else None
+    args = [sys.executable, str(ROOT / "tools" / "reproduce_table3.py"), "--out", str(tmp_path), "--algos", "RMAPPO",
+            "--scenarios", "hard", *TINY, "--local-cpus", "1"]
+    args[args.index("1e-5")] = "0.01"  # 100k steps: still training when the signal comes
+    args[args.index("--ray") + 1] = ray
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=ignore_sigint)
+    try:
+        log = tmp_path / "progress.log"
+        deadline = time.monotonic() + 60
+        while not (log.exists() and " start (attempt 1" in log.read_text()):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.2)
+        time.sleep(1.0)
+        proc.send_signal(sig)
+        assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    data = json.loads((tmp_path / "table3.json").read_text())
+    assert data["missing"]["RMAPPO/hard"]["cells"]["RMAPPO/hard/100k/seed0"].startswith("interrupted: ")
+    assert (tmp_path / "runs" / "RMAPPO" / "hard" / "100k" / "seed0").is_dir()
+    assert "interrupted" in log.read_text().splitlines()[-1]

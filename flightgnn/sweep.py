@@ -114,28 +114,51 @@ def run_cells(cells: Mapping[str, Any], work: Work, *, ray: str | None = None, c
     if not cells:
         return {}
     if ray is None:
-        with stopped_as_by_ctrl_c():
-            return _run_here(cells, work, on_event, on_outcome)
+        return _run_here(cells, work, on_event, on_outcome)
     return _run_on_ray(cells, work, ray, cpus_per_cell, retries, local_cpus, time_limit_s, on_event, on_outcome)
+
+
+class Stop:
+    """Whether a stop signal came while `stopped_as_by_ctrl_c` was in force."""
+
+    signalled: bool = False
+
+
+def _handlers() -> dict:
+    return {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+
+def _restore(handlers: dict) -> None:
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 @contextlib.contextmanager
 def stopped_as_by_ctrl_c():
-    """SIGTERM (`kill`, a cluster's scheduler) stops the sweep as Ctrl-C does — the running cells are marked
-    interrupted, their checkpoints kept, and the caller writes what finished — and so does SIGINT where the
-    shell that started the sweep in the background set it to be ignored. (Ray's driver installs a SIGTERM
-    handler of its own that exits at once, so on Ray this is entered after `ray.init`.)"""
+    """SIGTERM (`kill`, a cluster's scheduler) stops the sweep as Ctrl-C does: the running cells are marked
+    interrupted, their checkpoints kept, and the caller writes what finished. The first signal raises
+    KeyboardInterrupt and sets `Stop.signalled` (so that an interrupt the work turned into another error,
+    or swallowed, still stops the sweep); the ones after it are ignored until the stop is recorded. A
+    SIGINT the starting shell set to be ignored (a background job's) stays ignored. (Ray's driver installs a
+    SIGTERM handler of its own that exits at once, so on Ray this is entered after `ray.init`.)"""
+    stop = Stop()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield stop
         return
-    before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    before = {sig: h for sig, h in _handlers().items() if not (sig == signal.SIGINT and h is signal.SIG_IGN)}
+
+    def handler(signum, frame):
+        stop.signalled = True
+        for sig in before:
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
     for sig in before:
-        signal.signal(sig, signal.default_int_handler)
+        signal.signal(sig, handler)
     try:
-        yield
+        yield stop
     finally:
-        for sig, handler in before.items():
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        _restore(before)
 
 
 # ---------------------------------------------------------------------------------------------- in process
@@ -143,48 +166,45 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
               on_outcome: Callable[[str, Outcome], None]) -> dict[str, Outcome]:
     pid, host = os.getpid(), socket.gethostname()
     outcomes = {}
-    for key, cell in cells.items():
-        attempt = 0
 
-        def report(kind: str, message: str = "", **data) -> None:
-            nonlocal attempt
-            attempt += kind == "start"
-            on_event(Event(key, kind, message, time.time(), pid, host, attempt, data))
+    def interrupted(key: str, attempt: int) -> None:
+        for rest in list(cells)[len(outcomes):]:
+            outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
+            on_outcome(rest, outcomes[rest])
+            on_event(Event(rest, "interrupted", INTERRUPTED, time.time()))
 
-        try:
+    with stopped_as_by_ctrl_c() as stop:
+        for key, cell in cells.items():
+            attempt = 0
+
+            def report(kind: str, message: str = "", **data) -> None:
+                nonlocal attempt
+                attempt += kind == "start"
+                on_event(Event(key, kind, message, time.time(), pid, host, attempt, data))
+
             try:
-                result = work(cell, report)
-            except Exception as exc:
-                if _from_interrupt(exc):  # e.g. an extension module's import, turned into an ImportError
-                    raise KeyboardInterrupt from exc
-                raise
-        except KeyboardInterrupt:
-            for rest in list(cells)[len(outcomes):]:
-                outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
-                on_outcome(rest, outcomes[rest])
-                on_event(Event(rest, "interrupted", INTERRUPTED, time.time()))
-            break
-        except Exception as exc:  # a failed cell is reported; the others still run
-            outcomes[key] = Outcome("failed", reason=_one_line(exc), detail=traceback.format_exc(),
-                                    attempts=max(attempt, 1))
+                try:
+                    result = work(cell, report)
+                except Exception:
+                    if stop.signalled:  # e.g. `import mujoco` interrupted, raised as an ImportError
+                        raise KeyboardInterrupt from None
+                    raise
+            except KeyboardInterrupt:
+                interrupted(key, attempt)
+                break
+            except Exception as exc:  # a failed cell is reported; the others still run
+                outcomes[key] = Outcome("failed", reason=_one_line(exc), detail=traceback.format_exc(),
+                                        attempts=max(attempt, 1))
+                on_outcome(key, outcomes[key])
+                on_event(Event(key, "failed", outcomes[key].reason, time.time(), attempt=attempt))
+                continue
+            outcomes[key] = Outcome("done", result, attempts=max(attempt, 1))
             on_outcome(key, outcomes[key])
-            on_event(Event(key, "failed", outcomes[key].reason, time.time(), attempt=attempt))
-            continue
-        outcomes[key] = Outcome("done", result, attempts=max(attempt, 1))
-        on_outcome(key, outcomes[key])
-        on_event(Event(key, "end", _summary(result), time.time(), attempt=attempt))
+            on_event(Event(key, "end", _summary(result), time.time(), attempt=attempt))
+            if stop.signalled:  # an interrupt the work swallowed: the cells after it do not start
+                interrupted(key, 0)
+                break
     return outcomes
-
-
-def _from_interrupt(exc: BaseException) -> bool:
-    """Whether a KeyboardInterrupt (Ctrl-C, or a signal `stopped_as_by_ctrl_c` turned into one) caused exc."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
 
 
 # ---------------------------------------------------------------------------------------------- on Ray
@@ -245,6 +265,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
                 on_outcome: Callable[[str, Outcome], None]) -> dict[str, Outcome]:
     import ray
 
+    before = _handlers()
     started = connect_ray(ray_address, local_cpus)
     reports = None
     try:
@@ -298,6 +319,7 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
             ray.kill(reports)
         if started:
             ray.shutdown()
+        _restore(before)  # Ray's own handlers out
 
 
 def _collect(ray, ref, attempts: int, retries: int) -> Outcome:

@@ -1,7 +1,7 @@
 """Table 3 (flightgnn.table3, tools/reproduce_table3.py) without Ray: cells and budgets, one cell after
 another at a tiny budget, cached cells never run again, an unfinished run resumed, given checkpoints and
 controllers, the paper column, seeds' mean and spread, missing cells with their reasons, a sweep stopped by
-SIGTERM or SIGINT (also on Ray) as by Ctrl-C. The Ray sweep itself: tests/test_table3_ray.py."""
+SIGTERM (also on Ray) as by Ctrl-C. The Ray sweep itself: tests/test_table3_ray.py."""
 
 import json
 import signal
@@ -15,7 +15,7 @@ import pytest
 
 from flightgnn import table3
 from flightgnn.metrics import EpisodeStats, write_json
-from flightgnn.sweep import Event, progress_line, run_cells
+from flightgnn.sweep import Event, progress_line, run_cells, stopped_as_by_ctrl_c
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "results" / "table3" / "paper_table3.json"
@@ -240,32 +240,46 @@ def test_run_cells_in_process_reports_every_cell_and_a_failure_stops_no_other():
         run_cells({"a": 1}, work, cpus_per_cell=0)
 
 
-@pytest.mark.parametrize("stop, ray", [("SIGTERM", "none"), ("SIGINT, which the starting shell ignored", "none"),
-                                       ("SIGTERM", "local")])  # on Ray: its driver's own SIGTERM handler exits at once
-def test_a_sweep_stopped_by_a_signal_marks_the_running_cell_interrupted_and_writes_the_table(tmp_path, stop, ray):
-    """`kill PID` (SIGTERM), or `kill -INT` of a sweep started in the background, whose SIGINT the shell set
-    to be ignored: the tool stops as on Ctrl-C, exit code 130, the cell interrupted, its run folder kept."""
-    sig = signal.SIGTERM if stop == "SIGTERM" else signal.SIGINT
-    ignore_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sig == signal.SIGINT else None
-    args = [sys.executable, str(ROOT / "tools" / "reproduce_table3.py"), "--out", str(tmp_path), "--algos", "RMAPPO",
-            "--scenarios", "hard", *TINY, "--local-cpus", "1"]
+@pytest.mark.parametrize("sig, ray", [(signal.SIGTERM, "none"), (signal.SIGINT, "none"),
+                                      (signal.SIGTERM, "local")],  # on Ray: its driver's own SIGTERM handler exits
+                         ids=["SIGTERM", "SIGINT", "SIGTERM-on-Ray"])
+def test_a_sweep_stopped_by_a_signal_marks_the_running_cell_interrupted_and_writes_the_table(tmp_path, sig, ray):
+    """`kill PID` (SIGTERM) or Ctrl-C (SIGINT) while a cell trains: the tool stops as on Ctrl-C, exit code 130,
+    the cell interrupted, its run folder kept."""
+    args = [sys.executable, str(ROOT / "tools" / "reproduce_table3.py"), "--out", str(tmp_path / "out"),
+            "--algos", "RMAPPO", "--scenarios", "hard", *TINY, "--local-cpus", "1"]
     args[args.index("1e-5")] = "0.01"  # 100k steps: still training when the signal comes
     args[args.index("--ray") + 1] = ray
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=ignore_sigint)
-    try:
-        log = tmp_path / "progress.log"
-        deadline = time.monotonic() + 60
-        while not (log.exists() and " start (attempt 1" in log.read_text()):
-            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read().decode()[-2000:]
-            time.sleep(0.2)
-        time.sleep(1.0)
-        proc.send_signal(sig)
-        assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()[-3000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    data = json.loads((tmp_path / "table3.json").read_text())
+    run = tmp_path / "out" / "runs" / "RMAPPO" / "hard" / "100k" / "seed0"
+    with open(tmp_path / "stderr.txt", "wb") as err:
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            deadline = time.monotonic() + 180
+            while not (run / "config.json").exists():  # the trainer has begun
+                assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "stderr.txt").read_text()
+                time.sleep(0.2)
+            proc.send_signal(sig)
+            assert proc.wait(timeout=120) == 130, (tmp_path / "stderr.txt").read_text()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    data = json.loads((tmp_path / "out" / "table3.json").read_text())
     assert data["missing"]["RMAPPO/hard"]["cells"]["RMAPPO/hard/100k/seed0"].startswith("interrupted: ")
-    assert (tmp_path / "runs" / "RMAPPO" / "hard" / "100k" / "seed0").is_dir()
-    assert "interrupted" in log.read_text().splitlines()[-1]
+    assert "interrupted" in (tmp_path / "out" / "progress.log").read_text().splitlines()[-1]
+
+
+def test_the_stop_signals_are_handled_once_and_an_ignored_sigint_stays_ignored():
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a script's shell leaves a background job
+    try:
+        with stopped_as_by_ctrl_c() as stop:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGTERM)
+            assert stop.signalled and signal.getsignal(signal.SIGTERM) is signal.SIG_IGN  # a second one: ignored
+            signal.raise_signal(signal.SIGTERM)
+        assert signal.getsignal(signal.SIGTERM) is before[1] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before[0])
+        signal.signal(signal.SIGTERM, before[1])

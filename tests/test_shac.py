@@ -246,7 +246,8 @@ def test_the_shaped_window_pays_the_world_reward_plus_the_telescoped_potential_a
     torch.testing.assert_close(plain.rewards, w.world_rewards)  # the same flight, unshaped
     shaped_grad = torch.autograd.grad(w.loss, actor.parameters(), allow_unused=True)
     plain_grad = torch.autograd.grad(plain.loss, actor.parameters(), allow_unused=True)
-    assert any(a is not None and not torch.allclose(a, b) for a, b in zip(shaped_grad, plain_grad))  # it reaches the actor
+    # the shaping reaches the actor
+    assert any(a is not None and not torch.allclose(a, b) for a, b in zip(shaped_grad, plain_grad))
 
 
 def test_the_critic_fits_the_shaped_returns_or_table_1s():

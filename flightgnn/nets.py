@@ -90,6 +90,8 @@ class ModelConfig:
     value_heads: int = 1  # the graph critic's outputs: > 1, one value per reward group (train.py's ppo.value_split)
     critic_cost_to_go: bool = False  # the graph critic also reads each UAV's cost-to-go through the scene
     # (privileged, training only: flightgnn.cost_to_go); the actor is unchanged
+    target_frame: bool = False  # graph networks read the observation turned about z so that the target lies
+    # straight ahead (to_target_frame), and the actor's output is turned back: a yaw-equivariant policy
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -131,6 +133,9 @@ class ModelConfig:
         if self.graph_actor and self.algo not in OFFPOLICY_ALGOS:
             raise ValueError(f"graph_actor is an option of the off-policy learners {list(OFFPOLICY_ALGOS)}; "
                              f"{self.algo}'s actor is set by its algo")
+        if self.target_frame and (self.algo == "rmappo" or self.escape_head):
+            raise ValueError("target_frame turns the graph networks' inputs; it is not for rmappo's flat network "
+                             "nor with escape_head (its 26 directions are the world's)")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 
@@ -154,6 +159,46 @@ def _mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequen
     nn.init.orthogonal_(net[2].weight, out_gain)
     nn.init.zeros_(net[2].bias)
     return net
+
+
+# ------------------------------------------------------------------------------------------ target frame
+def target_heading(ego: torch.Tensor) -> torch.Tensor:
+    """(cos, sin) of the target's bearing in the horizontal plane, (..., N, 2); (1, 0) right on top of it."""
+    g = ego[..., 0:2]
+    n = g.norm(dim=-1, keepdim=True)
+    return torch.where(n > 1e-6, g / n.clamp_min(1e-6), torch.tensor([1.0, 0.0], dtype=g.dtype))
+
+
+def turn(v: torch.Tensor, heading: torch.Tensor, back: bool = False) -> torch.Tensor:
+    """Vectors v (..., 3) turned about z by minus the heading (world -> target frame) or, back, by it."""
+    c, s = heading[..., :1], heading[..., 1:]
+    if back:
+        s = -s
+    x, y = v[..., :1], v[..., 1:2]
+    return torch.cat([c * x + s * y, c * y - s * x, v[..., 2:]], dim=-1)
+
+
+def to_target_frame(ego, nodes, edges) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The observation in each UAV's target frame: x towards the target's bearing, z up, the origin at the UAV.
+
+    Every relative position and velocity turns as a vector; a box's half-extents become those of its bounding
+    box in the new frame (|cos| h_x + |sin| h_y, ...), exact for the quarter turns the scenes' start faces
+    mostly ask for; distances are unchanged. The world has no preferred bearing (DESIGN: walls are observed
+    obstacles, no gravity in the dynamics), so a policy read in this frame sees a box ahead the same on every
+    flight direction.
+    """
+    h = target_heading(ego)  # (..., N, 2)
+    hk = h.unsqueeze(-2)  # (..., N, 1, 2), broadcast over the slots
+    attr = nodes[..., 10:13]
+    box_attr = torch.cat([(hk[..., :1] * attr[..., :1]).abs() + (hk[..., 1:] * attr[..., 1:2]).abs(),
+                          (hk[..., 1:] * attr[..., :1]).abs() + (hk[..., :1] * attr[..., 1:2]).abs(),
+                          attr[..., 2:]], dim=-1)
+    is_box = nodes[..., 1:2] > 0.5  # the "box" column of the type one-hot
+    nodes = torch.cat([nodes[..., :4], turn(nodes[..., 4:7], hk), turn(nodes[..., 7:10], hk),
+                       torch.where(is_box, box_attr, turn(attr, hk)), nodes[..., 13:]], dim=-1)
+    edges = torch.cat([turn(edges[..., 0:3], hk), turn(edges[..., 3:6], hk), edges[..., 6:]], dim=-1)
+    ego = torch.cat([turn(ego[..., 0:3], h), turn(ego[..., 3:6], h)], dim=-1)
+    return ego, nodes, edges
 
 
 # ---------------------------------------------------------------------------------------------- EC layer
@@ -267,7 +312,7 @@ class GraphEncoder(nn.Module):
         self.register_buffer("ego_scale", _scale(_EGO_KIND, cfg), persistent=False)
         self.register_buffer("node_scale", _scale(_NODE_KIND, cfg), persistent=False)
         self.register_buffer("edge_scale", _scale(_EDGE_KIND, cfg), persistent=False)
-        self.coupled, self.head_ego = coupled, cfg.head_ego
+        self.coupled, self.head_ego, self.target_frame = coupled, cfg.head_ego, cfg.target_frame
         d = cfg.hidden
         self.ego_embed = _mlp(F_EGO, d, d)
         self.node_embed = nn.Linear(F_NODE, cfg.node_embed) if cfg.node_embed else None
@@ -291,6 +336,8 @@ class GraphEncoder(nn.Module):
         self.out_dim = 2 * d if cfg.head_ego else d
 
     def forward(self, ego, nodes, edges, mask) -> torch.Tensor:
+        if self.target_frame:
+            ego, nodes, edges = to_target_frame(ego, nodes, edges)
         ego_s = ego * self.ego_scale
         x_i = torch.tanh(self.ego_embed(ego_s))
         x_j = nodes * self.node_scale
@@ -423,6 +470,9 @@ class GraphActor(nn.Module):
     squared-error fit of the command averages the ways out where their scores are close; a choice does
     not. Training (unroll with escape_dirs) feeds the directions chosen in flight (distill.fit_actor). With
     `escape_memory` the head also reads the GRU's output of the step before (RayScorer's recall).
+
+    With `target_frame` the encoder reads the observation in the target frame (to_target_frame) and the
+    head's output is turned back into the world's: the action of a flight seen turned about z is turned alike.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -454,6 +504,11 @@ class GraphActor(nn.Module):
             nn.init.zeros_(self.std_head.bias)
         self._out = torch.tanh if cfg.squash else nn.Identity()
         self.velocity_gain, self.vel_scale = cfg.velocity_gain, cfg.vel_scale_m_s
+        self.target_frame = cfg.target_frame
+
+    def _world(self, out: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """The head's output (..., N, 3) in the world frame: turned back from the target frame (target_frame)."""
+        return turn(out, target_heading(ego), back=True) if self.target_frame else out
 
     def action_of(self, command: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         """The action of the head's output (..., N, 3): itself, or the velocity tracking law (velocity_gain)."""
@@ -474,7 +529,7 @@ class GraphActor(nn.Module):
             mean, log_std, _ = self.sde_dist(ego, nodes, edges, mask)
             return mean, log_std
         x = self.encoder(ego, nodes, edges, mask)
-        mean = self._out(self.head(x))
+        mean = self._world(self._out(self.head(x)), ego)
         if self.std_head is None:
             return mean, self.log_std.expand_as(mean)
         return mean, (self.log_std + self.std_head(x)).clamp(-5.0, 1.0)
@@ -485,7 +540,7 @@ class GraphActor(nn.Module):
         not train the features)."""
         x = self.encoder(ego, nodes, edges, mask)
         z = torch.tanh(self.head[0](x))
-        mean = self._out(self.head[2](z))
+        mean = self._world(self._out(self.head[2](z)), ego)
         z = z.detach()
         var = z.pow(2) @ torch.exp(2.0 * self.log_std)  # (..., N, 3)
         return mean, 0.5 * torch.log(var + 1e-8), z
@@ -521,7 +576,7 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
-        mean = self.action_of(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
+        mean = self.action_of(self._world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego), ego)
         return mean, torch.cat([y] + rest, dim=-1)
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False,
@@ -565,7 +620,7 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (m,))
-        means = self._out(self.head(torch.cat([x, y] + extra, dim=-1)))
+        means = self._world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         if not command:
             means = self.action_of(means, ego)
         return (means, y) if with_memory else means

@@ -120,6 +120,20 @@ def test_a_feed_forward_velocity_actor_exports_its_tracking_law(tmp_path):
     assert np.abs(got - command.clamp(-1, 1).numpy()).max() > 0.1  # the law, not the command
 
 
+def test_a_target_frame_actor_exports_its_turns(tmp_path):
+    """[model] target_frame: the ONNX graph turns the observation into the target frame and the action back."""
+    ckpt = make_checkpoint(tmp_path / "actor.pt", "ec-informappo", entity_mlp=32, head_ego=True, target_frame=True)
+    actor, _ = load_actor_raw(ckpt)
+    export_onnx(ckpt, tmp_path / "policy.onnx")
+    obs = scene_observation()
+    got = OnnxPolicy(tmp_path / "policy.onnx")(obs)
+    t = [torch.as_tensor(obs[k]).float() for k in ("ego", "nodes", "edges")] + [torch.as_tensor(obs["mask"])]
+    with torch.no_grad():
+        want = actor(*t).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+    assert np.abs(got).max() > 0.05
+
+
 def test_a_tampered_or_foreign_model_is_refused(exported, tmp_path):
     _, path, _ = exported
     model = onnx.load(str(path))

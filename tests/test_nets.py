@@ -443,3 +443,73 @@ def test_an_escape_head_that_reads_the_gru_chooses_from_its_output_of_the_step_b
         head(still[0], nodes[0], mask[0])
     with pytest.raises(ValueError, match="escape_memory"):
         ModelConfig(memory=16, stall_clock=True, velocity_gain=8 / 3, escape_memory=True)
+
+
+def _quarter(v):
+    """Vectors (..., 3) turned a quarter about z: (x, y, z) -> (-y, x, z)."""
+    return v[..., [1, 0, 2]] * torch.tensor([-1.0, 1.0, 1.0], dtype=v.dtype) if torch.is_tensor(v) \
+        else v[..., [1, 0, 2]] * [-1.0, 1.0, 1.0]
+
+
+def test_the_target_frame_turns_the_action_with_the_world():
+    """A world turned a quarter about z (boxes too, their x and y extents swapped) is observed turned; the
+    target-frame actor's action turns with it and the critic's value does not change."""
+    import numpy as np
+
+    from flightgnn.config import load_world
+    from flightgnn.observation import build_observation
+
+    rng = np.random.default_rng(0)
+    n, m = 3, 6
+    pos, vel = rng.uniform(-1.5, 1.5, (n, 3)), rng.normal(0.0, 1.0, (n, 3))
+    target, center = rng.uniform(-3.0, 3.0, (n, 3)), rng.uniform(-2.0, 2.0, (m, 3))
+    half, wall = rng.uniform(0.2, 0.5, (m, 3)), np.zeros(m, bool)
+    sensing = load_world().sensing
+    seen = build_observation(pos, vel, target, center, half, wall, sensing)
+    turned = build_observation(_quarter(pos), _quarter(vel), _quarter(target), _quarter(center),
+                               half[:, [1, 0, 2]], wall, sensing)
+    assert seen["mask"][..., :-1].sum() > n  # boxes and UAVs are in view, not only the targets
+
+    def tensors(obs):
+        return [torch.as_tensor(obs[k], dtype=torch.float32 if k != "mask" else torch.bool)
+                for k in ("ego", "nodes", "edges", "mask")]
+
+    for target_frame in (True, False):
+        torch.manual_seed(3)
+        cfg = ModelConfig(hidden=32, heads=4, entity_mlp=32, head_ego=True, target_frame=target_frame)
+        actor, critic = build_actor(cfg), build_critic(cfg)
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+            a, a_turned = actor.mean(*tensors(seen)), actor.mean(*tensors(turned))
+            v, v_turned = critic(*tensors(seen)), critic(*tensors(turned))
+        assert a.abs().max() > 0.05
+        if target_frame:
+            torch.testing.assert_close(a_turned, _quarter(a), atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(v_turned, v, atol=1e-5, rtol=1e-4)
+        else:  # the world-frame network has no such symmetry: the check above can fail
+            assert not torch.allclose(a_turned, _quarter(a), atol=1e-3)
+
+
+def test_the_target_frame_puts_the_target_ahead_and_keeps_distances():
+    from flightgnn.nets import target_heading, to_target_frame, turn
+
+    g = torch.Generator().manual_seed(4)
+    ego, nodes, edges = torch.randn(2, 5, 6, generator=g), torch.randn(2, 5, K, 14, generator=g), None
+    edges = torch.randn(2, 5, K, 7, generator=g)
+    ego[0, 0, :2] = 0.0  # right above the target: the frame is the world's
+    ego_t, nodes_t, edges_t = to_target_frame(ego, nodes, edges)
+    torch.testing.assert_close(ego_t[..., 0], ego[..., :2].norm(dim=-1))
+    torch.testing.assert_close(ego_t[..., 1], torch.zeros(2, 5))
+    torch.testing.assert_close(ego_t[0, 0], ego[0, 0])
+    for a, b in ((ego_t[..., 3:6], ego[..., 3:6]), (nodes_t[..., 4:7], nodes[..., 4:7]),
+                 (edges_t[..., 3:6], edges[..., 3:6])):
+        torch.testing.assert_close(a.norm(dim=-1), b.norm(dim=-1))
+    torch.testing.assert_close(nodes_t[..., 13], nodes[..., 13])
+    v, h = torch.randn(2, 5, 3, generator=g), target_heading(ego)
+    torch.testing.assert_close(turn(turn(v, h), h, back=True), v)
+
+
+def test_the_target_frame_is_for_the_graph_networks():
+    with pytest.raises(ValueError, match="target_frame"):
+        ModelConfig(algo="rmappo", target_frame=True)

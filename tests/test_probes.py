@@ -538,3 +538,14 @@ def test_tune_reactive_flies_every_setting_on_the_uav_count_asked_and_writes_the
 def test_tune_reactive_refuses_a_name_that_is_not_a_reactive_field(load_tool):
     with pytest.raises(SystemExit, match="v_maxx"):
         load_tool("tune_reactive").main(["--grid", "v_maxx=1,2"])
+
+
+def test_ladder_flies_a_checkpoint_on_another_rung(load_tool, tmp_path, monkeypatch):
+    ladder = load_tool("ladder")
+    ckpt = Path(__file__).resolve().parents[1] / "models" / "policies" / "ec_informappo_distilled_ff.pt"
+    rows = ladder.fly_checkpoints([ckpt], ["tiny", "one-box"], episodes=4)
+    assert [r["rung"] for r in rows] == ["tiny", "one-box"] and all(r["episodes"] == 4 for r in rows)
+    assert rows[0]["success_rate"] == 1.0 and rows[0]["collision_rate"] == 0.0  # an open arena: it arrives
+    monkeypatch.setattr(sys, "argv", ["ladder.py", "--fly", str(tmp_path / "none.pt"), "--rungs", "tiny"])
+    with pytest.raises(SystemExit, match="no such checkpoint"):
+        ladder.main()

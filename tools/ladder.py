@@ -87,6 +87,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     repeat5-vine, repeat5-vine-closing  repeat5's decisions (every 5 control steps) with vine-hold10's /
              vine-closing-w10's branch pairs at them: the policy's own action is the 0.25 s manoeuvre
     wide     encoder at the shipped feed-forward student's widths (128): is it the network's capacity?
+    frame    encoder reading the observation turned about z so that the target lies ahead, its action turned
+             back (model.target_frame): a box ahead looks the same on every flight direction, so what one
+             flight teaches about it holds on all of them
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -189,6 +192,7 @@ VARIANTS = {
     "vine-hold10": {"model": ENCODER, "ppo_vine_states": 200, "ppo_vine_near_m": 0.6, "ppo_vine_coef": 10.0,
                     "ppo_vine_hold": 10},
     "wide": {"model": WIDE},
+    "frame": {"model": {**ENCODER, "target_frame": True}},  # the encoder read in the target frame (yaw-equivariant)
     "vine-closing-w10": VINE_CLOSING,
     "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
     "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample
@@ -374,6 +378,23 @@ def references(rungs: list[str], episodes: int, noise_std: float = 0.6) -> list[
     return rows
 
 
+def fly_checkpoints(paths: list[Path], rungs: list[str], episodes: int) -> list[dict]:
+    """Each checkpoint's deterministic policy flown on each rung's evaluation seeds (a policy trained on one
+    rung, flown on another: does what it learnt carry over?)."""
+    rows = []
+    for path in paths:
+        policy = load_policy(path)
+        for rung in rungs:
+            scenario, overrides = RUNGS[rung]
+            m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
+            rows.append({"checkpoint": str(path), "rung": rung, **{k: m[k] for k in (
+                "success_rate", "success_rate_ci95", "collision_rate", "collision_rate_ci95", "arrival_rate",
+                "avg_reward", "episodes")}})
+            print(f"{path} on {rung}: success {m['success_rate']:.3f}, collisions {m['collision_rate']:.3f}, "
+                  f"arrival {m['arrival_rate']:.3f}, reward {m['avg_reward']:.1f}", flush=True)
+    return rows
+
+
 def references_table(rows: list[dict]) -> str:
     lines = ["| rung | controller | action noise std | success | collisions | arrival | avg reward |",
              "|---|---|---|---|---|---|---|"]
@@ -426,7 +447,18 @@ def main() -> None:
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
     ap.add_argument("--references", action="store_true",
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
+    ap.add_argument("--fly", type=Path, nargs="+", metavar="CHECKPOINT",
+                    help="fly these checkpoints on --rungs instead of training (with --json FILE: write the rows)")
+    ap.add_argument("--json", type=Path, help="with --fly: the rows' JSON file")
     args = ap.parse_args()
+    if args.fly:
+        missing = [str(p) for p in args.fly if not p.is_file()]
+        if missing:
+            raise SystemExit(f"--fly: no such checkpoint: {', '.join(missing)}")
+        rows = fly_checkpoints(args.fly, args.rungs, args.episodes)
+        if args.json:
+            write_json(args.json, rows)
+        return
     if args.references:
         rows = references(args.rungs, args.episodes)
         ref = OUT / "references.json"

@@ -85,6 +85,8 @@ class PPOConfig:
     # also climbs dQ/da (an interpolated policy gradient, Gu et al. 2017), where the likelihood ratio alone has to
     # find that direction in sampled returns
     q_steps: int = 1  # n of Q's targets r_t + ... + gamma^n V(s_{t+n}) (mappo.n_step_returns); 0: the lambda-returns
+    shared_encoder: bool = False  # the critic's graph encoder is the actor's: the value loss, which sees every
+    # collision in the returns it fits, trains the features the policy reads (one trunk, as CleanRL's Atari PPO)
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
     # normaliser; the other terms share one more head. V = the heads' sum; advantages are the groups' GAE summed
 
@@ -147,6 +149,8 @@ class TrainConfig:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
         if self.warm_start is not None and self.algo == "rmappo":
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
+        if self.ppo.shared_encoder and self.algo == "rmappo":
+            raise ConfigError("ppo.shared_encoder shares the graph encoder of actor and critic; rmappo's networks are flat")
         if self.distill is not None and self.algo == "rmappo":
             raise ConfigError("distill fits the graph actors (feed-forward, or with a GRU: [model] memory); "
                               "rmappo's flat recurrent actor is not one of them")
@@ -325,6 +329,11 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def _unique(*nets: torch.nn.Module) -> list[torch.nn.Parameter]:
+    """The networks' parameters, each once (a shared module belongs to both)."""
+    return list({id(q): q for net in nets for q in net.parameters()}.values())
+
+
 def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
 
@@ -394,8 +403,12 @@ class Trainer:
         self.actor, self.critic = build_actor(self.model_cfg), build_critic(self.model_cfg)
         self.value_split = tuple(cfg.ppo.value_split)
         self.value_norm = mappo.ValueNorm(heads=len(self.value_split) + 1 if self.value_split else 0)
-        self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
-                                          lr=cfg.ppo.lr, eps=1e-5)
+        if cfg.ppo.shared_encoder:
+            self.critic.encoder = self.actor.encoder
+        # gradient-norm clipping per network, or over both at once where they share the encoder
+        self.clip_groups = ([list(self.actor.parameters()), list(self.critic.parameters())]
+                            if not cfg.ppo.shared_encoder else [_unique(self.actor, self.critic)])
+        self.optimizer = torch.optim.Adam(_unique(self.actor, self.critic), lr=cfg.ppo.lr, eps=1e-5)
         self.q = ActionCritic(self.model_cfg) if cfg.ppo.q_gradient else None  # ppo.q_gradient's Q(s, a_i)
         self.q_optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.ppo.lr, eps=1e-5) if self.q else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -757,8 +770,8 @@ class Trainer:
                     self.q_optimizer.zero_grad(set_to_none=True)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), p.max_grad_norm)
-                torch.nn.utils.clip_grad_norm_(self.critic.parameters(), p.max_grad_norm)
+                for group in self.clip_groups:
+                    torch.nn.utils.clip_grad_norm_(group, p.max_grad_norm)
                 self.optimizer.step()
                 if self.q is not None:
                     torch.nn.utils.clip_grad_norm_(self.q.parameters(), p.max_grad_norm)

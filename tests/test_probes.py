@@ -546,6 +546,33 @@ def test_ladder_flies_a_checkpoint_on_another_rung(load_tool, tmp_path, monkeypa
     rows = ladder.fly_checkpoints([ckpt], ["tiny", "one-box"], episodes=4)
     assert [r["rung"] for r in rows] == ["tiny", "one-box"] and all(r["episodes"] == 4 for r in rows)
     assert rows[0]["success_rate"] == 1.0 and rows[0]["collision_rate"] == 0.0  # an open arena: it arrives
+    assert 0.0 <= rows[0]["median_lateral_stray_m"] < 0.3  # the student flies straight where nothing is in the way
+    blind = ladder.fly_checkpoints([ckpt], ["one-box"], episodes=4, hide_boxes=True)
+    assert [r["boxes_hidden"] for r in blind] == [False, True] and blind[0]["success_rate"] == rows[1]["success_rate"]
+    track = np.zeros((1, 5, 1, 3))
+    track[0, :, 0, 0] = np.arange(5.0)
+    track[0, 2, 0, 1:] = [0.3, 0.4]
+    np.testing.assert_allclose(ladder.lateral_stray_m(track), [[0.5]])
     monkeypatch.setattr(sys, "argv", ["ladder.py", "--fly", str(tmp_path / "none.pt"), "--rungs", "tiny"])
     with pytest.raises(SystemExit, match="no such checkpoint"):
         ladder.main()
+
+
+def test_ladder_transplants_an_encoder_and_can_freeze_it(load_tool):
+    ladder = load_tool("ladder")
+    from flightgnn.checkpoint import load_actor
+    from flightgnn.nets import ModelConfig, build_actor
+
+    path = ladder.ROOT / ladder.VARIANTS["transplant"]["encoder_from"]
+    source, _ = load_actor(path)
+    for frozen in (False, True):
+        torch.manual_seed(0)
+        actor = build_actor(ModelConfig(**ladder.VARIANTS["transplant"]["model"]))
+        copy_of = {k: v.clone() for k, v in actor.head.state_dict().items()}
+        ladder.transplant_encoder(actor, path, frozen)
+        for k, v in source.encoder.state_dict().items():
+            torch.testing.assert_close(actor.encoder.state_dict()[k], v)
+        for k, v in actor.head.state_dict().items():  # the head stays as initialised
+            torch.testing.assert_close(v, copy_of[k])
+        assert all(p.requires_grad != frozen for p in actor.encoder.parameters())
+        assert all(p.requires_grad for p in actor.head.parameters())

@@ -500,3 +500,35 @@ def test_q_gradient_is_refused_where_it_does_not_apply():
         _cfg(ppo_q_gradient=0.5, model={"memory": 16})
     with pytest.raises(ConfigError, match="feed-forward graph actors"):
         load_train_config("rmappo", (Stage("easy"),), ppo_q_gradient=0.5)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_a_shared_encoder_is_trained_by_the_value_loss_and_resumes_shared(tmp_path, shared):
+    """ppo.shared_encoder: the critic's encoder is the actor's, once in the optimiser; updates that train the
+    critic alone (critic_warmup_updates) move the actor's encoder only when it is shared; a resumed run
+    shares it again."""
+    cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000,
+               ppo_shared_encoder=shared, ppo_critic_warmup_updates=10, model={"entity_mlp": 32, "head_ego": True})
+    t = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        assert (t.critic.encoder is t.actor.encoder) == shared
+        params = t.optimizer.param_groups[0]["params"]
+        assert len({id(p) for p in params}) == len(params)
+        before = [p.detach().clone() for p in t.actor.encoder.parameters()]
+        head = [p.detach().clone() for p in t.actor.head.parameters()]
+        t.run(max_updates=6)
+        moved = any(not torch.equal(a, p) for a, p in zip(before, t.actor.encoder.parameters()))
+        assert moved == shared
+        assert all(torch.equal(a, p) for a, p in zip(head, t.actor.head.parameters()))  # the policy loss waits
+    finally:
+        t.close()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
+    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        b.run(resume=True, max_updates=1)
+        assert (b.critic.encoder is b.actor.encoder) == shared
+    finally:
+        b.close()
+    with pytest.raises(Exception, match="shared_encoder"):
+        load_train_config("rmappo", (Stage("easy"),), ppo_shared_encoder=True)

@@ -90,6 +90,11 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
     frame    encoder reading the observation turned about z so that the target lies ahead, its action turned
              back (model.target_frame): a box ahead looks the same on every flight direction, so what one
              flight teaches about it holds on all of them
+    shared   encoder with one graph encoder for actor and critic (ppo.shared_encoder): the value loss, which
+             fits returns that hold every collision, trains the features the policy reads
+    transplant, transplant-frozen  diagnostics (expert-taught weights: not pure RL): wide's network with the
+             distilled feed-forward student's encoder, which reads the boxes, and a fresh head, trained on
+             (or frozen): given box features, does PPO learn to use them?
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -100,7 +105,8 @@ of their own for the collision and for the safety term (offpolicy's reward_split
 128 sequences an update instead of 32 (four times the replay ratio: each stored step is trained ~40 times),
 "graph-events" "graph" with a quarter of each batch drawn from windows that hold a collision event, and
 "graph-events-is" that with the critics' loss importance-weighted back to the uniform replay;
-"graph-after-events" is "graph" under its own name, to --extend a "graph-events" run on the uniform replay.
+"graph-after-events" is "graph" under its own name, to --extend a "graph-events" run on the uniform replay;
+"graph-frame" is "graph" with its actor reading the target frame (model.target_frame; the critics read the world frame).
 `--extend RUN_FOLDER` trains on from a shorter run of the same rung and variant (e.g. 1M -> 3M). A run
 checkpoints every `--checkpoint-every` steps (250k; the off-policy learners without their replay, which is
 refilled on resuming); one that was stopped (a session's end) goes on with the same command and `--resume`.
@@ -122,8 +128,8 @@ import numpy as np
 
 from flightgnn.controllers import get_controller
 from flightgnn.distill import DistillConfig
-from flightgnn.evaluate import EVAL_SEED_BASE, evaluate
-from flightgnn.metrics import write_json
+from flightgnn.evaluate import EVAL_SEED_BASE, evaluate, run_episodes
+from flightgnn.metrics import summarize, write_json
 from flightgnn.policy import load_policy
 from flightgnn.train import Stage, Trainer, load_train_config, parse_steps
 
@@ -193,6 +199,11 @@ VARIANTS = {
                     "ppo_vine_hold": 10},
     "wide": {"model": WIDE},
     "frame": {"model": {**ENCODER, "target_frame": True}},  # the encoder read in the target frame (yaw-equivariant)
+    "shared": {"model": ENCODER, "ppo_shared_encoder": True},  # the critic's encoder is the actor's
+    # diagnostics, not candidates: the distilled feed-forward student's encoder (expert-taught), a fresh head, then PPO
+    "transplant": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt"},
+    "transplant-frozen": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt",
+                          "encoder_frozen": True},
     "vine-closing-w10": VINE_CLOSING,
     "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
     "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample
@@ -204,7 +215,8 @@ VARIANTS = {
                      "ppo_vine_coef": 10.0, "ppo_vine_hold": 2, "ppo_vine_horizon": 4},
     "repeat5-vine-closing": {**VINE_CLOSING, "action_repeat": 5, "ppo_vine_hold": 2, "ppo_vine_horizon": 4},
 }
-OUT = Path(__file__).resolve().parents[1] / "results" / "ladder"
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "results" / "ladder"
 OFFPOLICY = ("rmaddpg", "rmatd3")
 # the encoder variant's network as a deterministic actor (the off-policy learners' exploration noise is theirs)
 GRAPH_ACTOR = {k: v for k, v in ENCODER.items() if k != "log_std_init"} | {"graph_actor": True}
@@ -223,6 +235,8 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
     "graph-events-is": {"model": GRAPH_ACTOR, "event_share": 0.25},
     # "graph" itself, named apart to --extend a graph-events run: does its caution survive the uniform replay?
     "graph-after-events": {"model": GRAPH_ACTOR},
+    # the graph actor in the target frame (model.target_frame); the flat critics read the world's
+    "graph-frame": {"model": {**GRAPH_ACTOR, "target_frame": True}},
 }
 
 
@@ -263,6 +277,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     if variant not in VARIANTS:
         raise SystemExit(f"variant {variant!r} is one of the off-policy learners' (--algo rmaddpg / rmatd3)")
     over = dict(VARIANTS[variant])
+    encoder_from, frozen = over.pop("encoder_from", None), over.pop("encoder_frozen", False)
     if "distill" in over:
         over["distill"] = DistillConfig(**over["distill"])
     if algo == "rmappo":
@@ -270,8 +285,10 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     cfg = load_train_config(algo, (Stage(scenario),), total_steps=steps, seed=seed, threads=threads,
                             scenario_overrides=overrides, checkpoint_every_steps=checkpoint_every, **over)
     resume = _start(out, extend, resume)
-    result = _train_and_score(Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None),
-                              resume, out, rung, episodes, cfg.action_repeat,
+    trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
+    if encoder_from is not None:
+        transplant_encoder(trainer.actor, ROOT / encoder_from, frozen)
+    result = _train_and_score(trainer, resume, out, rung, episodes, cfg.action_repeat,
                               ("step", "success_rate", "collision_rate", "entropy", "action_std"))
     extra = {}
     if (out / "distilled.pt").exists():  # the policy PPO started from
@@ -280,6 +297,18 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         extra["distilled"] = {k: d[k] for k in ("success_rate", "collision_rate", "arrival_rate", "avg_reward")}
     return {**extra, "algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
             "variant_overrides": VARIANTS[variant]}
+
+
+def transplant_encoder(actor, path: Path, frozen: bool) -> None:
+    """A diagnostic start: the graph encoder's weights from another checkpoint's actor (a distilled student's,
+    which reads the boxes), the head as initialised (so the first flights hover, as from scratch); with
+    `frozen` the encoder is not trained. Does PPO learn to use box features it is given? A resumed run
+    restores its own trained weights over these."""
+    from flightgnn.checkpoint import load_actor
+
+    source, _ = load_actor(path)
+    actor.encoder.load_state_dict(source.encoder.state_dict())
+    actor.encoder.requires_grad_(not frozen)
 
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
@@ -378,20 +407,53 @@ def references(rungs: list[str], episodes: int, noise_std: float = 0.6) -> list[
     return rows
 
 
-def fly_checkpoints(paths: list[Path], rungs: list[str], episodes: int) -> list[dict]:
+def lateral_stray_m(tracks: np.ndarray) -> np.ndarray:
+    """Each UAV-flight's largest distance from the straight line between its start and where it ended (its
+    target, for a flight that arrived), (E, N), from positions (E, T+1, N, 3): how bent the path is."""
+    start, end = tracks[:, 0], tracks[:, -1]  # (E, N, 3)
+    axis = (end - start) / np.maximum(np.linalg.norm(end - start, axis=-1, keepdims=True), 1e-9)
+    rel = tracks - start[:, None]
+    along = (rel * axis[:, None]).sum(-1, keepdims=True)
+    return np.linalg.norm(rel - along * axis[:, None], axis=-1).max(axis=1)
+
+
+class BoxesHidden:
+    """A policy flown with every box slot masked off its observation (walls, UAVs and the target still in
+    view): a policy that avoids boxes by seeing them collides more; one that flies a path that happens to
+    miss them does not."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def reset(self, num_envs: int) -> None:
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(num_envs)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.policy({**obs, "mask": obs["mask"] & (obs["nodes"][..., 1] < 0.5)})  # column 1: "box"
+
+
+def fly_checkpoints(paths: list[Path], rungs: list[str], episodes: int, hide_boxes: bool = False) -> list[dict]:
     """Each checkpoint's deterministic policy flown on each rung's evaluation seeds (a policy trained on one
-    rung, flown on another: does what it learnt carry over?)."""
+    rung, flown on another: does what it learnt carry over?); with hide_boxes, also flown blind to the boxes
+    (BoxesHidden) on the same seeds."""
     rows = []
     for path in paths:
-        policy = load_policy(path)
-        for rung in rungs:
-            scenario, overrides = RUNGS[rung]
-            m = evaluate(policy, scenario, episodes, seed=EVAL_SEED_BASE, num_envs=min(100, episodes), **overrides)
-            rows.append({"checkpoint": str(path), "rung": rung, **{k: m[k] for k in (
-                "success_rate", "success_rate_ci95", "collision_rate", "collision_rate_ci95", "arrival_rate",
-                "avg_reward", "episodes")}})
-            print(f"{path} on {rung}: success {m['success_rate']:.3f}, collisions {m['collision_rate']:.3f}, "
-                  f"arrival {m['arrival_rate']:.3f}, reward {m['avg_reward']:.1f}", flush=True)
+        for hidden in (False, True) if hide_boxes else (False,):
+            policy = load_policy(path)
+            if hidden:
+                policy = BoxesHidden(policy)
+            for rung in rungs:
+                scenario, overrides = RUNGS[rung]
+                stats, tracks = run_episodes(policy, scenario, episodes, seed=EVAL_SEED_BASE,
+                                             num_envs=min(100, episodes), record_positions=True, **overrides)
+                m, stray = summarize(stats), float(np.median(lateral_stray_m(tracks)))
+                rows.append({"checkpoint": str(path), "rung": rung, "boxes_hidden": hidden, **{k: m[k] for k in (
+                    "success_rate", "success_rate_ci95", "collision_rate", "collision_rate_ci95", "arrival_rate",
+                    "avg_reward", "episodes")}, "median_lateral_stray_m": round(stray, 3)})
+                print(f"{path} on {rung}{' (boxes hidden)' if hidden else ''}: success {m['success_rate']:.3f}, "
+                      f"collisions {m['collision_rate']:.3f}, arrival {m['arrival_rate']:.3f}, "
+                      f"reward {m['avg_reward']:.1f}, lateral stray {stray:.2f} m", flush=True)
     return rows
 
 
@@ -449,13 +511,15 @@ def main() -> None:
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
     ap.add_argument("--fly", type=Path, nargs="+", metavar="CHECKPOINT",
                     help="fly these checkpoints on --rungs instead of training (with --json FILE: write the rows)")
+    ap.add_argument("--hide-boxes", action="store_true",
+                    help="with --fly: fly each checkpoint also with the box slots masked off its observation")
     ap.add_argument("--json", type=Path, help="with --fly: the rows' JSON file")
     args = ap.parse_args()
     if args.fly:
         missing = [str(p) for p in args.fly if not p.is_file()]
         if missing:
             raise SystemExit(f"--fly: no such checkpoint: {', '.join(missing)}")
-        rows = fly_checkpoints(args.fly, args.rungs, args.episodes)
+        rows = fly_checkpoints(args.fly, args.rungs, args.episodes, args.hide_boxes)
         if args.json:
             write_json(args.json, rows)
         return

@@ -67,6 +67,20 @@ def n_step_returns(rewards: torch.Tensor, next_values: torch.Tensor, episode_end
     return g
 
 
+def future_max(x: torch.Tensor, episode_ends: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """y_t = max(x_t, ..., x_{t+k-1}) within x_t's episode, [T, B, N] from x [T, B, N] and ends [T, B] (episode
+    ended after step t), and where y_t is whole: its k steps lie in the rollout or its episode ended among them."""
+    t_len = x.shape[0]
+    y, going = x.clone(), ~episode_ends.clone()  # going[t]: no end among steps t .. t+j-1
+    for j in range(1, k):
+        if j >= t_len:
+            break
+        y[:-j] = torch.where(going[:-j, :, None], torch.maximum(y[:-j], x[j:]), y[:-j])
+        going[:-j] = going[:-j] & ~episode_ends[j:]
+    whole = (torch.arange(t_len) <= t_len - k)[:, None] | ~going
+    return y, whole.unsqueeze(-1).expand_as(y)
+
+
 def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
     """log pi(a) of a diagonal Gaussian, summed over the last (action) axis: [..., 3] -> [...]."""
     z = (actions - mean) * torch.exp(-log_std)

@@ -55,6 +55,7 @@ CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "e
 # with ppo.vine_states: branch states per update, mean |A| of their near UAVs' samples (raw reward units), and the
 # share of those whose pair's returns differ by more than half a collision's -100 (|G+ - G-| > 50)
 VINE_FIELDS = ("vine_states", "vine_adv", "vine_decisive")
+AUX_FIELDS = ("aux_danger",)  # with ppo.aux_danger: the danger head's mean binary cross-entropy
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -85,6 +86,11 @@ class PPOConfig:
     # also climbs dQ/da (an interpolated policy gradient, Gu et al. 2017), where the likelihood ratio alone has to
     # find that direction in sampled returns
     q_steps: int = 1  # n of Q's targets r_t + ... + gamma^n V(s_{t+n}) (mappo.n_step_returns); 0: the lambda-returns
+    aux_danger: float = 0.0  # c > 0: the actor's encoder also feeds a small head (Trainer.aux) that predicts each
+    # UAV's danger over its next aux_horizon steps — the largest Table 1 safety ramp max(0, (d_safe - c_min) / d_safe)
+    # among them, 1 at a collision event — and c x its binary cross-entropy joins the loss: features for what is
+    # about to come near, learnt from the flights' own reward terms (an auxiliary task, Jaderberg et al. 2017)
+    aux_horizon: int = 10
     shared_encoder: bool = False  # the critic's graph encoder is the actor's: the value loss, which sees every
     # collision in the returns it fits, trains the features the policy reads (one trunk, as CleanRL's Atari PPO)
     value_split: tuple[str, ...] = ()  # reward terms (flightgnn.reward.TERMS) that each get their own value head and
@@ -149,6 +155,13 @@ class TrainConfig:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
         if self.warm_start is not None and self.algo == "rmappo":
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
+        if self.ppo.aux_danger and (self.algo == "rmappo" or self.model.get("memory", 0)):
+            raise ConfigError("ppo.aux_danger reads the feed-forward graph actor's encoder (no rmappo, no memory)")
+        if self.ppo.aux_danger and self.ppo.collision_terminal:
+            raise ConfigError("ppo.aux_danger looks past a crash, which collision_terminal cuts the return at: choose one")
+        if self.ppo.aux_danger < 0 or self.ppo.aux_horizon < 1:
+            raise ConfigError(f"ppo.aux_danger must be >= 0 and aux_horizon >= 1, got {self.ppo.aux_danger}, "
+                              f"{self.ppo.aux_horizon}")
         if self.ppo.shared_encoder and self.algo == "rmappo":
             raise ConfigError("ppo.shared_encoder shares the graph encoder of actor and critic; rmappo's networks are flat")
         if self.distill is not None and self.algo == "rmappo":
@@ -381,6 +394,7 @@ class Rollout:
     actor_h0: torch.Tensor | None  # [B, N, d] recurrent state at t = 0
     critic_h0: torch.Tensor | None
     episodes: list[EpisodeStats]
+    danger: torch.Tensor | None = None  # [T, B, N] each step's safety ramp (1 at a collision event): ppo.aux_danger
 
 
 # ---------------------------------------------------------------------------------------------- trainer
@@ -405,10 +419,17 @@ class Trainer:
         self.value_norm = mappo.ValueNorm(heads=len(self.value_split) + 1 if self.value_split else 0)
         if cfg.ppo.shared_encoder:
             self.critic.encoder = self.actor.encoder
+        self.aux = None  # ppo.aux_danger's head on the actor's encoder: danger logit (..., N, 1)
+        if cfg.ppo.aux_danger:
+            width = self.actor.encoder.out_dim
+            self.aux = torch.nn.Sequential(torch.nn.Linear(width, width), torch.nn.Tanh(), torch.nn.Linear(width, 1))
         # gradient-norm clipping per network, or over both at once where they share the encoder
         self.clip_groups = ([list(self.actor.parameters()), list(self.critic.parameters())]
                             if not cfg.ppo.shared_encoder else [_unique(self.actor, self.critic)])
-        self.optimizer = torch.optim.Adam(_unique(self.actor, self.critic), lr=cfg.ppo.lr, eps=1e-5)
+        if self.aux is not None:
+            self.clip_groups.append(list(self.aux.parameters()))
+        self.optimizer = torch.optim.Adam(_unique(*[net for net in (self.actor, self.critic, self.aux) if net]),
+                                          lr=cfg.ppo.lr, eps=1e-5)
         self.q = ActionCritic(self.model_cfg) if cfg.ppo.q_gradient else None  # ppo.q_gradient's Q(s, a_i)
         self.q_optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.ppo.lr, eps=1e-5) if self.q else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -435,7 +456,8 @@ class Trainer:
         self.cost_to_go = CostToGoCache(self.world) if uses_cost_to_go else None
         self.branch_envs: dict[int, BatchedEnv] = {}  # ppo.vine_states: branch envs by slot count, this stage's scenario
         self.vine_batch: vine.VineBatch | None = None  # the last rollout's branch samples
-        self.csv_fields = CSV_FIELDS + (VINE_FIELDS if cfg.ppo.vine_states else ())
+        self.csv_fields = (CSV_FIELDS + (VINE_FIELDS if cfg.ppo.vine_states else ())
+                           + (AUX_FIELDS if cfg.ppo.aux_danger else ()))
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -556,6 +578,7 @@ class Trainer:
         values, next_values, rewards = (torch.empty((t_len, b, n) + heads) for _ in range(3))
         ends, starts = torch.empty(t_len, b, dtype=torch.bool), torch.empty(t_len, b, dtype=torch.bool)
         crashed = torch.empty(t_len, b, n, dtype=torch.bool)
+        danger = torch.empty(t_len, b, n) if self.aux is not None else None
         actor_h0 = critic_h0 = None
         if self.recurrent:  # the state before step 0; masked by starts[0] like every other step
             actor_h0 = self.actor_h.clone()
@@ -617,6 +640,9 @@ class Trainer:
             rewards[t] = torch.from_numpy(self._group_rewards(reward, info).astype(np.float32))
             ends[t] = self.prev_done = torch.from_numpy(done)
             crashed[t] = torch.from_numpy(info.collision_events > 0)
+            if danger is not None:
+                ramp = np.clip(-info.reward_terms["safety"], 0.0, 1.0)
+                danger[t] = torch.from_numpy(np.where(info.collision_events > 0, 1.0, ramp).astype(np.float32))
             if done.any():
                 final_value, _ = self._value(to_torch(info.final_observation), self.critic_h)
                 next_values[t] = final_value  # used only where ends[t]; see below
@@ -634,7 +660,7 @@ class Trainer:
             next_values = torch.where(crashed, torch.zeros_like(next_values), next_values)
             ends = ends[..., None] | crashed
         return Rollout(store, actions, log_probs, values, next_values, rewards, ends, starts,
-                       actor_h0, critic_h0, episodes)
+                       actor_h0, critic_h0, episodes, danger)
 
     def _branch(self, snaps: list[dict], scenes: list[list], near: np.ndarray, t_env: np.ndarray,
                 store: dict[str, torch.Tensor], means: torch.Tensor, log_stds: torch.Tensor) -> vine.VineBatch | None:
@@ -738,6 +764,8 @@ class Trainer:
         if self.q is not None:  # Q's targets, on the critic's normalised scale (action_repeat is 1 here)
             data["q_ret"] = ret_n if p.q_steps == 0 else self.value_norm.normalize(mappo.n_step_returns(
                 ro.rewards, ro.next_values, ro.ends, p.gamma ** self.cfg.action_repeat, p.q_steps))
+        if self.aux is not None:  # the danger to come within each episode
+            data["danger"], data["danger_whole"] = mappo.future_max(ro.danger, ro.ends, p.aux_horizon)
         data = {k: flat(v) for k, v in data.items()}
         size = math.ceil(count / p.minibatches)
         warming = self.update < p.critic_warmup_updates  # the actor waits for advantages worth following
@@ -763,6 +791,11 @@ class Trainer:
                 if vb is not None:  # this minibatch's share of the branch samples, each weighing vine_coef rollout samples
                     vine_idx = vine_perm[chunk * vine_size:(chunk + 1) * vine_size]
                     loss = loss + p.vine_coef * self._vine_loss(vb, vine_adv, vine_idx) / logp.numel()
+                if self.aux is not None:
+                    aux_loss = self._aux_loss({k: x[idx] for k, x in obs.items()}, data["danger"][idx],
+                                              data["danger_whole"][idx])
+                    loss = loss + p.aux_danger * aux_loss
+                    sums["aux_danger"] = sums.get("aux_danger", 0.0) + aux_loss.item()
                 if self.q is not None:
                     q_fit, q_climb = self._q_terms({k: x[idx] for k, x in obs.items()}, data["actions"][idx], mean,
                                                    data["q_ret"][idx], warming)
@@ -793,6 +826,13 @@ class Trainer:
             out["vine_decisive"] = float((near_adv > 25.0).float().mean()) if len(near_adv) else 0.0
         return out
 
+    def _aux_loss(self, obs: dict, danger: torch.Tensor, whole: torch.Tensor) -> torch.Tensor:
+        """ppo.aux_danger: the binary cross-entropy of the head's danger logit on the actor's encoding against the
+        danger to come (soft targets in [0, 1]), over the UAV-steps whose window is whole."""
+        logit = self.aux(self.actor.encoder(*[obs[k] for k in OBSERVATION_KEYS])).squeeze(-1)
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, danger, reduction="none")
+        return (bce * whole).sum() / whole.sum().clamp_min(1)
+
     def _vine_loss(self, vb: vine.VineBatch, adv: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """PPO's clipped surrogate on branch samples idx, summed over the UAVs that were near."""
         mean, log_std = self.actor.dist(*[vb.obs[key][idx] for key in OBSERVATION_KEYS])
@@ -811,6 +851,7 @@ class Trainer:
             "rng": {"torch": self.gen.get_state()}, "env": _scene_source_state(self.env),
             "distill_round": self.distill_round, "distill_average": self.distill_average.state_dict(),
             **({"q": self.q.state_dict(), "q_optimizer": self.q_optimizer.state_dict()} if self.q else {}),
+            **({"aux": self.aux.state_dict()} if self.aux is not None else {}),
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -842,6 +883,10 @@ class Trainer:
             self.q_optimizer.load_state_dict(ck["q_optimizer"])
             for group in self.q_optimizer.param_groups:
                 group["lr"] = self.cfg.ppo.lr
+        if self.aux is not None:
+            if "aux" not in ck:
+                raise CheckpointError(f"{path} has no danger head (ppo.aux_danger): it was trained without one")
+            self.aux.load_state_dict(ck["aux"])
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.update, self.wall_s = int(ck["step"]), int(ck["update"]), float(ck.get("wall_s", 0.0))
         st = ck["stage"]

@@ -143,3 +143,17 @@ def test_n_step_returns_without_episode_ends_equal_the_off_policy_n_step_targets
                                    n_step_targets(r, v_next, 0.9, 1.0, n))
     with pytest.raises(ValueError, match="n must be >= 1"):
         n_step_returns(r, v_next, torch.zeros(7, 2, dtype=torch.bool), 0.9, 0)
+
+
+def test_future_max_looks_k_steps_ahead_within_the_episode_and_flags_cut_windows():
+    from flightgnn.mappo import future_max
+
+    x = torch.tensor([0.0, 0.2, 0.0, 0.9, 0.0, 0.0, 0.5, 0.0]).reshape(8, 1, 1)
+    ends = torch.zeros(8, 1, dtype=torch.bool)
+    ends[3] = True  # an episode ends after step 3: step 4's danger is another episode's
+    y, whole = future_max(x, ends, 3)
+    torch.testing.assert_close(y.flatten(), torch.tensor([0.2, 0.9, 0.9, 0.9, 0.5, 0.5, 0.5, 0.0]))
+    assert whole.flatten().tolist() == [True] * 6 + [False, False]  # the last two windows run past the rollout
+    y1, whole1 = future_max(x, ends, 1)
+    torch.testing.assert_close(y1, x)
+    assert bool(whole1.all())

@@ -532,3 +532,34 @@ def test_a_shared_encoder_is_trained_by_the_value_loss_and_resumes_shared(tmp_pa
         b.close()
     with pytest.raises(Exception, match="shared_encoder"):
         load_train_config("rmappo", (Stage("easy"),), ppo_shared_encoder=True)
+
+
+def test_the_danger_head_learns_on_the_actors_encoder_and_resumes_exactly(tmp_path):
+    """ppo.aux_danger: a head on the actor's encoder is fitted to the danger to come, its loss is logged and
+    falls, it moves the actor's encoder during the critic-only warm-up, and it resumes with the run."""
+    scene = {"num_uavs": 1, "num_obstacles": 15}
+    cfg = _cfg(total_steps=3_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000, scenario_overrides=scene,
+               ppo_aux_danger=1.0, ppo_critic_warmup_updates=100, model={"entity_mlp": 32, "head_ego": True})
+    t = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        before = [p.detach().clone() for p in t.actor.encoder.parameters()]
+        t.run(max_updates=10)
+        assert any(not torch.equal(a, p) for a, p in zip(before, t.actor.encoder.parameters()))
+        expected = {k: v.clone() for k, v in t.aux.state_dict().items()}
+    finally:
+        t.close()
+    rows = (tmp_path / "a" / "progress.csv").read_text().splitlines()
+    losses = [float(r.split(",")[-1]) for r in rows[1:]]
+    assert rows[0].endswith("aux_danger") and losses[-1] < losses[0]
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
+    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    try:
+        b.restore(tmp_path / "b" / "last.pt")
+        assert b.step == 2_000  # the last checkpoint of the 10 updates (every 1,000 steps, on episode ends)
+        for k, v in b.aux.state_dict().items():  # the checkpoint is the run's end: the head as it was trained
+            torch.testing.assert_close(v, expected[k], rtol=0, atol=0)
+    finally:
+        b.close()
+    with pytest.raises(Exception, match="aux_danger"):
+        load_train_config("ec-informappo", (Stage("easy"),), ppo_aux_danger=1.0, ppo_collision_terminal=True)

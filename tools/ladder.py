@@ -92,6 +92,9 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              flight teaches about it holds on all of them
     shared   encoder with one graph encoder for actor and critic (ppo.shared_encoder): the value loss, which
              fits returns that hold every collision, trains the features the policy reads
+    danger   encoder, and its encoder also feeds a head that predicts each UAV's danger over the next 10
+             steps (the Table 1 safety ramp's largest value, 1 at a collision; ppo.aux_danger = 1): features for
+             what is about to come near, learnt from the flights' own reward terms
     transplant, transplant-frozen  diagnostics (expert-taught weights: not pure RL): wide's network with the
              distilled feed-forward student's encoder, which reads the boxes, and a fresh head, trained on
              (or frozen): given box features, does PPO learn to use them?
@@ -200,6 +203,7 @@ VARIANTS = {
     "wide": {"model": WIDE},
     "frame": {"model": {**ENCODER, "target_frame": True}},  # the encoder read in the target frame (yaw-equivariant)
     "shared": {"model": ENCODER, "ppo_shared_encoder": True},  # the critic's encoder is the actor's
+    "danger": {"model": ENCODER, "ppo_aux_danger": 1.0},  # the actor's encoder also predicts the danger to come
     # diagnostics, not candidates: the distilled feed-forward student's encoder (expert-taught), a fresh head, then PPO
     "transplant": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt"},
     "transplant-frozen": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt",

@@ -450,6 +450,13 @@ def test_step_counts_read_decimal_multiples_exactly_and_refuse_what_is_not_a_cou
             parse_steps(bad)
 
 
+def _trainer_from_last(cfg, run, folder):
+    """A trainer in a fresh folder holding a copy of `run`'s last checkpoint, to resume from it."""
+    folder.mkdir()
+    (folder / "last.pt").write_bytes((run / "last.pt").read_bytes())
+    return Trainer(cfg, folder, progress=False, tensorboard=False, log=lambda s: None)
+
+
 def test_q_gradient_fits_q_and_moves_the_actor_through_dq_da_only(tmp_path):
     """ppo.q_gradient: Q's fit loss reaches Q's weights only, the climb term the actor's only; Q resumes exactly."""
     cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000, ppo_q_gradient=0.5,
@@ -476,9 +483,7 @@ def test_q_gradient_fits_q_and_moves_the_actor_through_dq_da_only(tmp_path):
         assert not torch.equal(initial, expected)  # Q's optimiser stepped
     finally:
         t.close()
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
-    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    b = _trainer_from_last(cfg, tmp_path / "a", tmp_path / "b")
     try:
         b.run(resume=True, max_updates=1)
         torch.testing.assert_close(torch.cat([p.detach().flatten() for p in b.q.parameters()]), expected,
@@ -522,9 +527,7 @@ def test_a_shared_encoder_is_trained_by_the_value_loss_and_resumes_shared(tmp_pa
         assert all(torch.equal(a, p) for a, p in zip(head, t.actor.head.parameters()))  # the policy loss waits
     finally:
         t.close()
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
-    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    b = _trainer_from_last(cfg, tmp_path / "a", tmp_path / "b")
     try:
         b.run(resume=True, max_updates=1)
         assert (b.critic.encoder is b.actor.encoder) == shared
@@ -551,9 +554,7 @@ def test_the_danger_head_learns_on_the_actors_encoder_and_resumes_exactly(tmp_pa
     rows = (tmp_path / "a" / "progress.csv").read_text().splitlines()
     losses = [float(r.split(",")[-1]) for r in rows[1:]]
     assert rows[0].endswith("aux_danger") and losses[-1] < losses[0]
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
-    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    b = _trainer_from_last(cfg, tmp_path / "a", tmp_path / "b")
     try:
         b.restore(tmp_path / "b" / "last.pt")
         assert b.step == 2_000  # the last checkpoint of the 10 updates (every 1,000 steps, on episode ends)

@@ -97,7 +97,8 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              what is about to come near, learnt from the flights' own reward terms
     transplant, transplant-frozen  diagnostics (expert-taught weights: not pure RL): wide's network with the
              distilled feed-forward student's encoder, which reads the boxes, and a fresh head, trained on
-             (or frozen): given box features, does PPO learn to use them?
+             (or frozen): given box features, does PPO learn to use them? transplant-rmatd3(-frozen): the
+             encoder of RMATD3's graph actor trained 4M steps on easy (learnt by RL alone) instead
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -208,6 +209,10 @@ VARIANTS = {
     "transplant": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt"},
     "transplant-frozen": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt",
                           "encoder_frozen": True},
+    # ... and the encoder of RMATD3's graph actor after 4M steps on easy (pure RL: Table 1's reward, no expert)
+    "transplant-rmatd3": {"model": ENCODER, "encoder_from": "results/experiments/rmatd3_easy_graph_4000k/policy_4000k.pt"},
+    "transplant-rmatd3-frozen": {"model": ENCODER, "encoder_frozen": True,
+                                 "encoder_from": "results/experiments/rmatd3_easy_graph_4000k/policy_4000k.pt"},
     "vine-closing-w10": VINE_CLOSING,
     "encoder-then-vine": VINE_CLOSING,  # vine-closing-w10 on from the encoder's 300k run: --extend that run
     "encoder-then-vine-credit": {**VINE_CLOSING, "ppo_vine_credit_hold": True},  # every held step a sample

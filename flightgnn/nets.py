@@ -91,7 +91,8 @@ class ModelConfig:
     critic_cost_to_go: bool = False  # the graph critic also reads each UAV's cost-to-go through the scene
     # (privileged, training only: flightgnn.cost_to_go); the actor is unchanged
     target_frame: bool = False  # graph networks read the observation turned about z so that the target lies
-    # straight ahead (to_target_frame), and the actor's output is turned back: a yaw-equivariant policy
+    # straight ahead (to_target_frame), and the actor's output is turned back: a yaw-equivariant mean action
+    # (the exploration noise's axes stay the world's)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS + OFFPOLICY_ALGOS:
@@ -133,9 +134,11 @@ class ModelConfig:
         if self.graph_actor and self.algo not in OFFPOLICY_ALGOS:
             raise ValueError(f"graph_actor is an option of the off-policy learners {list(OFFPOLICY_ALGOS)}; "
                              f"{self.algo}'s actor is set by its algo")
-        if self.target_frame and (self.algo == "rmappo" or self.escape_head):
-            raise ValueError("target_frame turns the graph networks' inputs; it is not for rmappo's flat network "
-                             "nor with escape_head (its 26 directions are the world's)")
+        if self.target_frame and (self.algo == "rmappo" or (self.algo in OFFPOLICY_ALGOS and not self.graph_actor)
+                                  or self.escape_head or self.std_head or self.sde):
+            raise ValueError("target_frame turns the graph networks' inputs: not for the flat networks (rmappo, "
+                             "the off-policy actors without graph_actor), nor with escape_head (its 26 directions "
+                             "are the world's), std_head or sde (their noise would be read in the target frame)")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
 

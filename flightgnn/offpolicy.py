@@ -302,22 +302,29 @@ def _burn_in_then_train(embed: Callable[[slice], torch.Tensor], cell: nn.GRUCell
 
 
 def unroll_actor(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor, burn_in: int = 0) -> torch.Tensor:
-    """Deterministic actions of a RecurrentActor over a window: flat_obs (T, B, N, F), starts (T, B) ->
-    (T, B, N, 3); the same math as stepping `actor.step` from a zero state (tested), batched over T."""
-    return torch.tanh(actor_preactivation(actor, flat_obs, starts, burn_in))
+    """Deterministic actions of the actor over a window: flat_obs (T, B, N, F), starts (T, B) -> (T, B, N, 3);
+    the same math as stepping `actor.step` (or `actor.mean`, feed-forward) from a zero state (tested), batched
+    over T."""
+    return actor_output(actor, flat_obs, starts, burn_in)[0]
 
 
-def actor_preactivation(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor, burn_in: int = 0) -> torch.Tensor:
-    """`unroll_actor` before its tanh (the action-regularised quantity). A feed-forward graph actor
-    ([model] graph_actor) reads each step on its own: no state, so no burn-in either."""
+def actor_output(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor,
+                 burn_in: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(actions, the head's pre-activations u, the action-regularised quantity), (T, B, N, 3) each: the
+    actions are tanh(u), turned back into the world frame for a graph actor in the target frame
+    ([model] target_frame). A feed-forward graph actor ([model] graph_actor) reads each step on its own: no
+    state, so no burn-in either."""
     num_slots = (flat_obs.shape[-1] - F_EGO) // (F_NODE + 1)
     if not actor.recurrent:
-        return actor.head(actor.encoder(*graph_of(flat_obs, num_slots)))
+        graph = graph_of(flat_obs, num_slots)
+        pre = actor.head(actor.encoder(*graph))
+        return actor._world(torch.tanh(pre), graph[0]), pre
 
     def embed(ts: slice) -> torch.Tensor:
         return torch.tanh(actor.core.mlp(actor.flat(*split_flat(flat_obs[ts], num_slots))))
 
-    return actor.core.head(_burn_in_then_train(embed, actor.core.gru, starts, burn_in))
+    pre = actor.core.head(_burn_in_then_train(embed, actor.core.gru, starts, burn_in))
+    return torch.tanh(pre), pre
 
 
 class CentralQ(nn.Module):
@@ -503,8 +510,8 @@ class OffPolicyTrainer:
         the executed actions, h (L, B, N, d) critic 1's states at each trained step (its pass in this update,
         detached)."""
         b0, critic = self.cfg.hp.burn_in, self.critics[0]
-        pre = actor_preactivation(self.actor, obs, starts, burn_in=b0)[b0:]  # (L, B, N, 3)
-        q = total_q(critic.value(obs[b0:], h, own_action_substituted(act, torch.tanh(pre))), bool(self.groups))
+        mu, pre = (x[b0:] for x in actor_output(self.actor, obs, starts, burn_in=b0))  # (L, B, N, 3) each
+        q = total_q(critic.value(obs[b0:], h, own_action_substituted(act, mu)), bool(self.groups))
         loss = -q.mean() + self.cfg.hp.action_reg * pre.pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward(inputs=self.actor_params)

@@ -89,7 +89,8 @@ class PPOConfig:
     aux_danger: float = 0.0  # c > 0: the actor's encoder also feeds a small head (Trainer.aux) that predicts each
     # UAV's danger over its next aux_horizon steps — the largest Table 1 safety ramp max(0, (d_safe - c_min) / d_safe)
     # among them, 1 at a collision event — and c x its binary cross-entropy joins the loss: features for what is
-    # about to come near, learnt from the flights' own reward terms (an auxiliary task, Jaderberg et al. 2017)
+    # about to come near, learnt from the flights' own reward terms (an auxiliary task, Jaderberg et al. 2017);
+    # it trains in the critic-only warm-up updates too (critic_warmup_updates), where it moves the encoder
     aux_horizon: int = 10
     shared_encoder: bool = False  # the critic's graph encoder is the actor's: the value loss, which sees every
     # collision in the returns it fits, trains the features the policy reads (one trunk, as CleanRL's Atari PPO)
@@ -157,6 +158,11 @@ class TrainConfig:
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
         if self.ppo.aux_danger and (self.algo == "rmappo" or self.model.get("memory", 0)):
             raise ConfigError("ppo.aux_danger reads the feed-forward graph actor's encoder (no rmappo, no memory)")
+        if self.ppo.aux_danger and self.action_repeat > 1:
+            raise ConfigError("ppo.aux_danger labels every control step; action_repeat > 1 reports only a decision's last")
+        if self.ppo.q_gradient and self.model.get("target_frame"):
+            raise ConfigError("ppo.q_gradient's Q reads the world's actions beside the target frame's features: "
+                              "not with [model] target_frame")
         if self.ppo.aux_danger and self.ppo.collision_terminal:
             raise ConfigError("ppo.aux_danger looks past a crash, which collision_terminal cuts the return at: choose one")
         if self.ppo.aux_danger < 0 or self.ppo.aux_horizon < 1:
@@ -867,6 +873,11 @@ class Trainer:
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
+        saved_ppo = (ck.get("train_config") or {}).get("ppo") or {}
+        for name in ("shared_encoder", "aux_danger"):  # they change the networks the optimiser's state is for
+            if bool(saved_ppo.get(name)) != bool(getattr(self.cfg.ppo, name)):
+                raise CheckpointError(f"{path} was trained with ppo.{name} = {saved_ppo.get(name, False)}, this run has "
+                                      f"{getattr(self.cfg.ppo, name)}: cannot resume across that")
         self.actor.load_state_dict(ck["actor"])
         self.critic.load_state_dict(ck["critic"])
         self.optimizer.load_state_dict(ck["optimizer"])
@@ -884,8 +895,6 @@ class Trainer:
             for group in self.q_optimizer.param_groups:
                 group["lr"] = self.cfg.ppo.lr
         if self.aux is not None:
-            if "aux" not in ck:
-                raise CheckpointError(f"{path} has no danger head (ppo.aux_danger): it was trained without one")
             self.aux.load_state_dict(ck["aux"])
         self.gen.set_state(ck["rng"]["torch"])
         self.step, self.update, self.wall_s = int(ck["step"]), int(ck["update"]), float(ck.get("wall_s", 0.0))

@@ -510,6 +510,22 @@ def test_the_target_frame_puts_the_target_ahead_and_keeps_distances():
     torch.testing.assert_close(turn(turn(v, h), h, back=True), v)
 
 
-def test_the_target_frame_is_for_the_graph_networks():
+def test_the_target_frame_turns_a_box_into_its_bounding_box():
+    """At a 30 degree bearing a box's extents (hx, hy) become (c hx + s hy, s hx + c hy) with c, s = cos, sin 30."""
+    from flightgnn.nets import to_target_frame
+
+    ego = torch.tensor([[[math.cos(math.pi / 6), math.sin(math.pi / 6), 0.0, 0.0, 0.0, 0.0]]])  # (1, 1, 6)
+    nodes = torch.zeros(1, 1, 2, 14)
+    nodes[..., 0, 1] = 1.0  # slot 0 a box, slot 1 another UAV: its attribute is a vector and turns as one
+    nodes[..., 10:13] = torch.tensor([0.5, 0.2, 0.3])
+    _, turned, _ = to_target_frame(ego, nodes, torch.zeros(1, 1, 2, 7))
+    c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)
+    torch.testing.assert_close(turned[0, 0, 0, 10:13], torch.tensor([c * 0.5 + s * 0.2, s * 0.5 + c * 0.2, 0.3]))
+    torch.testing.assert_close(turned[0, 0, 1, 10:13], torch.tensor([c * 0.5 + s * 0.2, c * 0.2 - s * 0.5, 0.3]))
+
+
+@pytest.mark.parametrize("bad", [{"algo": "rmappo"}, {"algo": "rmatd3"}, {"std_head": True}, {"sde": True}])
+def test_the_target_frame_is_for_the_graph_networks(bad):
     with pytest.raises(ValueError, match="target_frame"):
-        ModelConfig(algo="rmappo", target_frame=True)
+        ModelConfig(**bad, target_frame=True)
+    ModelConfig(algo="rmatd3", graph_actor=True, target_frame=True)  # the off-policy learners' graph actor

@@ -320,17 +320,22 @@ def test_learns_to_fly_to_the_target_on_the_tiny_scenario(tmp_path, load_tool, a
     assert flights["collision_rate"] <= 0.4, flights
 
 
-def test_graph_actor_reads_the_replays_flat_rows_as_the_env_graph_and_trains(tmp_path):
+@pytest.mark.parametrize("target_frame", [False, True])
+def test_graph_actor_reads_the_replays_flat_rows_as_the_env_graph_and_trains(tmp_path, target_frame):
     """[model] graph_actor: the off-policy learner flies the feed-forward EC actor. Its actions from the
-    replay's flat rows (edges rebuilt from the nodes) equal those from the environment's observation dict;
-    a short run trains it (the actor's parameters move), and load_policy flies the checkpoint."""
+    replay's flat rows (edges rebuilt from the nodes) equal those from the environment's observation dict
+    (in the world frame, also for an actor that reads the target frame); a short run trains it (the actor's
+    parameters move), and load_policy flies the checkpoint."""
     from flightgnn.env import BatchedEnv
     from flightgnn.nets import GraphActor
     from flightgnn.observation import flatten_observation
 
-    model = {"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "graph_actor": True}
+    model = {"hidden": 32, "heads": 4, "entity_mlp": 32, "head_ego": True, "graph_actor": True,
+             "target_frame": target_frame}
     cfg = _cfg(model=model)
     t = _trainer(cfg, tmp_path)
+    with torch.no_grad():  # a head whose actions are far from zero, so that a frame mix-up shows
+        torch.nn.init.normal_(t.actor.head[2].weight, std=1.0)
     assert isinstance(t.actor, GraphActor) and not t.actor.recurrent
     with BatchedEnv("easy", num_envs=3, scene_pool=None, num_uavs=2, num_obstacles=6) as env:
         obs = env.reset(seed=5)

@@ -547,6 +547,16 @@ def test_ladder_flies_a_checkpoint_on_another_rung(load_tool, tmp_path, monkeypa
     assert [r["rung"] for r in rows] == ["tiny", "one-box"] and all(r["episodes"] == 4 for r in rows)
     assert rows[0]["success_rate"] == 1.0 and rows[0]["collision_rate"] == 0.0  # an open arena: it arrives
     assert 0.0 <= rows[0]["median_lateral_stray_m"] < 0.3  # the student flies straight where nothing is in the way
+    seen = []
+    hidden = ladder.BoxesHidden(lambda obs: seen.append(obs) or np.zeros(obs["ego"].shape[:-1] + (3,)))
+    from flightgnn.env import BatchedEnv
+
+    with BatchedEnv("easy", num_envs=2, scene_pool=None, num_uavs=2) as env:
+        obs = env.reset(seed=3)
+    hidden(obs)
+    boxes = obs["mask"] & (obs["nodes"][..., 1] > 0.5)
+    assert boxes.any() and not (seen[0]["mask"] & boxes).any()  # every box slot off, the rest as it was
+    assert (seen[0]["mask"] == (obs["mask"] & ~boxes)).all() and not seen[0]["nodes"][boxes].any()
     blind = ladder.fly_checkpoints([ckpt], ["one-box"], episodes=4, hide_boxes=True)
     assert [r["boxes_hidden"] for r in blind] == [False, True] and blind[0]["success_rate"] == rows[1]["success_rate"]
     track = np.zeros((1, 5, 1, 3))
@@ -576,3 +586,32 @@ def test_ladder_transplants_an_encoder_and_can_freeze_it(load_tool):
             torch.testing.assert_close(v, copy_of[k])
         assert all(p.requires_grad != frozen for p in actor.encoder.parameters())
         assert all(p.requires_grad for p in actor.head.parameters())
+
+
+def test_ladder_starts_a_run_from_another_runs_networks(load_tool, tmp_path):
+    ladder = load_tool("ladder")
+    from flightgnn.train import Stage, Trainer, load_train_config
+
+    def trainer(folder, seed):
+        cfg = load_train_config("ec-informappo", (Stage("easy"),), total_steps=1_000, num_envs=4, rollout_steps=50,
+                                scene_pool=8, checkpoint_every_steps=10**9, seed=seed,
+                                scenario_overrides={"num_uavs": 1, "num_obstacles": 0}, model=ladder.ENCODER)
+        return Trainer(cfg, folder, progress=False, tensorboard=False, log=lambda s: None)
+
+    a = trainer(tmp_path / "a", 0)
+    try:
+        a.run()
+    finally:
+        a.close()
+    b = trainer(tmp_path / "b", 1)
+    started = ladder.start_networks(b, tmp_path / "a" / "final.pt")
+    assert started == {"start_from": str(tmp_path / "a" / "final.pt"), "start_from_steps": a.step}
+    for mine, theirs in ((b.actor, a.actor), (b.critic, a.critic)):
+        for k, v in theirs.state_dict().items():
+            torch.testing.assert_close(mine.state_dict()[k], v, rtol=0, atol=0)
+    torch.testing.assert_close(b.value_norm.state_dict()["mean"], a.value_norm.state_dict()["mean"])
+    assert b.step == 0  # its own steps count from here
+    with pytest.raises(SystemExit, match="no "):
+        ladder.start_networks(b, tmp_path / "none" / "final.pt")
+    with pytest.raises(SystemExit, match="from-run"):
+        ladder.run_rung("tiny", "encoder", 1_000, 2, tmp_path, start_from=tmp_path / "a")

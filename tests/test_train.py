@@ -533,6 +533,10 @@ def test_a_shared_encoder_is_trained_by_the_value_loss_and_resumes_shared(tmp_pa
         assert (b.critic.encoder is b.actor.encoder) == shared
     finally:
         b.close()
+    other = _trainer_from_last(dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, shared_encoder=not shared)),
+                               tmp_path / "a", tmp_path / "c")
+    with pytest.raises(CheckpointError, match="shared_encoder"):
+        other.restore(tmp_path / "c" / "last.pt")
     with pytest.raises(Exception, match="shared_encoder"):
         load_train_config("rmappo", (Stage("easy"),), ppo_shared_encoder=True)
 

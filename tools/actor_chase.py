@@ -29,7 +29,7 @@ import torch
 from flightgnn.config import load_world
 from flightgnn.evaluate import evaluate
 from flightgnn.metrics import write_json
-from flightgnn.offpolicy import (OffPolicyConfig, OffPolicyTrainer, actor_preactivation, own_action_substituted,
+from flightgnn.offpolicy import (OffPolicyConfig, OffPolicyTrainer, actor_output, own_action_substituted,
                                  total_q)
 from flightgnn.policy import load_policy
 
@@ -53,8 +53,8 @@ def mean_q(trainer: OffPolicyTrainer, batch_size: int, batches: int = 20) -> flo
     hp, total = trainer.cfg.hp, 0.0
     for _ in range(batches):
         obs, act, starts, h = critic_batch(trainer, batch_size)
-        pre = actor_preactivation(trainer.actor, obs, starts, burn_in=hp.burn_in)[hp.burn_in:]
-        q = trainer.critics[0].value(obs[hp.burn_in:], h, own_action_substituted(act, torch.tanh(pre)))
+        mu = actor_output(trainer.actor, obs, starts, burn_in=hp.burn_in)[0][hp.burn_in:]
+        q = trainer.critics[0].value(obs[hp.burn_in:], h, own_action_substituted(act, mu))
         total += total_q(q, bool(trainer.groups)).mean().item() / hp.reward_scale
     return total / batches
 

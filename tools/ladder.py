@@ -99,6 +99,8 @@ lr 3e-4, batch 4000, GAE 0.95, clip 0.2 and the reward stay as they are:
              distilled feed-forward student's encoder, which reads the boxes, and a fresh head, trained on
              (or frozen): given box features, does PPO learn to use them? transplant-rmatd3(-frozen): the
              encoder of RMATD3's graph actor trained 4M steps on easy (learnt by RL alone) instead
+    from-run encoder's network started from the final actor, critic and value normaliser of the PPO run folder
+             --start-from RUN (e.g. one trained on an easier rung: a curriculum step); its steps are this part's
 `--algo informappo` / `rmappo` runs the same variants for the baselines that share the code (the encoder
 options apply to the graph networks only; for RMAPPO the "encoder" variants change nothing but the rest).
 `--algo rmaddpg` / `rmatd3` runs the off-policy baselines from presets/offpolicy.toml, variants "paper" (the
@@ -209,6 +211,8 @@ VARIANTS = {
     "transplant": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt"},
     "transplant-frozen": {"model": WIDE, "encoder_from": "models/policies/ec_informappo_distilled_ff.pt",
                           "encoder_frozen": True},
+    # encoder's network started from another PPO run's final networks and value normaliser (--start-from RUN)
+    "from-run": {"model": ENCODER},
     # ... and the encoder of RMATD3's graph actor after 4M steps on easy (pure RL: Table 1's reward, no expert)
     "transplant-rmatd3": {"model": ENCODER, "encoder_from": "results/experiments/rmatd3_easy_graph_4000k/policy_4000k.pt"},
     "transplant-rmatd3-frozen": {"model": ENCODER, "encoder_frozen": True,
@@ -275,9 +279,12 @@ def _start(out: Path, extend: Path | None, resume: bool = False) -> bool:
 
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
              threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None, resume: bool = False,
-             checkpoint_every: int = 250_000) -> dict:
+             checkpoint_every: int = 250_000, start_from: Path | None = None) -> dict:
     """Train one (rung, variant) from scratch (or on from the shorter run `extend`, or with `resume` on from its
-    own last checkpoint) and evaluate it; checkpoints every `checkpoint_every` steps."""
+    own last checkpoint, or for "from-run" from the networks of the run `start_from`) and evaluate it;
+    checkpoints every `checkpoint_every` steps."""
+    if (variant == "from-run") != (start_from is not None):
+        raise SystemExit("--start-from RUN goes with the variant from-run, and from-run needs --start-from")
     scenario, overrides = RUNGS[rung]
     out = runs_dir / result_name(rung, variant, steps, algo, seed)
     if algo in OFFPOLICY:
@@ -297,6 +304,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     if encoder_from is not None:
         transplant_encoder(trainer.actor, ROOT / encoder_from, frozen)
+    started = start_networks(trainer, start_from / "final.pt", load=not resume) if start_from is not None else {}
     result = _train_and_score(trainer, resume, out, rung, episodes, cfg.action_repeat,
                               ("step", "success_rate", "collision_rate", "entropy", "action_std"))
     extra = {}
@@ -304,7 +312,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         d = evaluate(load_policy(out / "distilled.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
                      num_envs=min(100, episodes), **overrides)
         extra["distilled"] = {k: d[k] for k in ("success_rate", "collision_rate", "arrival_rate", "avg_reward")}
-    return {**extra, "algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
+    return {**extra, **started, "algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
             "variant_overrides": VARIANTS[variant]}
 
 
@@ -318,6 +326,22 @@ def transplant_encoder(actor, path: Path, frozen: bool) -> None:
     source, _ = load_actor(path)
     actor.encoder.load_state_dict(source.encoder.state_dict())
     actor.encoder.requires_grad_(not frozen)
+
+
+def start_networks(trainer, path: Path, load: bool = True) -> dict:
+    """The actor, critic and value normaliser of a finished PPO run's checkpoint, loaded into a fresh trainer
+    (its optimiser, step count and scenes are its own; not `load`: a resumed run has its own): what the JSON
+    records of where it started. The result's name does not say where from: one such run per rung."""
+    from flightgnn.checkpoint import load_checkpoint
+
+    if not path.is_file():
+        raise SystemExit(f"--start-from: no {path}")
+    ck = load_checkpoint(path)
+    if load:
+        trainer.actor.load_state_dict(ck["actor"])
+        trainer.critic.load_state_dict(ck["critic"])
+        trainer.value_norm.load_state_dict(ck["value_norm"])
+    return {"start_from": str(path), "start_from_steps": int(ck["step"])}
 
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
@@ -439,7 +463,9 @@ class BoxesHidden:
             self.policy.reset(num_envs)
 
     def __call__(self, obs: dict) -> np.ndarray:
-        return self.policy({**obs, "mask": obs["mask"] & (obs["nodes"][..., 1] < 0.5)})  # column 1: "box"
+        seen = obs["mask"] & (obs["nodes"][..., 1] < 0.5)  # node column 1: "box"
+        return self.policy({**obs, "mask": seen, "nodes": obs["nodes"] * seen[..., None],
+                            "edges": obs["edges"] * seen[..., None]})  # zeroed too, for the flat networks
 
 
 def fly_checkpoints(paths: list[Path], rungs: list[str], episodes: int, hide_boxes: bool = False) -> list[dict]:
@@ -515,6 +541,8 @@ def main() -> None:
                     "checkpoint (train_s is then this part's time)")
     ap.add_argument("--checkpoint-every", default="250k",
                     help="environment steps between checkpoints, so a stopped run can --resume (default: %(default)s)")
+    ap.add_argument("--start-from", type=Path, metavar="RUN",
+                    help="variant from-run: start from this PPO run folder's final networks (e.g. an easier rung's)")
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
     ap.add_argument("--references", action="store_true",
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
@@ -548,7 +576,7 @@ def main() -> None:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
                 result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo,
-                                  args.extend, args.resume, checkpoint_every)
+                                  args.extend, args.resume, checkpoint_every, args.start_from)
                 write_json(path, result)
                 print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)

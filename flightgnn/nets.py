@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, replace
 import torch
 from torch import nn
 
-from flightgnn.observation import EDGE_COLUMNS, F_EDGE, F_EGO, F_NODE
+from flightgnn.observation import ATTR, BOX, DIST, EDGE_COLUMNS, F_EDGE, F_EGO, F_NODE, REL_POS, REL_VEL
 from flightgnn.reactive import DIRECTIONS, ReactiveConfig
 
 ALGOS = ("ec-informappo", "informappo", "rmappo")
@@ -192,13 +192,13 @@ def to_target_frame(ego, nodes, edges) -> tuple[torch.Tensor, torch.Tensor, torc
     """
     h = target_heading(ego)  # (..., N, 2)
     hk = h.unsqueeze(-2)  # (..., N, 1, 2), broadcast over the slots
-    attr = nodes[..., 10:13]
+    attr = nodes[..., ATTR]
     box_attr = torch.cat([(hk[..., :1] * attr[..., :1]).abs() + (hk[..., 1:] * attr[..., 1:2]).abs(),
                           (hk[..., 1:] * attr[..., :1]).abs() + (hk[..., :1] * attr[..., 1:2]).abs(),
                           attr[..., 2:]], dim=-1)
-    is_box = nodes[..., 1:2] > 0.5  # the "box" column of the type one-hot
-    nodes = torch.cat([nodes[..., :4], turn(nodes[..., 4:7], hk), turn(nodes[..., 7:10], hk),
-                       torch.where(is_box, box_attr, turn(attr, hk)), nodes[..., 13:]], dim=-1)
+    is_box = nodes[..., BOX:BOX + 1] > 0.5
+    nodes = torch.cat([nodes[..., :REL_POS.start], turn(nodes[..., REL_POS], hk), turn(nodes[..., REL_VEL], hk),
+                       torch.where(is_box, box_attr, turn(attr, hk)), nodes[..., DIST:]], dim=-1)
     edges = torch.cat([turn(edges[..., 0:3], hk), turn(edges[..., 3:6], hk), edges[..., 6:]], dim=-1)
     ego = torch.cat([turn(ego[..., 0:3], h), turn(ego[..., 3:6], h)], dim=-1)
     return ego, nodes, edges
@@ -509,7 +509,7 @@ class GraphActor(nn.Module):
         self.velocity_gain, self.vel_scale = cfg.velocity_gain, cfg.vel_scale_m_s
         self.target_frame = cfg.target_frame
 
-    def _world(self, out: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    def to_world(self, out: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         """The head's output (..., N, 3) in the world frame: turned back from the target frame (target_frame)."""
         return turn(out, target_heading(ego), back=True) if self.target_frame else out
 
@@ -528,11 +528,14 @@ class GraphActor(nn.Module):
         with it, clamped to [-5, 1])."""
         if self.recurrent:
             raise RuntimeError("a recurrent actor acts through step(..., h) or unroll(...), not mean()")
+        return self.dist_of(self.encoder(ego, nodes, edges, mask), ego)
+
+    def dist_of(self, x: torch.Tensor, ego: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """dist() from the encoder's output x (..., N, out_dim), for a caller that reads x too."""
         if self.sde:
-            mean, log_std, _ = self.sde_dist(ego, nodes, edges, mask)
+            mean, log_std, _ = self._sde_of(x, ego)
             return mean, log_std
-        x = self.encoder(ego, nodes, edges, mask)
-        mean = self._world(self._out(self.head(x)), ego)
+        mean = self.to_world(self._out(self.head(x)), ego)
         if self.std_head is None:
             return mean, self.log_std.expand_as(mean)
         return mean, (self.log_std + self.std_head(x)).clamp(-5.0, 1.0)
@@ -541,9 +544,11 @@ class GraphActor(nn.Module):
         """gSDE: (mean, log-std, features z (..., N, hidden)). The noise z @ E with E_jk ~ N(0, sigma_jk^2)
         has, given the state, the std sqrt(sum_j z_j^2 sigma_jk^2) per axis; z is detached (the noise does
         not train the features)."""
-        x = self.encoder(ego, nodes, edges, mask)
+        return self._sde_of(self.encoder(ego, nodes, edges, mask), ego)
+
+    def _sde_of(self, x: torch.Tensor, ego: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         z = torch.tanh(self.head[0](x))
-        mean = self._world(self._out(self.head[2](z)), ego)
+        mean = self.to_world(self._out(self.head[2](z)), ego)
         z = z.detach()
         var = z.pow(2) @ torch.exp(2.0 * self.log_std)  # (..., N, 3)
         return mean, 0.5 * torch.log(var + 1e-8), z
@@ -579,7 +584,7 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(1, -1, x_in.shape[-1]), h_gru.reshape(1, -1, m).contiguous())
         y = y.reshape(lead + (m,))
-        mean = self.action_of(self._world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego), ego)
+        mean = self.action_of(self.to_world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego), ego)
         return mean, torch.cat([y] + rest, dim=-1)
 
     def unroll(self, ego, nodes, edges, mask, with_memory: bool = False, command: bool = False,
@@ -623,7 +628,7 @@ class GraphActor(nn.Module):
         x_in = torch.cat([x] + extra, dim=-1)
         y, _ = self.gru(x_in.reshape(lead[0], -1, x_in.shape[-1]))  # (T, M', memory)
         y = y.reshape(lead + (m,))
-        means = self._world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
+        means = self.to_world(self._out(self.head(torch.cat([x, y] + extra, dim=-1))), ego)
         if not command:
             means = self.action_of(means, ego)
         return (means, y) if with_memory else means

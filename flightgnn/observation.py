@@ -31,11 +31,13 @@ F_NODE = len(NODE_TYPES) + 3 + 3 + 3 + 1
 F_EDGE = 7
 OBSERVATION_KEYS = ("ego", "nodes", "edges", "mask")
 
-_REL_POS = slice(4, 7)
-_REL_VEL = slice(7, 10)
-_ATTR = slice(10, 13)
-_DIST = 13
-EDGE_COLUMNS = (4, 5, 6, 7, 8, 9, _DIST)  # e_ij = (p_ij, v_ij, |p_ij|): the node features these come from
+# node columns (module docstring): the type one-hot's "box" column, then the slices of the layout
+BOX = NODE_TYPES.index("box")
+REL_POS = slice(4, 7)
+REL_VEL = slice(7, 10)
+ATTR = slice(10, 13)
+DIST = 13
+EDGE_COLUMNS = (4, 5, 6, 7, 8, 9, DIST)  # e_ij = (p_ij, v_ij, |p_ij|): the node features these come from
 
 
 def _nearest(dist: np.ndarray, k: int) -> np.ndarray:
@@ -97,10 +99,10 @@ def build_observation(
         d = dist[r_ix, i_ix, j]
         block = nodes[:, :, :ku_eff]
         block[..., 0] = 1.0
-        block[..., _REL_POS] = rel[r_ix, i_ix, j]
-        block[..., _REL_VEL] = vel[r_ix, j] - vel[:, :, None, :]
-        block[..., _ATTR] = goal[r_ix, j]  # the neighbour's own target offset
-        block[..., _DIST] = d
+        block[..., REL_POS] = rel[r_ix, i_ix, j]
+        block[..., REL_VEL] = vel[r_ix, j] - vel[:, :, None, :]
+        block[..., ATTR] = goal[r_ix, j]  # the neighbour's own target offset
+        block[..., DIST] = d
         mask[:, :, :ku_eff] = d <= radius
 
     # obstacles (walls included), nearest first by distance to the closest point
@@ -112,17 +114,17 @@ def build_observation(
         block = nodes[:, :, ku : ku + ko_eff]
         block[..., 1] = ~wall
         block[..., 2] = wall
-        block[..., _REL_POS] = offset[r_ix, i_ix, j]
-        block[..., _REL_VEL] = -vel[:, :, None, :]
-        block[..., _ATTR] = half[r_ix, j] * ~wall[..., None]
-        block[..., _DIST] = d
+        block[..., REL_POS] = offset[r_ix, i_ix, j]
+        block[..., REL_VEL] = -vel[:, :, None, :]
+        block[..., ATTR] = half[r_ix, j] * ~wall[..., None]
+        block[..., DIST] = d
         mask[:, :, ku : ku + ko_eff] = d <= radius
 
     # own target, always present
     nodes[:, :, k - 1, 3] = 1.0
-    nodes[:, :, k - 1, _REL_POS] = goal
-    nodes[:, :, k - 1, _REL_VEL] = -vel
-    nodes[:, :, k - 1, _DIST] = norm3(goal)
+    nodes[:, :, k - 1, REL_POS] = goal
+    nodes[:, :, k - 1, REL_VEL] = -vel
+    nodes[:, :, k - 1, DIST] = norm3(goal)
     mask[:, :, k - 1] = True
 
     nodes *= mask[..., None]

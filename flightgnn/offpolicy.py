@@ -318,7 +318,7 @@ def actor_output(actor: nn.Module, flat_obs: torch.Tensor, starts: torch.Tensor,
     if not actor.recurrent:
         graph = graph_of(flat_obs, num_slots)
         pre = actor.head(actor.encoder(*graph))
-        return actor._world(torch.tanh(pre), graph[0]), pre
+        return actor.to_world(torch.tanh(pre), graph[0]), pre
 
     def embed(ts: slice) -> torch.Tensor:
         return torch.tanh(actor.core.mlp(actor.flat(*split_flat(flat_obs[ts], num_slots))))

@@ -695,12 +695,13 @@ class Trainer:
 
     # ------------------------------------------------------------------ learning
     def _evaluate_actions(self, ro: Rollout, obs: dict, actions, idx):
-        """(new log-prob, entropy, normalised value, mean) for a minibatch: `idx` indexes [T*B] (feed-forward)
-        or B (recurrent: whole sequences)."""
-        log_std = self.actor.log_std
+        """(new log-prob, entropy, normalised value, mean, the actor's encoding or None) for a minibatch: `idx`
+        indexes [T*B] (feed-forward) or B (recurrent: whole sequences, no encoding)."""
+        log_std, x = self.actor.log_std, None
         if not self.recurrent:
             o = [obs[k][idx] for k in OBSERVATION_KEYS]
-            (mean, log_std), v = self.actor.dist(*o), self._critic(obs, idx)
+            x = self.actor.encoder(*o)
+            (mean, log_std), v = self.actor.dist_of(x, o[0]), self._critic(obs, idx)
             a = actions[idx]
         else:  # whole sequences from the rollout's first state, reset where an episode starts
             ha = ro.actor_h0[idx]
@@ -720,7 +721,7 @@ class Trainer:
             else:  # a feed-forward critic on all T steps at once
                 v = self._critic(ro.obs, (slice(None), idx))
             a = ro.actions[:, idx]
-        return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v, mean
+        return mappo.gaussian_log_prob(a, mean, log_std), mappo.gaussian_entropy(log_std, mean.shape[:-1]), v, mean, x
 
     def _q_terms(self, obs: dict, actions: torch.Tensor, mean: torch.Tensor, returns_n: torch.Tensor,
                  warming: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -788,7 +789,7 @@ class Trainer:
             epoch_kl, epoch_mb = 0.0, 0
             for chunk, start in enumerate(range(0, count, size)):
                 idx = perm[start:start + size]
-                logp, ent, v, mean = self._evaluate_actions(ro, obs, data["actions"], idx)
+                logp, ent, v, mean, encoding = self._evaluate_actions(ro, obs, data["actions"], idx)
                 parts = mappo.ppo_loss(logp, pick(data["logp"], idx), pick(data["adv"], idx), v,
                                        pick(data["old_v"], idx), pick(data["ret"], idx), ent, clip=p.clip,
                                        value_clip=p.value_clip, vf_coef=p.vf_coef, ent_coef=p.ent_coef,
@@ -798,8 +799,7 @@ class Trainer:
                     vine_idx = vine_perm[chunk * vine_size:(chunk + 1) * vine_size]
                     loss = loss + p.vine_coef * self._vine_loss(vb, vine_adv, vine_idx) / logp.numel()
                 if self.aux is not None:
-                    aux_loss = self._aux_loss({k: x[idx] for k, x in obs.items()}, data["danger"][idx],
-                                              data["danger_whole"][idx])
+                    aux_loss = self._aux_loss(encoding, data["danger"][idx], data["danger_whole"][idx])
                     loss = loss + p.aux_danger * aux_loss
                     sums["aux_danger"] = sums.get("aux_danger", 0.0) + aux_loss.item()
                 if self.q is not None:
@@ -832,10 +832,10 @@ class Trainer:
             out["vine_decisive"] = float((near_adv > 25.0).float().mean()) if len(near_adv) else 0.0
         return out
 
-    def _aux_loss(self, obs: dict, danger: torch.Tensor, whole: torch.Tensor) -> torch.Tensor:
+    def _aux_loss(self, encoding: torch.Tensor, danger: torch.Tensor, whole: torch.Tensor) -> torch.Tensor:
         """ppo.aux_danger: the binary cross-entropy of the head's danger logit on the actor's encoding against the
         danger to come (soft targets in [0, 1]), over the UAV-steps whose window is whole."""
-        logit = self.aux(self.actor.encoder(*[obs[k] for k in OBSERVATION_KEYS])).squeeze(-1)
+        logit = self.aux(encoding).squeeze(-1)
         bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, danger, reduction="none")
         return (bce * whole).sum() / whole.sum().clamp_min(1)
 

@@ -132,10 +132,12 @@ from pathlib import Path
 
 import numpy as np
 
+from flightgnn.checkpoint import load_actor, load_checkpoint
 from flightgnn.controllers import get_controller
 from flightgnn.distill import DistillConfig
 from flightgnn.evaluate import EVAL_SEED_BASE, evaluate, run_episodes
 from flightgnn.metrics import summarize, write_json
+from flightgnn.observation import BOX
 from flightgnn.policy import load_policy
 from flightgnn.train import Stage, Trainer, load_train_config, parse_steps
 
@@ -321,8 +323,6 @@ def transplant_encoder(actor, path: Path, frozen: bool) -> None:
     which reads the boxes), the head as initialised (so the first flights hover, as from scratch); with
     `frozen` the encoder is not trained. Does PPO learn to use box features it is given? A resumed run
     restores its own trained weights over these."""
-    from flightgnn.checkpoint import load_actor
-
     source, _ = load_actor(path)
     actor.encoder.load_state_dict(source.encoder.state_dict())
     actor.encoder.requires_grad_(not frozen)
@@ -332,8 +332,6 @@ def start_networks(trainer, path: Path, load: bool = True) -> dict:
     """The actor, critic and value normaliser of a finished PPO run's checkpoint, loaded into a fresh trainer
     (its optimiser, step count and scenes are its own; not `load`: a resumed run has its own): what the JSON
     records of where it started. The result's name does not say where from: one such run per rung."""
-    from flightgnn.checkpoint import load_checkpoint
-
     if not path.is_file():
         raise SystemExit(f"--start-from: no {path}")
     ck = load_checkpoint(path)
@@ -463,7 +461,7 @@ class BoxesHidden:
             self.policy.reset(num_envs)
 
     def __call__(self, obs: dict) -> np.ndarray:
-        seen = obs["mask"] & (obs["nodes"][..., 1] < 0.5)  # node column 1: "box"
+        seen = obs["mask"] & (obs["nodes"][..., BOX] < 0.5)
         return self.policy({**obs, "mask": seen, "nodes": obs["nodes"] * seen[..., None],
                             "edges": obs["edges"] * seen[..., None]})  # zeroed too, for the flat networks
 
@@ -474,10 +472,9 @@ def fly_checkpoints(paths: list[Path], rungs: list[str], episodes: int, hide_box
     (BoxesHidden) on the same seeds."""
     rows = []
     for path in paths:
-        for hidden in (False, True) if hide_boxes else (False,):
-            policy = load_policy(path)
-            if hidden:
-                policy = BoxesHidden(policy)
+        seen = load_policy(path)
+        for policy in (seen, BoxesHidden(seen)) if hide_boxes else (seen,):
+            hidden = isinstance(policy, BoxesHidden)
             for rung in rungs:
                 scenario, overrides = RUNGS[rung]
                 stats, tracks = run_episodes(policy, scenario, episodes, seed=EVAL_SEED_BASE,

@@ -317,14 +317,11 @@ def one_scene(rung: str, steps: int = 300_000, search: int = 200) -> dict:
         trainer.close()
     policy = load_policy(out_dir / "final.pt")
 
-    def boxes_hidden(obs: dict) -> np.ndarray:
-        return policy({**obs, "mask": obs["mask"] & (obs["nodes"][..., 1] < 0.5)})  # box slots masked off
-
     with (out_dir / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
     out = {"rung": rung, "scene_seed": seed, "steps": steps, "greedy": fly(greedy, scene),
            "reactive": fly(reactive, scene), "trained": fly(policy, scene),
-           "trained_boxes_hidden": fly(boxes_hidden, scene),
+           "trained_boxes_hidden": fly(ladder.BoxesHidden(policy), scene),
            "training_curve": {k: [float(r[k]) for r in rows] for k in ("step", "success_rate", "collision_rate")}}
     print(json.dumps({k: v for k, v in out.items() if k != "training_curve"}, indent=1), flush=True)
     return out

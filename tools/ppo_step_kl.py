@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
             opt = torch.optim.Adam(params, lr=args.lr, eps=1e-5)
             kls = []
             for step in range(args.steps + 1):
-                logp, ent, v = trainer._evaluate_actions(ro, None, None, scenes)
+                logp, ent, v = trainer._evaluate_actions(ro, None, None, scenes)[:3]
                 parts = mappo.ppo_loss(logp, ro.log_probs, adv, v, v.detach(), v.detach(), ent, clip=cfg.ppo.clip)
                 kls.append(parts.approx_kl.item())
                 if step == args.steps:

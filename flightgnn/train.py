@@ -45,7 +45,7 @@ from flightgnn.env import BatchedEnv
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize
 from flightgnn.nets import ALGOS, ActionCritic, ModelConfig, build_actor, build_critic
 from flightgnn.observation import OBSERVATION_KEYS
-from flightgnn import vine
+from flightgnn import transfer, vine
 from flightgnn.warm_start import WarmStartConfig, behaviour_clone, fly_controller
 from flightgnn.vehicle_model import vehicle_options_problem
 
@@ -146,6 +146,8 @@ class TrainConfig:
     vehicle_spread: float = 0.0  # ... each vehicle's response redrawn around the fit per episode (BatchedEnv)
     action_repeat: int = 1  # the policy decides every k control steps and holds its action (frame skip):
     # rollout_steps counts decisions, a decision's reward is sum_i gamma^i r_(t+i), GAE discounts by gamma^k
+    encoder_from: str | None = None  # start the actor's graph encoder from this checkpoint's (flightgnn.transfer)
+    networks_from: str | None = None  # start actor, critic and value norm from this finished MAPPO run's checkpoint
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -156,6 +158,12 @@ class TrainConfig:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
         if self.warm_start is not None and self.algo == "rmappo":
             raise ConfigError("warm_start clones into a feed-forward actor; rmappo's is recurrent")
+        starts = [name for name, given in (("encoder_from", self.encoder_from), ("networks_from", self.networks_from),
+                                            ("[distill]", self.distill), ("[warm_start]", self.warm_start)) if given]
+        if len(starts) > 1:
+            raise ConfigError(f"{' and '.join(starts)} each initialise the actor: choose one")
+        if self.encoder_from and self.algo == "rmappo":
+            raise ConfigError("encoder_from loads a graph encoder; rmappo's actor is a flat MLP + GRU")
         if self.ppo.aux_danger and (self.algo == "rmappo" or self.model.get("memory", 0)):
             raise ConfigError("ppo.aux_danger reads the feed-forward graph actor's encoder (no rmappo, no memory)")
         if self.ppo.aux_danger and self.action_repeat > 1:
@@ -193,8 +201,6 @@ class TrainConfig:
             value = getattr(self.ppo, name)
             if value is not None and not value > 0:
                 raise ConfigError(f"ppo.{name} must be > 0 (or absent), got {value!r}")
-        if self.distill is not None and self.warm_start is not None:
-            raise ConfigError("[distill] and [warm_start] both initialise the actor: choose one")
         if self.model.get("critic_cost_to_go") and (self.distill is not None or self.warm_start is not None):
             raise ConfigError("[model] critic_cost_to_go is for PPO from scratch: [distill] and [warm_start] fit "
                               "the critic without it")
@@ -909,6 +915,24 @@ class Trainer:
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")
 
+    def _transfer(self) -> None:
+        """encoder_from / networks_from (flightgnn.transfer): the source's steps count in the budget; a stage's
+        own budget counts this run's steps."""
+        if self.cfg.encoder_from is not None:
+            source, what = self.cfg.encoder_from, "graph encoder"
+            self.step = transfer.load_encoder(self.actor, resolve_init(source))
+        else:
+            source, what = self.cfg.networks_from, "actor, critic and value normaliser"
+            nets = {"actor": self.actor, "critic": self.critic, "value_norm": self.value_norm,
+                    **({"aux": self.aux} if self.aux is not None else {})}
+            flags = {name: getattr(self.cfg.ppo, name) for name in ("shared_encoder", "aux_danger")}
+            self.step = transfer.load_networks(nets, self.cfg.algo, self.model_cfg, flags, resolve_init(source))
+        if self.step >= self.cfg.total_steps:
+            raise ConfigError(f"{source} has trained {self.step:,} environment steps, which already reach total_steps "
+                              f"{self.cfg.total_steps:,}: the budget counts the whole chain, give a larger one")
+        self.stage_start = self.step
+        self.log(f"started from {source}'s {what}: its {self.step:,} environment steps count in this run's budget")
+
     def _warm_start(self) -> None:
         ws, t0 = self.cfg.warm_start, time.perf_counter()
         self.log(f"warm start: flying {ws.controller} for {ws.rounds} episode(s) on each of the {self.cfg.num_envs} scenes")
@@ -994,6 +1018,8 @@ class Trainer:
             self._open_env(0)
             if self.cfg.warm_start is not None:
                 self._warm_start()
+            if self.cfg.encoder_from is not None or self.cfg.networks_from is not None:
+                self._transfer()
             if self.cfg.distill is not None and self.cfg.distill.init_from is not None:
                 self.step = init_student(self.actor, self.model_cfg, resolve_init(self.cfg.distill.init_from))
                 self.log(f"distill: student initialised from {self.cfg.distill.init_from}; its {self.step:,} "

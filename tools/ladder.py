@@ -132,7 +132,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flightgnn.checkpoint import load_actor, load_checkpoint
+from flightgnn import transfer
+from flightgnn.checkpoint import load_checkpoint
 from flightgnn.controllers import get_controller
 from flightgnn.distill import DistillConfig
 from flightgnn.evaluate import EVAL_SEED_BASE, evaluate, run_episodes
@@ -255,9 +256,10 @@ OFFPOLICY_VARIANTS = {  # the off-policy learners' variants: the preset, or the 
 }
 
 
-def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo", seed: int = 0) -> str:
+def result_name(rung: str, variant: str, steps: int, algo: str = "ec-informappo", seed: int = 0,
+                tag: str = "") -> str:
     prefix = "" if algo == "ec-informappo" else f"{algo}__"
-    suffix = f"__seed{seed}" if seed else ""
+    suffix = (f"__seed{seed}" if seed else "") + (f"__{tag}" if tag else "")
     return f"{prefix}{rung}__{variant}__{steps // 1000}k{suffix}"
 
 
@@ -281,14 +283,14 @@ def _start(out: Path, extend: Path | None, resume: bool = False) -> bool:
 
 def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path, seed: int = 0,
              threads: int = 2, algo: str = "ec-informappo", extend: Path | None = None, resume: bool = False,
-             checkpoint_every: int = 250_000, start_from: Path | None = None) -> dict:
+             checkpoint_every: int = 250_000, start_from: Path | None = None, tag: str = "") -> dict:
     """Train one (rung, variant) from scratch (or on from the shorter run `extend`, or with `resume` on from its
     own last checkpoint, or for "from-run" from the networks of the run `start_from`) and evaluate it;
     checkpoints every `checkpoint_every` steps."""
     if (variant == "from-run") != (start_from is not None):
         raise SystemExit("--start-from RUN goes with the variant from-run, and from-run needs --start-from")
     scenario, overrides = RUNGS[rung]
-    out = runs_dir / result_name(rung, variant, steps, algo, seed)
+    out = runs_dir / result_name(rung, variant, steps, algo, seed, tag)
     if algo in OFFPOLICY:
         return _run_offpolicy(rung, variant, steps, episodes, out, seed, threads, algo, extend, resume,
                               checkpoint_every)
@@ -320,26 +322,25 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
 
 def transplant_encoder(actor, path: Path, frozen: bool) -> None:
     """A diagnostic start: the graph encoder's weights from another checkpoint's actor (a distilled student's,
-    which reads the boxes), the head as initialised (so the first flights hover, as from scratch); with
-    `frozen` the encoder is not trained. Does PPO learn to use box features it is given? A resumed run
-    restores its own trained weights over these."""
-    source, _ = load_actor(path)
-    actor.encoder.load_state_dict(source.encoder.state_dict())
+    which reads the boxes; RMATD3's), the head as initialised (so the first flights hover, as from scratch);
+    with `frozen` the encoder is not trained. Does PPO learn to use box features it is given? A resumed run
+    restores its own trained weights over these. (`flightgnn train --encoder-from` is the same start.)"""
+    transfer.load_encoder(actor, path)
     actor.encoder.requires_grad_(not frozen)
 
 
 def start_networks(trainer, path: Path, load: bool = True) -> dict:
     """The actor, critic and value normaliser of a finished PPO run's checkpoint, loaded into a fresh trainer
     (its optimiser, step count and scenes are its own; not `load`: a resumed run has its own): what the JSON
-    records of where it started. The result's name does not say where from: one such run per rung."""
+    records of where it started. The result's name does not say where from: name runs apart with --tag.
+    (`flightgnn train --start-from` is the same start, its step counter going on from the source's.)"""
     if not path.is_file():
         raise SystemExit(f"--start-from: no {path}")
-    ck = load_checkpoint(path)
     if load:
-        trainer.actor.load_state_dict(ck["actor"])
-        trainer.critic.load_state_dict(ck["critic"])
-        trainer.value_norm.load_state_dict(ck["value_norm"])
-    return {"start_from": str(path), "start_from_steps": int(ck["step"])}
+        flags = {name: getattr(trainer.cfg.ppo, name) for name in ("shared_encoder", "aux_danger")}
+        nets = {"actor": trainer.actor, "critic": trainer.critic, "value_norm": trainer.value_norm}
+        transfer.load_networks(nets, trainer.cfg.algo, trainer.model_cfg, flags, path)
+    return {"start_from": str(path), "start_from_steps": int(load_checkpoint(path)["step"])}
 
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,
@@ -540,6 +541,8 @@ def main() -> None:
                     help="environment steps between checkpoints, so a stopped run can --resume (default: %(default)s)")
     ap.add_argument("--start-from", type=Path, metavar="RUN",
                     help="variant from-run: start from this PPO run folder's final networks (e.g. an easier rung's)")
+    ap.add_argument("--tag", default="", help="appended to the result's name, to tell runs of one rung, variant and "
+                    "budget apart (e.g. successive from-run stages)")
     ap.add_argument("--summary", action="store_true", help="only print the table of the existing results")
     ap.add_argument("--references", action="store_true",
                     help="fly the greedy and reactive controllers (also with noise std 0.6) on --rungs instead of training")
@@ -568,12 +571,12 @@ def main() -> None:
         steps, checkpoint_every = parse_steps(args.steps), parse_steps(args.checkpoint_every)
         for rung in args.rungs:
             for variant in args.variants:
-                path = OUT / f"{result_name(rung, variant, steps, args.algo, args.seed)}.json"
+                path = OUT / f"{result_name(rung, variant, steps, args.algo, args.seed, args.tag)}.json"
                 if path.exists() and not args.force:
                     print(f"{path.name}: exists (--force reruns)")
                     continue
                 result = run_rung(rung, variant, steps, args.episodes, args.runs, args.seed, args.threads, args.algo,
-                                  args.extend, args.resume, checkpoint_every, args.start_from)
+                                  args.extend, args.resume, checkpoint_every, args.start_from, args.tag)
                 write_json(path, result)
                 print(f"{args.algo} {rung} / {variant}: {steps:,} steps in {result['train_s'] / 60:.1f} min -> success "
                       f"{result['success_rate']:.3f}, collisions {result['collision_rate']:.3f}", flush=True)

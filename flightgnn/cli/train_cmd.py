@@ -7,6 +7,10 @@ and the off-policy baselines RMADDPG / RMATD3 (`flightgnn.offpolicy`, presets/of
     flightgnn train --out runs/ec_cl --resume                          # continue from runs/ec_cl/last.pt
     flightgnn train --algo rmatd3 --scenario hard --out runs/rmatd3_hard  # off-policy (replay kept on resume)
     flightgnn train --algo rmatd3 --curriculum --out runs/rmatd3_cl     # off-policy through the curriculum
+    flightgnn train --config flightgnn/presets/train_encoder.toml --scenario easy \
+        --encoder-from runs/rmatd3_graph/final.pt --total-steps 5M --out runs/ec_easy  # RMATD3's encoder, then PPO
+    flightgnn train --config flightgnn/presets/train_encoder.toml --scenario medium \
+        --start-from runs/ec_easy/final.pt --total-steps 6M --out runs/ec_medium     # a curriculum stage as a run
 
 Hyper-parameters come from `flightgnn/presets/train.toml` (or --config); curricula from
 `presets/curriculum_<name>.toml`. With --resume the run's saved config is used (CLI overrides of the
@@ -46,6 +50,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--distill-rounds", type=int, default=None,
                    help="DAgger rounds of the preset's [distill] table (default: the preset's); with --resume, more "
                         "rounds continue a run whose distillation has ended")
+    p.add_argument("--encoder-from", default=None, metavar="CKPT",
+                   help="start the actor's graph encoder from this checkpoint's graph actor (e.g. an RMATD3 run's with "
+                        "[model] graph_actor), head and critic fresh; its steps count in --total-steps")
+    p.add_argument("--start-from", default=None, metavar="CKPT",
+                   help="start actor, critic and value normaliser from this MAPPO run's last.pt / final.pt (same "
+                        "network; e.g. an easier scenario's run), fresh optimiser; its steps count in --total-steps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     p.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard logs (progress.csv is always written)")
 
@@ -106,7 +116,9 @@ def _saved_algo(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_paths(args, read=["config"], write_dirs=["out"])
+    check_paths(args, read=["config", "encoder_from", "start_from"], write_dirs=["out"])
+    if args.resume and (args.encoder_from or args.start_from):
+        raise ValueError("--resume goes on from the run's own last.pt: --encoder-from / --start-from start a new run")
     from flightgnn.nets import OFFPOLICY_ALGOS
     from flightgnn.train import TrainConfig, load_train_config, parse_steps, train
 
@@ -116,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint_every_steps": parse_steps(args.checkpoint_every) if args.checkpoint_every else None,
     }
     if _saved_algo(args) in OFFPOLICY_ALGOS:
+        if args.encoder_from or args.start_from:
+            raise ValueError("--encoder-from / --start-from start a MAPPO run (ec-informappo, informappo, rmappo)")
         row = _offpolicy_run(args, overrides)
         _report(row)
         return 0
@@ -129,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"resuming {args.out} with its saved config ({cfg.algo}, {len(cfg.stages)} stage(s), "
               f"total {cfg.total_steps:,} steps)")
     else:
-        cfg = load_train_config(args.algo, _stages(args), args.config, **overrides)
+        cfg = load_train_config(args.algo, _stages(args), args.config, encoder_from=args.encoder_from,
+                                networks_from=args.start_from, **overrides)
     if args.distill_rounds is not None:
         if cfg.distill is None:
             raise ValueError("--distill-rounds needs a config with a [distill] table (e.g. presets/train_distill.toml)")

@@ -140,7 +140,8 @@ def _find_training_csv(ck: Path) -> Path | None:
 
 def plot_training_curves(csv_path: Path, png_path: Path, title: str = "") -> Path:
     """Reward, collision count and success rate of the training episodes against environment steps
-    (the paper's Fig. 2), with curriculum stage changes marked; from a run's progress.csv."""
+    (the paper's Fig. 2), with curriculum stage changes marked (and the runs of a chain: a `phase` column,
+    tools/assemble_policy.py); from a run's progress.csv."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,7 +157,8 @@ def plot_training_curves(csv_path: Path, png_path: Path, title: str = "") -> Pat
     panels = (("ep_reward", "average episode reward per UAV"), ("avg_collision_count", "collisions per episode"),
               ("success_rate", "success rate"))
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    changes = [steps[i] for i in range(1, len(rows)) if rows[i]["scenario"] != rows[i - 1]["scenario"]]
+    stage = [(r["scenario"], r.get("phase")) for r in rows]
+    changes = [steps[i] for i in range(1, len(rows)) if stage[i] != stage[i - 1]]
     for ax, (key, label) in zip(axes, panels):
         ax.plot(steps, [float(r[key]) for r in rows], lw=1.2)
         for x in changes:

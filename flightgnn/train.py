@@ -915,21 +915,28 @@ class Trainer:
         self.log(f"resumed from {path}: step {self.step:,}, update {self.update}, stage {self.stage_idx} "
                  f"({st['scenario']}), {self.wall_s:.0f} s trained before")
 
+    def load_networks(self, path: str | Path) -> int:
+        """The actor, critic, value normaliser (and aux head) of a finished run of this network
+        (flightgnn.transfer.load_networks); returns its environment steps. The step counter is the caller's."""
+        nets = {"actor": self.actor, "critic": self.critic, "value_norm": self.value_norm,
+                **({"aux": self.aux} if self.aux is not None else {})}
+        flags = {name: getattr(self.cfg.ppo, name) for name in ("shared_encoder", "aux_danger")}
+        return transfer.load_networks(nets, self.cfg.algo, self.model_cfg, flags, path)
+
     def _transfer(self) -> None:
-        """encoder_from / networks_from (flightgnn.transfer): the source's steps count in the budget; a stage's
+        """encoder_from / networks_from (flightgnn.transfer): the source's steps count in total_steps; a stage's
         own budget counts this run's steps."""
         if self.cfg.encoder_from is not None:
             source, what = self.cfg.encoder_from, "graph encoder"
-            self.step = transfer.load_encoder(self.actor, resolve_init(source))
+            self.step = transfer.load_encoder(self.actor, self.model_cfg, resolve_init(source))
         else:
             source, what = self.cfg.networks_from, "actor, critic and value normaliser"
-            nets = {"actor": self.actor, "critic": self.critic, "value_norm": self.value_norm,
-                    **({"aux": self.aux} if self.aux is not None else {})}
-            flags = {name: getattr(self.cfg.ppo, name) for name in ("shared_encoder", "aux_danger")}
-            self.step = transfer.load_networks(nets, self.cfg.algo, self.model_cfg, flags, resolve_init(source))
-        if self.step >= self.cfg.total_steps:
-            raise ConfigError(f"{source} has trained {self.step:,} environment steps, which already reach total_steps "
-                              f"{self.cfg.total_steps:,}: the budget counts the whole chain, give a larger one")
+            self.step = self.load_networks(resolve_init(source))
+        fixed = sum(s.steps or 0 for s in self.cfg.stages[:-1])
+        if self.step + fixed >= self.cfg.total_steps:
+            stages = f" and the stages' budgets ({fixed:,})" if fixed else ""
+            raise ConfigError(f"{source} has trained {self.step:,} environment steps: they{stages} already reach "
+                              f"total_steps {self.cfg.total_steps:,}, which counts the whole chain; give a larger one")
         self.stage_start = self.step
         self.log(f"started from {source}'s {what}: its {self.step:,} environment steps count in this run's budget")
 
@@ -1006,8 +1013,12 @@ class Trainer:
         """Train to total_steps (or max_updates more updates). Returns the last logged row."""
         self.out.mkdir(parents=True, exist_ok=True)
         last = self.out / "last.pt"
-        if resume and last.exists():
+        resumed = resume and last.exists()
+        if resumed:
             self.restore(last)
+            if self.step >= self.cfg.total_steps:
+                self.log(f"step {self.step:,} already reaches total_steps {self.cfg.total_steps:,}: nothing to train "
+                         f"(a larger --total-steps goes on)")
             # a checkpoint from a stage's last logged round (a run that ended there, or a config whose budget
             # was cut) changes stage before training on; never one from distillation or a stage just entered
             if self.step < self.cfg.total_steps and self.success_history and self._stage_done():
@@ -1015,17 +1026,17 @@ class Trainer:
         else:
             if resume:
                 self.log(f"--resume: no checkpoint at {last}, starting from step 0")
+            if self.cfg.encoder_from is not None or self.cfg.networks_from is not None:
+                self._transfer()  # before the scenes are built: a source that does not fit fails at once
             self._open_env(0)
             if self.cfg.warm_start is not None:
                 self._warm_start()
-            if self.cfg.encoder_from is not None or self.cfg.networks_from is not None:
-                self._transfer()
             if self.cfg.distill is not None and self.cfg.distill.init_from is not None:
                 self.step = init_student(self.actor, self.model_cfg, resolve_init(self.cfg.distill.init_from))
                 self.log(f"distill: student initialised from {self.cfg.distill.init_from}; its {self.step:,} "
                          f"environment steps count in this run's budget")
         # the log drops what an interrupted run wrote after its checkpoint before anything is trained again
-        logger = _Logs(self.out, self.use_tb, fields=self.csv_fields, from_step=self.step)
+        logger = _Logs(self.out, self.use_tb, fields=self.csv_fields, from_step=self.step if resumed else -1)
         bar = None
         try:
             # written first, so that a run interrupted even during distillation resumes with `--resume` alone
@@ -1134,7 +1145,7 @@ def episode_row(stats: EpisodeStats, step: int, update: int, stage: int, scenari
 class _Logs:
     """progress.csv (appended across resumes) and TensorBoard scalars under tb/; `fields` are the CSV columns.
 
-    Rows of an existing progress.csv past `from_step` (the step the run starts or resumes at) are dropped
+    Rows of an existing progress.csv past `from_step` (the step a resumed run goes on from; -1 for a new run) are dropped
     first: they were logged after the last checkpoint of an interrupted run, which the resumed run logs
     again, so each step appears once."""
 

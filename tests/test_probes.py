@@ -577,9 +577,10 @@ def test_ladder_transplants_an_encoder_and_can_freeze_it(load_tool):
     source, _ = load_actor(path)
     for frozen in (False, True):
         torch.manual_seed(0)
-        actor = build_actor(ModelConfig(**ladder.VARIANTS["transplant"]["model"]))
+        cfg = ModelConfig(**ladder.VARIANTS["transplant"]["model"])
+        actor = build_actor(cfg)
         copy_of = {k: v.clone() for k, v in actor.head.state_dict().items()}
-        ladder.transplant_encoder(actor, path, frozen)
+        ladder.transplant_encoder(actor, cfg, path, frozen)
         for k, v in source.encoder.state_dict().items():
             torch.testing.assert_close(actor.encoder.state_dict()[k], v)
         for k, v in actor.head.state_dict().items():  # the head stays as initialised

@@ -41,7 +41,7 @@ def test_the_rmatd3_encoder_goes_under_a_fresh_head_and_its_steps_count(tmp_path
     source, meta = load_actor(RMATD3)
     trainer = _trainer(_cfg(), tmp_path / "a")
     fresh_head = {k: v.clone() for k, v in trainer.actor.state_dict().items() if not k.startswith("encoder.")}
-    assert transfer.load_encoder(trainer.actor, RMATD3) == meta["step"] == 4_000_000
+    assert transfer.load_encoder(trainer.actor, trainer.model_cfg, RMATD3) == meta["step"] == 4_000_000
     assert _same(trainer.actor.encoder, source.encoder)
     mine = trainer.actor.state_dict()
     assert fresh_head and all(torch.equal(mine[k], v) for k, v in fresh_head.items())  # the head stays fresh
@@ -88,21 +88,31 @@ def test_what_does_not_fit_is_named(tmp_path):
     narrow = type(narrow).from_dict({**narrow.to_dict(), "model": {**narrow.model, "hidden": 32}})
     with pytest.raises(CheckpointError, match="differ from this run's"):
         _trainer(narrow, tmp_path / "y").run()
-    with pytest.raises(CheckpointError, match="encoder is not this run's"):
-        transfer.load_encoder(_trainer(narrow, tmp_path / "z").actor, RMATD3)
+    with pytest.raises(CheckpointError, match=r"encoder is not this run's: hidden 64 \(this run: 32\)"):
+        _trainer(type(narrow).from_dict({**narrow.to_dict(), "networks_from": None, "encoder_from": str(RMATD3),
+                                         "total_steps": 5_000_000}), tmp_path / "z").run()
+    framed = _cfg(encoder_from=str(RMATD3), total_steps=5_000_000)
+    framed = type(framed).from_dict({**framed.to_dict(), "model": {**framed.model, "target_frame": True}})
+    with pytest.raises(CheckpointError, match="target_frame False"):  # same shapes, other inputs: refused
+        _trainer(framed, tmp_path / "f").run()
     with pytest.raises(ConfigError, match="already reach total_steps"):
         _trainer(_cfg(networks_from=str(final), total_steps=1_000), tmp_path / "w").run()
+    staged = load_train_config("ec-informappo", (Stage("easy", steps=1_000), Stage("medium")), PRESET, total_steps=2_000,
+                               num_envs=4, scene_pool=4, threads=1, scenario_overrides=TINY, networks_from=str(final))
+    with pytest.raises(ConfigError, match=r"stages' budgets \(1,000\)"):  # nothing left for medium
+        _trainer(staged, tmp_path / "s").run()
     with pytest.raises(ConfigError, match="choose one"):
         _cfg(networks_from=str(final), encoder_from=str(RMATD3))
-    with pytest.raises(ConfigError, match="rmappo"):
+    with pytest.raises(ConfigError, match="encoder_from loads a graph encoder"):
         load_train_config("rmappo", (Stage("easy"),), encoder_from=str(RMATD3))
+    assert not any((tmp_path / d / "config.json").exists() for d in "zfws")  # refused before anything was written
 
 
 def test_the_cli_refuses_a_missing_source_and_a_resume_that_would_ignore_it(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train", "--start-from", str(tmp_path / "nope.pt"), "--out", str(out)]) == 2
     assert "nope.pt" in capsys.readouterr().err
-    assert main(["train", "--encoder-from", str(RMATD3), "--resume", "--out", str(out)]) != 0
+    assert main(["train", "--encoder-from", str(RMATD3), "--resume", "--out", str(out)]) == 2
     assert "--resume" in capsys.readouterr().err
     assert not out.exists()
 
@@ -138,11 +148,35 @@ def test_a_chain_of_runs_ships_as_one_policy(tmp_path, load_tool):
     assert [p.name for p in written] == ["policy.pt", "policy_config.json", "policy_progress.csv",
                                          "policy_training.png", "policy.onnx"]
     assert load_checkpoint(written[0])["step"] == 2_000 and "critic" not in load_checkpoint(written[0])
-    rows = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium"])
+    rows, _ = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium"])
     assert [(r["step"], r["phase"], r["scenario"]) for r in rows] == [(1_000, "easy", "easy"), (2_000, "medium", "medium")]
     assert [c["run"] for c in json.loads(written[1].read_text())] == ["easy", "medium"]
-    ladder_like = tmp_path / "again"
+    ladder_like = tmp_path / "again"  # a run that counts its own steps from 0, as tools/ladder.py's do
     ladder_like.mkdir()
-    (ladder_like / "progress.csv").write_text((tmp_path / "easy" / "progress.csv").read_text())  # its count from 0
-    rows = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", ladder_like])
-    assert [r["step"] for r in rows] == [1_000, 2_000, 3_000]
+    for name in ("progress.csv", "config.json"):
+        (ladder_like / name).write_text((tmp_path / "easy" / name).read_text())
+    rows, offset = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", ladder_like])
+    assert ([r["step"] for r in rows], offset) == ([1_000, 2_000, 3_000], 2_000)
+    with pytest.raises(SystemExit, match="does not come after"):  # a continuing run out of its place
+        assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", tmp_path / "medium"])
+    with pytest.raises(SystemExit, match="not in the last run's folder"):
+        assemble.assemble([tmp_path / "easy", tmp_path / "medium"], tmp_path / "easy" / "final.pt", tmp_path / "x")
+
+
+def test_a_transferred_run_resumes_from_its_own_checkpoint(tmp_path):
+    first = _trainer(_cfg(), tmp_path / "easy")
+    first.run()
+    first.close()
+    cfg = _cfg("medium", networks_from=str(tmp_path / "easy" / "final.pt"), total_steps=3_000,
+               checkpoint_every_steps=1_000)
+    stopped = _trainer(cfg, tmp_path / "medium")
+    stopped.run(max_updates=5)  # one episode: step 2,000, its checkpoint written
+    stopped.close()
+    log = []
+    resumed = Trainer(cfg, tmp_path / "medium", progress=False, tensorboard=False, log=log.append)
+    resumed.run(resume=True)
+    resumed.close()
+    assert any("resumed from" in line for line in log) and not any("started from" in line for line in log), log
+    assert load_checkpoint(tmp_path / "medium" / "final.pt")["step"] == 3_000
+    steps = [line.split(",")[0] for line in (tmp_path / "medium" / "progress.csv").read_text().splitlines()[1:]]
+    assert steps == ["2000", "3000"]

@@ -9,7 +9,8 @@ config.json and progress.csv, the last one with the checkpoint.
 
 writes OUT.pt (the last run's actor, policy-only, its step the chain's total), OUT_config.json (every run's
 config, in order), OUT_progress.csv (every run's training episodes, steps counted across the chain: a run
-whose own count starts at 0, as tools/ladder.py's do, goes on from the run before it; `phase` names the run),
+whose own count starts at 0, as tools/ladder.py's do, goes on from the run before it; `phase` names the run;
+`wall_s` stays each run's own),
 OUT_training.png (the curves, phase changes marked) and OUT.onnx (checked against torch).
 """
 
@@ -26,19 +27,28 @@ COLUMNS = ("step", "phase", "scenario", "wall_s", "episodes", "ep_reward", "succ
            "avg_collision_count")
 
 
-def chain_rows(runs: list[Path]) -> list[dict]:
-    """The progress rows of `runs`, in order, with the steps counted across the chain."""
-    rows, end = [], 0
+def chain_rows(runs: list[Path]) -> tuple[list[dict], int]:
+    """The progress rows of `runs`, in order, with the steps counted across the chain, and the last run's offset.
+
+    A run started by `flightgnn train --encoder-from / --start-from` (its config.json names the source) already
+    counts on from its source; any other run (tools/ladder.py's) counts its own steps from 0 and is moved on
+    to the end of the run before it."""
+    rows, end, offset = [], 0, 0
     for run in runs:
         with (run / "progress.csv").open() as f:
             own = list(csv.DictReader(f))
         if not own:
             raise SystemExit(f"{run}/progress.csv has no rows")
-        offset = end if int(own[0]["step"]) < end else 0
+        config = json.loads((run / "config.json").read_text())
+        continues = bool(config.get("encoder_from") or config.get("networks_from"))
+        offset = 0 if continues else end
+        if int(own[0]["step"]) + offset <= end:
+            raise SystemExit(f"{run}: its first row (step {own[0]['step']}) does not come after the run before it "
+                             f"(step {end:,}): is it the next run of the chain?")
         rows += [{**{k: r[k] for k in COLUMNS if k in r}, "step": int(r["step"]) + offset, "phase": run.name}
                  for r in own]
         end = rows[-1]["step"]
-    return rows
+    return rows, offset
 
 
 def assemble(runs: list[Path], checkpoint: Path, out: Path) -> list[Path]:
@@ -48,7 +58,9 @@ def assemble(runs: list[Path], checkpoint: Path, out: Path) -> list[Path]:
     missing = [str(r / name) for r in runs for name in ("config.json", "progress.csv") if not (r / name).is_file()]
     if missing:
         raise SystemExit(f"missing: {', '.join(missing)}")
-    rows = chain_rows(runs)
+    if checkpoint.resolve().parent != runs[-1].resolve():
+        raise SystemExit(f"--checkpoint {checkpoint} is not in the last run's folder {runs[-1]}")
+    rows, offset = chain_rows(runs)
     csv_path = out.with_name(out.name + "_progress.csv")
     with csv_path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
@@ -59,7 +71,7 @@ def assemble(runs: list[Path], checkpoint: Path, out: Path) -> list[Path]:
                                  indent=1) + "\n")
     pt = save_policy_only(checkpoint, out.with_suffix(".pt"))
     payload = load_checkpoint(pt)
-    payload["step"] = rows[-1]["step"]  # the chain's environment steps, not the last run's own count
+    payload["step"] = int(payload["step"]) + offset  # the chain's environment steps, not the last run's own count
     save_checkpoint(pt, payload)
     png = plot_training_curves(csv_path, out.with_name(out.name + "_training.png"), title=out.name)
     onnx = out.with_suffix(".onnx")

@@ -307,7 +307,7 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
     resume = _start(out, extend, resume)
     trainer = Trainer(cfg, out, progress=False, tensorboard=False, log=lambda s: None)
     if encoder_from is not None:
-        transplant_encoder(trainer.actor, ROOT / encoder_from, frozen)
+        transplant_encoder(trainer.actor, trainer.model_cfg, ROOT / encoder_from, frozen)
     started = start_networks(trainer, start_from / "final.pt", load=not resume) if start_from is not None else {}
     result = _train_and_score(trainer, resume, out, rung, episodes, cfg.action_repeat,
                               ("step", "success_rate", "collision_rate", "entropy", "action_std"))
@@ -320,12 +320,12 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
             "variant_overrides": VARIANTS[variant]}
 
 
-def transplant_encoder(actor, path: Path, frozen: bool) -> None:
+def transplant_encoder(actor, model_cfg, path: Path, frozen: bool) -> None:
     """A diagnostic start: the graph encoder's weights from another checkpoint's actor (a distilled student's,
     which reads the boxes; RMATD3's), the head as initialised (so the first flights hover, as from scratch);
     with `frozen` the encoder is not trained. Does PPO learn to use box features it is given? A resumed run
     restores its own trained weights over these. (`flightgnn train --encoder-from` is the same start.)"""
-    transfer.load_encoder(actor, path)
+    transfer.load_encoder(actor, model_cfg, path)
     actor.encoder.requires_grad_(not frozen)
 
 
@@ -336,11 +336,8 @@ def start_networks(trainer, path: Path, load: bool = True) -> dict:
     (`flightgnn train --start-from` is the same start, its step counter going on from the source's.)"""
     if not path.is_file():
         raise SystemExit(f"--start-from: no {path}")
-    if load:
-        flags = {name: getattr(trainer.cfg.ppo, name) for name in ("shared_encoder", "aux_danger")}
-        nets = {"actor": trainer.actor, "critic": trainer.critic, "value_norm": trainer.value_norm}
-        transfer.load_networks(nets, trainer.cfg.algo, trainer.model_cfg, flags, path)
-    return {"start_from": str(path), "start_from_steps": int(load_checkpoint(path)["step"])}
+    steps = trainer.load_networks(path) if load else int(load_checkpoint(path)["step"])
+    return {"start_from": str(path), "start_from_steps": steps}
 
 
 def _run_offpolicy(rung: str, variant: str, steps: int, episodes: int, out: Path, seed: int, threads: int,

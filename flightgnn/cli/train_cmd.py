@@ -52,7 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "rounds continue a run whose distillation has ended")
     p.add_argument("--encoder-from", default=None, metavar="CKPT",
                    help="start the actor's graph encoder from this checkpoint's graph actor (e.g. an RMATD3 run's with "
-                        "[model] graph_actor), head and critic fresh; its steps count in --total-steps")
+                        "[model] graph_actor), head and critic fresh (with ppo.shared_encoder the critic reads that "
+                        "encoder too); its steps count in --total-steps")
     p.add_argument("--start-from", default=None, metavar="CKPT",
                    help="start actor, critic and value normaliser from this MAPPO run's last.pt / final.pt (same "
                         "network; e.g. an easier scenario's run), fresh optimiser; its steps count in --total-steps")
@@ -143,8 +144,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"resuming {args.out} with its saved config ({cfg.algo}, {len(cfg.stages)} stage(s), "
               f"total {cfg.total_steps:,} steps)")
     else:
-        cfg = load_train_config(args.algo, _stages(args), args.config, encoder_from=args.encoder_from,
-                                networks_from=args.start_from, **overrides)
+        sources = {"encoder_from": args.encoder_from, "networks_from": args.start_from}
+        sources = {k: str(Path(v).resolve()) if v else None for k, v in sources.items()}  # config.json's, for --resume
+        cfg = load_train_config(args.algo, _stages(args), args.config, **sources, **overrides)
     if args.distill_rounds is not None:
         if cfg.distill is None:
             raise ValueError("--distill-rounds needs a config with a [distill] table (e.g. presets/train_distill.toml)")

@@ -88,12 +88,15 @@ REFERENCE_CONTROLLERS = ("greedy", "reactive", "planner")
 CONTROLLER_SOURCES = {name: Path(__file__).with_name(f"{module}.py") for name, module in
                       (("greedy", "controllers"), ("reactive", "reactive"), ("planner", "planner"))}
 DISTILLED_ROW = "EC-InforMAPPO distilled"
+PURE_RL_ROW = "EC-InforMAPPO-CL from an RMATD3 encoder"
 REFERENCE_NOTES = {
     "greedy": "controller, trains nothing: flies straight at the target (the floor)",
     "reactive": "controller, trains nothing: observation only, with per-UAV memory",
     "planner": "controller, trains nothing: privileged, reads the scene",
     DISTILLED_ROW: ("DAgger from the reactive controller, its last rounds' escape choices from the privileged "
                     "reactive-guided one (given checkpoint)"),
+    PURE_RL_ROW: ("pure RL, no expert: an RMATD3 graph actor's encoder (4M on easy), then MAPPO easy -> medium "
+                  "-> hard (given checkpoint)"),
 }
 
 
@@ -204,10 +207,10 @@ def steps_label(budget: float) -> str:
 
 def plan_cells(rows: Iterable[str], scenarios: Iterable[str], seeds: Iterable[int], budget: float, *,
                use: Mapping[str, str] | None = None, controllers: Iterable[str] = REFERENCE_CONTROLLERS,
-               distilled: str | None = None) -> list[Cell]:
+               distilled: str | None = None, pure_rl: str | None = None) -> list[Cell]:
     """The cells of a sweep, in table order: each paper row's cells on the requested scenarios (one per
     training seed, or the given checkpoint of `use` {"ROW/SCENARIO": path}), then the controllers, then
-    the distilled checkpoint (None: no such row) on every requested scenario."""
+    the distilled and the pure-RL checkpoints (None: no such row) on every requested scenario."""
     use, scenarios, seeds = dict(use or {}), list(scenarios), list(seeds)
     cells = []
     for name in rows:
@@ -221,6 +224,8 @@ def plan_cells(rows: Iterable[str], scenarios: Iterable[str], seeds: Iterable[in
         cells += [Cell(f"{controller} controller", s, controller=controller) for s in scenarios]
     if distilled is not None:
         cells += [Cell(DISTILLED_ROW, s, checkpoint=str(distilled)) for s in scenarios]
+    if pure_rl is not None:
+        cells += [Cell(PURE_RL_ROW, s, checkpoint=str(pure_rl)) for s in scenarios]
     return cells
 
 
@@ -651,7 +656,8 @@ def markdown(table: dict) -> str:
                   "distilled; not by this run of the tool):", ""]
         lines += [f"- {k}: `{path}`" for k, path in given.items()] + [""]
     lines += ["Rows marked *not the paper's* are references: the controllers train nothing "
-              "(flightgnn/controllers.py), the distilled policy learned from the reactive controller.", ""]
+              "(flightgnn/controllers.py), the distilled policy learned from the reactive controller, the pure-RL "
+              "policy's encoder was trained by RMATD3 before MAPPO (README, \"The pure-RL policy\").", ""]
     return "\n".join(lines)
 
 

@@ -20,7 +20,7 @@ from flightgnn.sweep import Event, progress_line, run_cells, stopped_as_by_ctrl_
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "results" / "table3" / "paper_table3.json"
 TINY = ["--seeds", "0", "--num-envs", "1", "--scene-pool", "1", "--cpus-per-cell", "1", "--budget", "1e-5",
-        "--episodes", "1", "--ray", "none", "--controllers", "--distilled", "none"]
+        "--episodes", "1", "--ray", "none", "--controllers", "--distilled", "none", "--pure-rl", "none"]
 
 
 @pytest.fixture
@@ -29,14 +29,15 @@ def tool(load_tool):
 
 
 def test_the_cells_are_the_papers_eighteen_plus_the_references():
-    cells = table3.plan_cells(table3.PAPER_ROWS, ("easy", "medium", "hard"), [0], 0.1, distilled="d.pt")
+    cells = table3.plan_cells(table3.PAPER_ROWS, ("easy", "medium", "hard"), [0], 0.1, distilled="d.pt",
+                              pure_rl="p.pt")
     paper = [c.entry for c in cells if c.paper]
     assert len(paper) == 18 == len(set(paper))
     assert [c.scenario for c in cells if c.row == "EC-InforMAPPO-CL"] == ["medium", "hard"]
     assert [c.scenario for c in cells if c.row == "EC-InforMAPPO-CL-3M-2M"] == ["hard"]
     refs = [c.entry for c in cells if not c.paper]
     assert refs == [f"{r}/{s}" for r in ("greedy controller", "reactive controller", "planner controller",
-                                         table3.DISTILLED_ROW) for s in ("easy", "medium", "hard")]
+                                         table3.DISTILLED_ROW, table3.PURE_RL_ROW) for s in ("easy", "medium", "hard")]
     data = json.loads(PAPER.read_text())
     assert {f"{r['algorithm']}/{r['scenario']}" for r in data["rows"]} == set(paper)
     shared = ROOT.parent / "shared" / "paper_table3.json"  # the shipped copy is the shared file, verbatim
@@ -115,7 +116,7 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
                                                    "actor": build_actor(cfg).state_dict(), "step": 123_000})
     out = tmp_path / "t3"
     args = ["--out", str(out), "--scenarios", "easy", "--episodes", "2", "--ray", "none", "--controllers",
-            "--distilled", "none", "--given-only", "--use", f"InforMAPPO/easy={ckpt}"]
+            "--distilled", "none", "--pure-rl", "none", "--given-only", "--use", f"InforMAPPO/easy={ckpt}"]
     assert tool.main(args) == 0
     data = json.loads((out / "table3.json").read_text())
     m = data["cells"]["InforMAPPO/easy"]
@@ -138,18 +139,21 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
         table3.parse_use([f"EC-InforMAPPO-CL-3M-2M={ckpt}"], [0])  # a one-cell row takes ROW=CHECKPOINT
 
 
-def test_controllers_and_the_distilled_policy_are_rows_not_the_papers(tmp_path, tool, monkeypatch):
+def test_controllers_and_the_distilled_and_pure_rl_policies_are_rows_not_the_papers(tmp_path, tool, monkeypatch):
     distilled = ROOT / "models" / "policies" / "ec_informappo_distilled.pt"
+    pure_rl = ROOT / "models" / "policies" / "ec_informappo_cl.pt"
     args = ["--out", str(tmp_path), "--algos", "RMAPPO", "--scenarios", "easy", "--given-only", "--episodes", "2",
-            "--ray", "none", "--controllers", "greedy", "reactive", "--distilled", str(distilled)]
+            "--ray", "none", "--controllers", "greedy", "reactive", "--distilled", str(distilled), "--pure-rl",
+            str(pure_rl)]
     assert tool.main(args) == 0
     data = json.loads((tmp_path / "table3.json").read_text())
-    assert set(data["cells"]) == {"greedy controller/easy", "reactive controller/easy", f"{table3.DISTILLED_ROW}/easy"}
+    assert set(data["cells"]) == {"greedy controller/easy", "reactive controller/easy", f"{table3.DISTILLED_ROW}/easy",
+                                  f"{table3.PURE_RL_ROW}/easy"}
     reactive = data["cells"]["reactive controller/easy"]
     assert reactive["controller"] == "reactive" and reactive["collision_rate"] == 0.0 and not reactive["paper_row"]
     assert "paper" not in reactive and data["cells"][f"{table3.DISTILLED_ROW}/easy"]["trained_steps"][0] > 0
     md = (tmp_path / "table3.md").read_text()
-    assert md.count("| *not the paper's*") == 3 and "| reactive controller |" in md and "RMAPPO/easy" in md
+    assert md.count("| *not the paper's*") == 4 and "| reactive controller |" in md and "RMAPPO/easy" in md
     real_run_cell = table3.run_cell
     monkeypatch.setattr(table3, "run_cell", lambda *a: pytest.fail("a cached evaluation was run again"))
     assert tool.main(args) == 0

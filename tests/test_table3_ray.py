@@ -132,7 +132,7 @@ def test_a_cell_that_fails_for_good_is_reported_and_the_others_finish(local_ray,
     events = []
     args = ["--out", str(out), "--algos", "RMAPPO", "RMATD3", "--scenarios", "easy", "--seeds", "0",
             "--budget", "1e-5", "--episodes", "1", "--num-envs", "1", "--scene-pool", "1", "--cpus-per-cell", "1",
-            "--controllers", "greedy", "--distilled", "none", "--ray", "local", "--time-limit", str(LIMIT_S),
+            "--controllers", "greedy", "--distilled", "none", "--pure-rl", "none", "--ray", "local", "--time-limit", str(LIMIT_S),
             "--preset", f"RMAPPO={bad}"]
     assert load_tool("reproduce_table3").main(args, on_event=events.append) == 1  # some cell failed
     data = json.loads((out / "table3.json").read_text())

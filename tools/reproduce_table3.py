@@ -41,6 +41,7 @@ from flightgnn.train import parse_steps  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_FILE = ROOT / "results" / "table3" / "paper_table3.json"  # a copy of the shared paper_table3.json
 DISTILLED = ROOT / "models" / "policies" / "ec_informappo_distilled.pt"
+PURE_RL = ROOT / "models" / "policies" / "ec_informappo_cl.pt"
 
 
 def _shown(path: Path) -> str:
@@ -67,6 +68,9 @@ def parser() -> argparse.ArgumentParser:
                    help="scripted controllers flown as reference rows (none: give the option without names)")
     p.add_argument("--distilled", default=_shown(DISTILLED) if DISTILLED.exists() else "none",
                    help="the distilled policy's checkpoint, a reference row ('none': no such row)")
+    p.add_argument("--pure-rl", default=_shown(PURE_RL) if PURE_RL.exists() else "none",
+                   help="the shipped pure-RL policy's checkpoint (RMATD3's encoder, then MAPPO), a reference row "
+                        "('none': no such row)")
     p.add_argument("--paper", default=_shown(PAPER_FILE),
                    help="the paper's Table 3 as JSON ('none': no paper column)")
     p.add_argument("--use", action="append", default=[], metavar="ROW[/SCENARIO]=CHECKPOINT",
@@ -114,11 +118,12 @@ def main(argv: list[str] | None = None, on_event=None) -> int:
         use = parse_use(args.use, args.seeds)
         paper = None if args.paper == "none" else load_paper(check_input_path(args.paper, what="--paper"))
         distilled = None if args.distilled == "none" else str(check_input_path(args.distilled, what="--distilled"))
+        pure_rl = None if args.pure_rl == "none" else str(check_input_path(args.pure_rl, what="--pure-rl"))
         time_limit = float(args.time_limit) if args.time_limit else None
     except (ValueError, PathError) as exc:  # CheckpointError, ConfigError and PathError are ValueErrors
         p.error(str(exc))
     cells = plan_cells(args.algos, args.scenarios, args.seeds, args.budget, use=use, controllers=args.controllers,
-                       distilled=distilled)
+                       distilled=distilled, pure_rl=pure_rl)
     command = shlex.join(["tools/reproduce_table3.py", *argv])
     try:
         table = reproduce(settings, cells, paper=paper, given_only=args.given_only,

@@ -249,3 +249,15 @@ def test_train_resume_with_more_distill_rounds_takes_them_before_the_configs_che
                  "--no-progress", "--no-tensorboard"]) == 0
     ck = load_checkpoint(out / "last.pt")
     assert (ck["distill_round"], ck["step"], ck["distill_average"]["count"]) == (2, 1_000, 1)
+
+
+def test_the_training_log_found_beside_a_checkpoint_is_one_with_steps(tmp_path):
+    """`evaluate --plot` looks beside the checkpoint for its training log: an evaluation's CSV of the same name
+    (no step column) is passed over for P_progress.csv."""
+    from flightgnn.cli.evaluate_cmd import _find_training_csv
+
+    ck = tmp_path / "p.pt"
+    (tmp_path / "p.csv").write_text("name,success_rate\np/hard,0.5\n")
+    assert _find_training_csv(ck) is None
+    (tmp_path / "p_progress.csv").write_text("step,scenario,success_rate\n20000,hard,0.5\n")
+    assert _find_training_csv(ck) == tmp_path / "p_progress.csv"

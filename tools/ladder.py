@@ -316,7 +316,8 @@ def run_rung(rung: str, variant: str, steps: int, episodes: int, runs_dir: Path,
         d = evaluate(load_policy(out / "distilled.pt"), scenario, episodes, seed=EVAL_SEED_BASE,
                      num_envs=min(100, episodes), **overrides)
         extra["distilled"] = {k: d[k] for k in ("success_rate", "collision_rate", "arrival_rate", "avg_reward")}
-    return {**extra, **started, "algo": algo, "rung": rung, "variant": variant, "seed": seed, **result,
+    return {**extra, **started, "algo": algo, "rung": rung, "variant": variant, "seed": seed,
+            **({"tag": tag} if tag else {}), **result,
             "variant_overrides": VARIANTS[variant]}
 
 
@@ -507,7 +508,8 @@ def summary(folder: Path = OUT) -> str:
     for r in results:
         std_curve = r["training_curve"].get("action_std") or [float("nan")]  # off-policy: fixed noise, not logged
         std = std_curve[-1]
-        lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {r['variant']} | {r['steps']:,} | {r['seed']} | "
+        variant = r["variant"] + (f" ({r['tag']})" if r.get("tag") else "")
+        lines.append(f"| {r.get('algo', 'ec-informappo')} | {r['rung']} | {variant} | {r['steps']:,} | {r['seed']} | "
                      f"{100 * r['success_rate']:.1f} % | "
                      f"{100 * r['collision_rate']:.1f} % | {100 * r['arrival_rate']:.1f} % | {std:.2f} | "
                      f"{r['train_s'] / 60:.1f} min |")

@@ -132,9 +132,12 @@ def _plots(args, name: str, policy, ck: Path | None, seed: int) -> list[Path]:
 
 
 def _find_training_csv(ck: Path) -> Path | None:
+    """A training log beside checkpoint `ck`: a CSV with a `step` column (not, e.g., an evaluation's CSV)."""
     for cand in (ck.with_suffix(".csv"), ck.parent / "progress.csv", ck.with_name(ck.stem + "_progress.csv")):
         if cand.exists():
-            return cand
+            with cand.open() as f:
+                if "step" in next(csv.reader(f), []):
+                    return cand
     return None
 
 

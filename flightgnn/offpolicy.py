@@ -545,7 +545,7 @@ class OffPolicyTrainer:
         for key in ("critics", "actor_target", "critic_optimizer", "update", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not an off-policy training checkpoint (no {key!r}): cannot resume")
-        check_stage(ck["stage"], self.cfg.stages, path)
+        check_stage(ck["stage"], self.cfg.stages, path, self.cfg.total_steps)
         saved_split = tuple(ck["train_config"]["hp"].get("reward_split", ()))
         if saved_split != self.cfg.hp.reward_split:  # the heads and the replay's groups mean what they were
             raise CheckpointError(f"{path}: its critics' reward_split {list(saved_split)} differs from this run's "

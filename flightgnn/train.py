@@ -875,7 +875,7 @@ class Trainer:
         for key in ("critic", "optimizer", "value_norm", "update", "stage", "rng", "env"):
             if key not in ck:
                 raise CheckpointError(f"{path} is not a training checkpoint (no {key!r}): cannot resume from it")
-        check_stage(ck["stage"], self.cfg.stages, path)
+        check_stage(ck["stage"], self.cfg.stages, path, self.cfg.total_steps)
         if ck["algo"] != self.cfg.algo or saved_model_config(ck, str(path)) != self.model_cfg:
             raise CheckpointError(f"{path}: algo/model {ck['algo']}/{ck['model']} differ from this run's "
                                   f"{self.cfg.algo}/{self.model_cfg.to_dict()}")
@@ -1111,12 +1111,22 @@ def stage_checkpoint_name(index: int, scenario: str) -> str:
     return f"stage{index}_{Path(scenario).stem}.pt"
 
 
-def check_stage(saved: dict, stages: tuple[Stage, ...], path) -> None:
-    """Refuse a checkpoint saved in stage i unless this run's curriculum has the same scenario at index i."""
+def check_stage(saved: dict, stages: tuple[Stage, ...], path, total_steps: int) -> None:
+    """Refuse a checkpoint saved in stage i unless this run's curriculum has the same scenario at index i, and
+    unless the fixed budgets of stage i onwards, counted from the step stage i began at (which includes the
+    steps of a run it was started from), leave the last stage some of total_steps."""
     i = int(saved["index"])
     if not 0 <= i < len(stages) or saved["scenario"] != stages[i].scenario:
         raise CheckpointError(f"{path} was saved in stage {i} ({saved['scenario']}); this run's stages "
                               f"{[s.scenario for s in stages]} do not have it at index {i}: cannot resume")
+    ahead = stages[i:-1]
+    if ahead and all(s.steps is not None for s in ahead):
+        end = int(saved["start_step"]) + sum(s.steps for s in ahead)
+        if end >= total_steps:
+            raise ConfigError(f"{path}: stage {i} ({saved['scenario']}) began at step {int(saved['start_step']):,}; "
+                              f"with its and the later stages' budgets the last stage would begin at step {end:,}, "
+                              f"and total_steps is {total_steps:,}: nothing would be left for "
+                              f"{stages[-1].scenario} (give a larger --total-steps)")
 
 
 def stage_done(stages: tuple[Stage, ...], index: int, ran: int, success_history: list[float]) -> bool:

@@ -1,6 +1,7 @@
 """Starting MAPPO from earlier training (flightgnn.transfer): an RMATD3 graph actor's encoder, a finished run's
 networks, the step budget across the chain, and the errors that name what does not fit."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -172,6 +173,10 @@ def test_a_transferred_run_resumes_from_its_own_checkpoint(tmp_path):
     stopped = _trainer(cfg, tmp_path / "medium")
     stopped.run(max_updates=5)  # one episode: step 2,000, its checkpoint written
     stopped.close()
+    # new stages on resume: medium began at the source's step 1,000, so 2,000 more on it leave hard nothing
+    crowded = dataclasses.replace(cfg, stages=(Stage("medium", steps=2_000), Stage("hard")))
+    with pytest.raises(ConfigError, match="began at step 1,000.*would begin at step 3,000"):
+        _trainer(crowded, tmp_path / "medium").run(resume=True)
     log = []
     resumed = Trainer(cfg, tmp_path / "medium", progress=False, tensorboard=False, log=log.append)
     resumed.run(resume=True)

@@ -229,6 +229,16 @@ def plan_cells(rows: Iterable[str], scenarios: Iterable[str], seeds: Iterable[in
     return cells
 
 
+def with_finished(cells: list[Cell], plan: Iterable[Cell], settings: Settings) -> list[Cell]:
+    """The cells of a table: this sweep's, and every other cell of `plan` whose evaluation is cached, in the
+    plan's order; so a sweep of a few cells rewrites a table that keeps the cells finished before."""
+    names = {cell.name for cell in cells}
+    plan = list(plan)
+    table = [cell for cell in plan if cell.name in names or settings.eval_path(cell).exists()]
+    planned = {cell.name for cell in plan}
+    return table + [cell for cell in cells if cell.name not in planned]
+
+
 def parse_use(items: Iterable[str], seeds: list[int]) -> dict[str, str]:
     """--use ROW/SCENARIO=CHECKPOINT (ROW=CHECKPOINT for a row with one cell) -> {"ROW/SCENARIO": path}, each
     checked: a paper cell, an existing checkpoint of the row's trainer algorithm."""
@@ -394,12 +404,13 @@ def checkpoint_facts(path: str | Path) -> dict:
 def reproduce(settings: Settings, cells: list[Cell], *, paper: dict | None = None, given_only: bool = False,
               ray: str | None = None, retries: int = 3, local_cpus: int | None = None,
               time_limit_s: float | None = None, on_event: Callable[[Event], None] | None = None,
-              table_name: str = "table3", command: str = "") -> dict:
+              table_name: str = "table3", command: str = "", table_plan: Iterable[Cell] = ()) -> dict:
     """Run every cell that has not finished (on Ray, or here one after another), then write
     OUT/<table_name>.md and .json from all finished cells; returns the table (the JSON's content) with
     "outcomes": {cell name: status} of the cells run now. given_only: train nothing (given checkpoints,
     finished runs and controllers are still scored). on_event: called with every progress event, after its
-    line is printed and appended to OUT/progress.log."""
+    line is printed and appended to OUT/progress.log. table_plan: the whole table's cells, of which the
+    finished ones join this sweep's in the table."""
     settings.out.mkdir(parents=True, exist_ok=True)
     log_path = settings.out / "progress.log"
 
@@ -427,7 +438,7 @@ def reproduce(settings: Settings, cells: list[Cell], *, paper: dict | None = Non
     outcomes = run_cells(payload, work, ray=ray, cpus_per_cell=settings.cpus, retries=retries,
                          local_cpus=local_cpus, time_limit_s=time_limit_s, on_event=handle,
                          on_outcome=lambda name, outcome: _record(settings, todo[name], outcome))
-    table = assemble(cells, settings, paper, not_run, command=command)
+    table = assemble(with_finished(cells, table_plan, settings), settings, paper, not_run, command=command)
     write_json(settings.out / f"{table_name}.json", table)
     write_atomic(settings.out / f"{table_name}.md", markdown(table))
     return {**table, "outcomes": {name: o.status for name, o in outcomes.items()}}

@@ -90,6 +90,12 @@ def test_tiny_sweep_one_cell_after_another_then_cached_then_resumed(tmp_path, to
     assert capsys.readouterr().out.count(" cached: finished before") == 2
     again = json.loads((tmp_path / "table3.json").read_text())
     assert again["cells"] == data["cells"]
+    # a run of other cells rewrites the table with them and keeps the cells finished before
+    assert tool.main(["--out", str(tmp_path), "--algos", "InforMAPPO", "--scenarios", "easy", "--given-only",
+                      *TINY]) == 0
+    other = json.loads((tmp_path / "table3.json").read_text())
+    assert other["cells"] == data["cells"] and set(other["missing"]) == {"InforMAPPO/easy"}
+    assert "| RMATD3 |" in (tmp_path / "table3.md").read_text()
     monkeypatch.undo()
 
     # an interrupted run (last.pt, no final.pt, no evaluation) resumes, it does not restart

@@ -10,7 +10,8 @@ The work is `flightgnn.table3` (the cells, their training and scoring, the table
 (`--retries`) and resumes from its own last checkpoint; a cell that raises fails for good and is reported
 in the table while the others go on; a cell whose evaluation is cached under OUT/eval is never run again.
 One progress line per cell start, checkpoint and end (also appended to OUT/progress.log); the table goes
-to OUT/<--table-name>.md and .json.
+to OUT/<--table-name>.md and .json, with this run's cells and every other cell of the full table (every
+row, scenario and reference at this budget and these seeds) that finished before.
 
 On a cluster: install this project (`pip install -e ".[ray]"`, the same Ray release everywhere) on every
 node and give `--out` on a filesystem that every node mounts, so that a retried cell finds its
@@ -124,12 +125,14 @@ def main(argv: list[str] | None = None, on_event=None) -> int:
         p.error(str(exc))
     cells = plan_cells(args.algos, args.scenarios, args.seeds, args.budget, use=use, controllers=args.controllers,
                        distilled=distilled, pure_rl=pure_rl)
+    # the table keeps every cell finished before, whatever this run's --algos, --scenarios and --controllers
+    whole = plan_cells(PAPER_ROWS, SCENARIOS, args.seeds, args.budget, use=use, distilled=distilled, pure_rl=pure_rl)
     command = shlex.join(["tools/reproduce_table3.py", *argv])
     try:
         table = reproduce(settings, cells, paper=paper, given_only=args.given_only,
                           ray=None if args.ray == "none" else args.ray, retries=args.retries,
                           local_cpus=args.local_cpus, time_limit_s=time_limit, on_event=on_event,
-                          table_name=args.table_name, command=command)
+                          table_name=args.table_name, command=command, table_plan=whole)
     except ValueError as exc:  # e.g. more CPUs per cell than the cluster has (a cell's own errors fail the cell)
         p.error(str(exc))
     md, js = args.out / f"{args.table_name}.md", args.out / f"{args.table_name}.json"

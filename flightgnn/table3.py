@@ -25,7 +25,11 @@ naming the missing ones and why.
 Budgets. Every trained run gets the paper's 10M environment steps times `budget` (stage budgets and
 plateau caps scale alike), rounded up to whole episode rounds so that it ends on an episode end with
 final.pt. Runs of different budgets live side by side: OUT/runs/<row>/<scenario>/<steps>/seed<k>/, a normal
-`flightgnn train` folder (steps is the nominal budget, e.g. 1M, 10M).
+`flightgnn train` folder (steps is the nominal budget, e.g. 1M, 10M). A cell whose run differs from the
+same cell's finished run at a smaller budget only in its length (total_steps, checkpoint_every_steps: one
+stage, the rows without a curriculum) goes on from that run's end instead of from step 0: its last.pt, replay,
+progress.csv and train.log are copied in and the trainer resumes, exactly, so extending 1M to 10M trains the 9M
+left and ends on the run a 10M cell trained from scratch would.
 
 Files under OUT: eval/<cell id>__<episodes>.npz (per-UAV episode totals, the cache that marks a cell
 finished), cells/<cell id>__<episodes>.json (how the cell ended: steps, times, attempts, or its error),
@@ -41,9 +45,12 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import functools
+import glob
 import hashlib
 import json
 import math
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -333,6 +340,42 @@ def _train(cfg, run: Path, on_checkpoint: Callable[[int, float], None]) -> None:
             trainer.close()
 
 
+_LENGTH_ONLY = ("total_steps", "checkpoint_every_steps")  # set when a run stops and saves, not what it learns
+
+
+def _same_but_length(a: dict, b: dict) -> bool:
+    return all(a.get(k) == b.get(k) for k in {*a, *b} - set(_LENGTH_ONLY))
+
+
+def shorter_run(cell: Cell, cfg, settings: Settings) -> Path | None:
+    """The same cell's finished run at a smaller budget that the run of `cfg` can go on from: its config equal
+    but for _LENGTH_ONLY, its last step below cfg.total_steps (the one with the most steps), or None."""
+    from flightgnn.checkpoint import load_checkpoint
+
+    want = json.loads(json.dumps(cfg.to_dict()))
+    best, best_step = None, 0
+    pattern = f"{glob.escape(str(settings.out / 'runs' / cell.row / cell.scenario))}/*/seed{cell.seed}"
+    for run in sorted(Path(p) for p in glob.glob(pattern)):
+        if run == settings.run_dir(cell) or not all((run / f).exists() for f in ("final.pt", "last.pt", "config.json")):
+            continue
+        if not _same_but_length(json.loads((run / "config.json").read_text()), want):
+            continue
+        step = int(load_checkpoint(run / "last.pt")["step"])
+        if best_step < step < cfg.total_steps:
+            best, best_step = run, step
+    return best
+
+
+def _continue_from(shorter: Path, run: Path) -> None:
+    """Copy what a resume reads from the finished run `shorter` into `run`; last.pt last and by rename, so a
+    copy cut short leaves no last.pt and the next attempt copies again."""
+    run.mkdir(parents=True, exist_ok=True)
+    for name in ("train.log", "progress.csv", "last.replay.pt", "last.pt"):
+        if (shorter / name).exists():
+            shutil.copy2(shorter / name, run / f"{name}.part")
+            os.replace(run / f"{name}.part", run / name)
+
+
 def _train_cell(cell: Cell, settings: Settings, report) -> tuple[Path, dict]:
     from flightgnn.checkpoint import load_checkpoint
 
@@ -344,9 +387,13 @@ def _train_cell(cell: Cell, settings: Settings, report) -> tuple[Path, dict]:
         cfg = run_config(cell.row, cell.scenario, cell.seed, settings.budget, settings.num_envs,
                          settings.scene_pool, settings.cpus, settings.checkpoint_every, settings.preset(cell.row))
         last = run / "last.pt"
+        shorter = None if last.exists() else shorter_run(cell, cfg, settings)
+        if shorter is not None:
+            _continue_from(shorter, run)
         resume_step = int(load_checkpoint(last)["step"]) if last.exists() else 0
         stages = " -> ".join(s.scenario for s in cfg.stages)
-        resuming = f", resuming from its checkpoint at step {resume_step:,}" if resume_step else ""
+        resuming = (f", going on from the end of the finished run {shorter} at step {resume_step:,}" if shorter
+                    else f", resuming from its checkpoint at step {resume_step:,}" if resume_step else "")
         report("start", f"training {cfg.algo} ({stages}) to {cfg.total_steps:,} steps in {run}{resuming}",
                resume_step=resume_step, total_steps=cfg.total_steps)
         reported = {"step": resume_step}

@@ -3,6 +3,7 @@ another at a tiny budget, cached cells never run again, an unfinished run resume
 controllers, the paper column, seeds' mean and spread, missing cells with their reasons, a sweep stopped by
 SIGTERM (also on Ray) as by Ctrl-C. The Ray sweep itself: tests/test_table3_ray.py."""
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -293,3 +294,56 @@ def test_the_stop_signals_are_handled_once_and_an_ignored_sigint_stays_ignored()
     finally:
         signal.signal(signal.SIGINT, before[0])
         signal.signal(signal.SIGTERM, before[1])
+
+
+def test_a_longer_budget_goes_on_from_the_finished_shorter_run_to_the_run_from_scratch(tmp_path):
+    import torch
+
+    from flightgnn.checkpoint import load_checkpoint
+
+    early = tmp_path / "offpolicy.toml"  # updates from step 250 on, so the continued off-policy run learns
+    early.write_text((ROOT / "flightgnn" / "presets" / "offpolicy.toml").read_text()
+                     .replace('warmup_steps = "10k"', 'warmup_steps = 250'))
+    kw = dict(episodes=1, cpus=1, num_envs=1, scene_pool=1, presets=(("RMATD3", str(early)),))
+    rows = ["EC-InforMAPPO", "RMATD3"]
+    short = table3.Settings(out=tmp_path / "sweep", budget=1e-5, **kw)  # 250 steps
+    table3.reproduce(short, table3.plan_cells(rows, ["easy"], [0], short.budget, controllers=()), ray=None)
+    events = []
+    longer = dataclasses.replace(short, budget=7.5e-5)  # 750 steps, in the same folder
+    cells = table3.plan_cells(rows, ["easy"], [0], longer.budget, controllers=())
+    table3.reproduce(longer, cells, ray=None, on_event=events.append)
+    starts = {e.cell: e for e in events if e.kind == "start"}
+    for cell in cells:
+        assert starts[cell.name].data["resume_step"] == 250
+        assert f"going on from the end of the finished run {short.run_dir(dataclasses.replace(cell, steps='100'))}" \
+            in starts[cell.name].message
+    assert (longer.run_dir(cells[1]) / "last.replay.pt").exists()
+    scratch = dataclasses.replace(longer, out=tmp_path / "scratch")
+    table3.reproduce(scratch, cells, ray=None)
+    for cell in cells:
+        ours, theirs = (load_checkpoint(s.run_dir(cell) / "final.pt") for s in (longer, scratch))
+        assert ours["step"] == theirs["step"] == 750
+        for name, tensor in theirs["actor"].items():
+            assert torch.equal(ours["actor"][name], tensor), f"{cell.name}: actor.{name} differs"
+        with np.load(longer.eval_path(cell)) as a, np.load(scratch.eval_path(cell)) as b:
+            for key in b.files:
+                np.testing.assert_array_equal(a[key], b[key])
+        log = (longer.run_dir(cell) / "progress.csv").read_text().splitlines()
+        assert len(log) == len((scratch.run_dir(cell) / "progress.csv").read_text().splitlines())
+
+
+def test_a_curriculum_cell_does_not_go_on_from_a_shorter_budget(tmp_path):
+    settings = table3.Settings(out=tmp_path, budget=0.1)
+    for row in ("EC-InforMAPPO-CL", "EC-InforMAPPO"):
+        short = table3.Cell(row, "medium", seed=0, steps="100k")
+        run = settings.run_dir(short)
+        run.mkdir(parents=True)
+        cfg = table3.run_config(row, "medium", seed=0, budget=0.01)
+        (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+        (run / "final.pt").write_bytes(b"")
+        (run / "last.pt").write_bytes(b"")
+    # its stage budgets scale with the budget; a one-stage run's config differs only in its length
+    longer = table3.run_config("EC-InforMAPPO-CL", "medium", seed=0, budget=0.1)
+    assert table3.shorter_run(table3.Cell("EC-InforMAPPO-CL", "medium", seed=0, steps="1M"), longer, settings) is None
+    other = dataclasses.replace(table3.run_config("EC-InforMAPPO", "medium", seed=0, budget=0.1), seed=1)
+    assert table3.shorter_run(table3.Cell("EC-InforMAPPO", "medium", seed=0, steps="1M"), other, settings) is None

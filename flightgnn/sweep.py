@@ -49,6 +49,7 @@ LOCAL_OBJECT_STORE_BYTES = 100 * 1024**2  # the cells pass small results only (~
 _POLL_S = 0.1  # how often the driver collects events and finished cells
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")  # Ray colours its remote tracebacks
 INTERRUPTED = "interrupted (Ctrl-C or SIGTERM) before it finished; run the sweep again to resume it"
+NOT_STARTED = "the sweep was stopped before this cell started; run the sweep again to run it"
 
 
 @dataclass(frozen=True)
@@ -169,9 +170,10 @@ def _run_here(cells: Mapping[str, Any], work: Work, on_event: Callable[[Event], 
 
     def interrupted(key: str, attempt: int) -> None:
         for rest in list(cells)[len(outcomes):]:
-            outcomes[rest] = Outcome("interrupted", reason=INTERRUPTED, attempts=attempt if rest == key else 0)
-            on_outcome(rest, outcomes[rest])
-            on_event(Event(rest, "interrupted", INTERRUPTED, time.time()))
+            tries = attempt if rest == key else 0
+            outcomes[rest] = o = Outcome("interrupted", reason=INTERRUPTED if tries else NOT_STARTED, attempts=tries)
+            on_outcome(rest, o)
+            on_event(Event(rest, "interrupted", o.reason, time.time()))
 
     with stopped_as_by_ctrl_c() as stop:
         for key, cell in cells.items():
@@ -291,9 +293,10 @@ def _run_on_ray(cells: Mapping[str, Any], work: Work, ray_address: str, cpus_per
             drain()
             for ref, key in pending.items():
                 ray.cancel(ref, force=True)
-                outcomes[key] = Outcome(status, reason=reason, attempts=attempts[key])
-                on_outcome(key, outcomes[key])
-                on_event(Event(key, status, reason, time.time(), attempt=attempts[key]))
+                outcomes[key] = o = Outcome(status, reason=reason if attempts[key] else NOT_STARTED,
+                                            attempts=attempts[key])
+                on_outcome(key, o)
+                on_event(Event(key, status, o.reason, time.time(), attempt=attempts[key]))
             pending.clear()
 
         with stopped_as_by_ctrl_c():

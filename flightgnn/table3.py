@@ -237,11 +237,12 @@ def plan_cells(rows: Iterable[str], scenarios: Iterable[str], seeds: Iterable[in
 
 
 def with_finished(cells: list[Cell], plan: Iterable[Cell], settings: Settings) -> list[Cell]:
-    """The cells of a table: this sweep's, and every other cell of `plan` whose evaluation is cached, in the
-    plan's order; so a sweep of a few cells rewrites a table that keeps the cells finished before."""
+    """The cells of a table: this sweep's, every paper cell of `plan` (finished or missing) and every other cell
+    of `plan` whose evaluation is cached, in the plan's order; so a sweep of a few cells rewrites a table that
+    keeps the cells finished before and names the paper cells still missing."""
     names = {cell.name for cell in cells}
     plan = list(plan)
-    table = [cell for cell in plan if cell.name in names or settings.eval_path(cell).exists()]
+    table = [cell for cell in plan if cell.name in names or cell.paper or settings.eval_path(cell).exists()]
     planned = {cell.name for cell in plan}
     return table + [cell for cell in cells if cell.name not in planned]
 
@@ -485,7 +486,11 @@ def reproduce(settings: Settings, cells: list[Cell], *, paper: dict | None = Non
     outcomes = run_cells(payload, work, ray=ray, cpus_per_cell=settings.cpus, retries=retries,
                          local_cpus=local_cpus, time_limit_s=time_limit_s, on_event=handle,
                          on_outcome=lambda name, outcome: _record(settings, todo[name], outcome))
-    table = assemble(with_finished(cells, table_plan, settings), settings, paper, not_run, command=command)
+    table_cells, swept = with_finished(cells, table_plan, settings), {cell.name for cell in cells}
+    for cell in table_cells:
+        if cell.name not in swept and not settings.eval_path(cell).exists():
+            not_run[cell.name] = _not_run_reason(cell, settings, "not in this sweep")
+    table = assemble(table_cells, settings, paper, not_run, command=command)
     write_json(settings.out / f"{table_name}.json", table)
     write_atomic(settings.out / f"{table_name}.md", markdown(table))
     return {**table, "outcomes": {name: o.status for name, o in outcomes.items()}}
@@ -518,20 +523,22 @@ def _record(settings: Settings, cell: Cell, outcome: Outcome) -> None:
     write_json(settings.record_path(cell), record)
 
 
-def _not_run_reason(cell: Cell, settings: Settings) -> str:
+def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no checkpoint given") -> str:
     from flightgnn.checkpoint import CheckpointError, load_checkpoint
 
     last = settings.run_dir(cell) / "last.pt"
     record = _read_record(settings, cell)
-    if record.get("status") in ("failed", "interrupted"):
-        return f"{record['status']} in an earlier sweep: {record.get('reason', '?')}"
+    checkpoint = ""
     if last.exists():
         try:
-            step = f"at step {int(load_checkpoint(last)['step']):,}"
+            checkpoint = f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({last})"
         except CheckpointError as exc:
-            step = f"unreadable ({exc})"
-        return f"unfinished: its last checkpoint is {step} ({last}); a sweep without --given-only resumes it"
-    return "not trained yet (--given-only, no checkpoint given)"
+            checkpoint = f"its last checkpoint is unreadable ({exc})"
+    if record.get("status") in ("failed", "interrupted"):
+        return f"{record['status']} in an earlier sweep: {record.get('reason', '?')}" + (f"; {checkpoint}" if checkpoint else "")
+    if checkpoint:
+        return f"unfinished: {checkpoint}; a sweep of this cell without --given-only resumes it"
+    return f"not trained yet ({why})"
 
 
 def _missing_reason(cell: Cell, settings: Settings) -> str:
@@ -639,7 +646,7 @@ def assemble(cells: list[Cell], settings: Settings, paper: dict | None = None,
     meta = {"order": list(groups), "budget": settings.budget, "nominal_steps": steps_label(settings.budget),
             "trained_cells_finished": sum(len(m["trained_steps"]) for m in entries.values() if m["kind"] == "train"),
             "seeds": sorted({c.seed for c in cells if c.kind == "train"}), "episodes": settings.episodes,
-            "first_eval_seed": EVAL_SEED_BASE, "scenarios": list(dict.fromkeys(c.scenario for c in cells)),
+            "first_eval_seed": EVAL_SEED_BASE, "scenarios": [s for s in SCENARIOS if any(c.scenario == s for c in cells)],
             "paper_source": paper["source"] if paper else None, "paper_file": paper["file"] if paper else None,
             "paper_cells_finished": sorted(e for e in entries if e in paper_cells),
             "paper_cells_total": len(paper_cells), "command": command,

@@ -16,10 +16,11 @@ import pytest
 
 from flightgnn import table3
 from flightgnn.metrics import EpisodeStats, write_json
-from flightgnn.sweep import Event, progress_line, run_cells, stopped_as_by_ctrl_c
+from flightgnn.sweep import INTERRUPTED, NOT_STARTED, Event, progress_line, run_cells, stopped_as_by_ctrl_c
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "results" / "table3" / "paper_table3.json"
+PAPER_CELLS = {f"{name}/{s}" for name, row in table3.PAPER_ROWS.items() for s in row.scenarios}
 TINY = ["--seeds", "0", "--num-envs", "1", "--scene-pool", "1", "--cpus-per-cell", "1", "--budget", "1e-5",
         "--episodes", "1", "--ray", "none", "--controllers", "--distilled", "none", "--pure-rl", "none"]
 
@@ -70,7 +71,9 @@ def test_tiny_sweep_one_cell_after_another_then_cached_then_resumed(tmp_path, to
     args = ["--out", str(tmp_path), "--algos", "RMATD3", "EC-InforMAPPO-CL-3M-2M", "--scenarios", "hard", *TINY]
     assert tool.main(args) == 0
     data = json.loads((tmp_path / "table3.json").read_text())
-    assert set(data["cells"]) == {"RMATD3/hard", "EC-InforMAPPO-CL-3M-2M/hard"} and not data["missing"]
+    assert set(data["cells"]) == {"RMATD3/hard", "EC-InforMAPPO-CL-3M-2M/hard"}
+    assert set(data["missing"]) == PAPER_CELLS - set(data["cells"])  # the rest of the table, named
+    assert data["missing"]["RMAPPO/easy"]["reason"] == "not trained yet (not in this sweep)"
     for m in data["cells"].values():
         for key in ("success_rate", "collision_rate", "avg_reward", "avg_collision_count", "episodes"):
             assert key in m
@@ -95,7 +98,7 @@ def test_tiny_sweep_one_cell_after_another_then_cached_then_resumed(tmp_path, to
     assert tool.main(["--out", str(tmp_path), "--algos", "InforMAPPO", "--scenarios", "easy", "--given-only",
                       *TINY]) == 0
     other = json.loads((tmp_path / "table3.json").read_text())
-    assert other["cells"] == data["cells"] and set(other["missing"]) == {"InforMAPPO/easy"}
+    assert other["cells"] == data["cells"] and set(other["missing"]) == set(data["missing"])
     assert "| RMATD3 |" in (tmp_path / "table3.md").read_text()
     monkeypatch.undo()
 
@@ -129,8 +132,9 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
     m = data["cells"]["InforMAPPO/easy"]
     assert m["trained_steps"] == [123_000] and m["checkpoint"] == str(ckpt) and m["episodes"] == 2
     assert set(data["cells"]) == {"InforMAPPO/easy"}
-    assert set(data["missing"]) == {f"{r}/easy" for r in ("RMADDPG", "RMATD3", "RMAPPO", "EC-InforMAPPO")}
-    assert "not trained yet" in data["missing"]["RMAPPO/easy"]["reason"]
+    assert set(data["missing"]) == PAPER_CELLS - {"InforMAPPO/easy"}
+    assert data["missing"]["RMAPPO/easy"]["reason"] == "not trained yet (--given-only, no checkpoint given)"
+    assert data["missing"]["RMAPPO/hard"]["reason"] == "not trained yet (not in this sweep)"
     assert not (out / "runs").exists()  # nothing was trained
     md = (out / "table3.md").read_text()
     assert f"InforMAPPO/easy: `{ckpt}`" in md and "| RMAPPO | **missing** | 87.5 |" in md
@@ -249,6 +253,19 @@ def test_run_cells_in_process_reports_every_cell_and_a_failure_stops_no_other():
     assert line.endswith("RMAPPO/hard/1M/seed0 start (attempt 2, pid 7 on n1): training")
     with pytest.raises(ValueError, match="cpus_per_cell"):
         run_cells({"a": 1}, work, cpus_per_cell=0)
+
+
+def test_a_stopped_sweep_tells_the_cell_it_stopped_from_those_that_never_started():
+    def work(cell, report):
+        report("start", f"cell {cell}")
+        if cell == "b":
+            raise KeyboardInterrupt
+        return {"summary": f"did {cell}"}
+
+    outcomes = run_cells({"a": "a", "b": "b", "c": "c"}, work, on_event=lambda e: None)
+    assert {k: o.status for k, o in outcomes.items()} == {"a": "done", "b": "interrupted", "c": "interrupted"}
+    assert outcomes["b"].reason == INTERRUPTED and outcomes["b"].attempts == 1
+    assert outcomes["c"].reason == NOT_STARTED and outcomes["c"].attempts == 0
 
 
 @pytest.mark.parametrize("sig, ray", [(signal.SIGTERM, "none"), (signal.SIGINT, "none"),

@@ -10,8 +10,9 @@ The work is `flightgnn.table3` (the cells, their training and scoring, the table
 (`--retries`) and resumes from its own last checkpoint; a cell that raises fails for good and is reported
 in the table while the others go on; a cell whose evaluation is cached under OUT/eval is never run again.
 One progress line per cell start, checkpoint and end (also appended to OUT/progress.log); the table goes
-to OUT/<--table-name>.md and .json, with this run's cells and every other cell of the full table (every
-row, scenario and reference at this budget and these seeds) that finished before.
+to OUT/<--table-name>.md and .json, with this run's cells, every other cell of the full table (every
+row, scenario and reference at this budget and these seeds) that finished before, and the paper cells still
+missing, each with its reason.
 
 On a cluster: install this project (`pip install -e ".[ray]"`, the same Ray release everywhere) on every
 node and give `--out` on a filesystem that every node mounts, so that a retried cell finds its

@@ -164,6 +164,9 @@ def test_a_chain_of_runs_ships_as_one_policy(tmp_path, load_tool):
         (ladder_like / name).write_text((tmp_path / "easy" / name).read_text())
     rows, offset = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", ladder_like])
     assert ([r["step"] for r in rows], offset) == ([1_000, 2_000, 3_000], 2_000)
+    # a run started from a ladder run counts on from that run's own count, and moves with it
+    rows, offset = assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", ladder_like, tmp_path / "medium"])
+    assert ([r["step"] for r in rows], offset) == ([1_000, 2_000, 3_000, 4_000], 2_000)
     with pytest.raises(SystemExit, match="does not come after"):  # a continuing run out of its place
         assemble.chain_rows([tmp_path / "easy", tmp_path / "medium", tmp_path / "medium"])
     with pytest.raises(SystemExit, match="not in the last run's folder"):

@@ -9,7 +9,8 @@ config.json and progress.csv, the last one with the checkpoint.
 
 writes OUT.pt (the last run's actor, policy-only, its step the chain's total), OUT_config.json (every run's
 config, in order), OUT_progress.csv (every run's training episodes, steps counted across the chain: a run
-whose own count starts at 0, as tools/ladder.py's do, goes on from the run before it; `phase` names the run;
+whose own count starts at 0, as tools/ladder.py's do, goes on from the run before it, and a run started from
+it counts on from there; `phase` names the run;
 `wall_s` stays each run's own),
 OUT_training.png (the curves, phase changes marked) and OUT.onnx (checked against torch).
 """
@@ -30,9 +31,9 @@ COLUMNS = ("step", "phase", "scenario", "wall_s", "episodes", "ep_reward", "succ
 def chain_rows(runs: list[Path]) -> tuple[list[dict], int]:
     """The progress rows of `runs`, in order, with the steps counted across the chain, and the last run's offset.
 
-    A run started by `flightgnn train --encoder-from / --start-from` (its config.json names the source) already
-    counts on from its source; any other run (tools/ladder.py's) counts its own steps from 0 and is moved on
-    to the end of the run before it."""
+    A run started by `flightgnn train --encoder-from / --start-from` (its config.json names the source) counts on
+    from its source, the run before it, and is moved as that run was; any other run (tools/ladder.py's)
+    counts its own steps from 0 and is moved on to the end of the run before it."""
     rows, end, offset = [], 0, 0
     for run in runs:
         with (run / "progress.csv").open() as f:
@@ -41,7 +42,7 @@ def chain_rows(runs: list[Path]) -> tuple[list[dict], int]:
             raise SystemExit(f"{run}/progress.csv has no rows")
         config = json.loads((run / "config.json").read_text())
         continues = bool(config.get("encoder_from") or config.get("networks_from"))
-        offset = 0 if continues else end
+        offset = offset if continues else end
         if int(own[0]["step"]) + offset <= end:
             raise SystemExit(f"{run}: its first row (step {own[0]['step']}) does not come after the run before it "
                              f"(step {end:,}): is it the next run of the chain?")

@@ -534,6 +534,8 @@ def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no
             checkpoint = f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({last})"
         except CheckpointError as exc:
             checkpoint = f"its last checkpoint is unreadable ({exc})"
+    if record.get("status") == "interrupted" and record.get("attempts") == 0 and not checkpoint:
+        return "not trained yet (an earlier sweep was stopped before this cell started)"
     if record.get("status") in ("failed", "interrupted"):
         return f"{record['status']} in an earlier sweep: {record.get('reason', '?')}" + (f"; {checkpoint}" if checkpoint else "")
     if checkpoint:

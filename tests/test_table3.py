@@ -125,6 +125,11 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
     ckpt = save_checkpoint(tmp_path / "given.pt", {"algo": "informappo", "model": cfg.to_dict(),
                                                    "actor": build_actor(cfg).state_dict(), "step": 123_000})
     out = tmp_path / "t3"
+    # a stopped sweep's records: a cell it never started, and one it stopped while it trained (no checkpoint yet)
+    (out / "cells").mkdir(parents=True)
+    for cell, attempts in (("RMATD3__easy__10M__seed0", 0), ("RMADDPG__easy__10M__seed0", 1)):
+        (out / "cells" / f"{cell}__2.json").write_text(json.dumps(
+            {"status": "interrupted", "attempts": attempts, "reason": "interrupted (Ctrl-C or SIGTERM) before it finished"}))
     args = ["--out", str(out), "--scenarios", "easy", "--episodes", "2", "--ray", "none", "--controllers",
             "--distilled", "none", "--pure-rl", "none", "--given-only", "--use", f"InforMAPPO/easy={ckpt}"]
     assert tool.main(args) == 0
@@ -135,6 +140,8 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
     assert set(data["missing"]) == PAPER_CELLS - {"InforMAPPO/easy"}
     assert data["missing"]["RMAPPO/easy"]["reason"] == "not trained yet (--given-only, no checkpoint given)"
     assert data["missing"]["RMAPPO/hard"]["reason"] == "not trained yet (not in this sweep)"
+    assert data["missing"]["RMATD3/easy"]["reason"] == "not trained yet (an earlier sweep was stopped before this cell started)"
+    assert data["missing"]["RMADDPG/easy"]["reason"].startswith("interrupted in an earlier sweep: interrupted (Ctrl-C")
     assert not (out / "runs").exists()  # nothing was trained
     md = (out / "table3.md").read_text()
     assert f"InforMAPPO/easy: `{ckpt}`" in md and "| RMAPPO | **missing** | 87.5 |" in md

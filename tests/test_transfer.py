@@ -132,9 +132,11 @@ def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
     crash_end = json.loads(json.dumps(load_train_config("ec-informappo", (Stage("hard"),),
                                                         PRESET.with_name("train_encoder_crash_end.toml")).to_dict()))
     assert crash_end["ppo"] == {**ppo["ppo"], "collision_terminal": True}
-    saved = json.loads((REPO / "results" / "experiments" / "crash_end_hard" / "hard__crash-end__1000k" / "config.json").read_text())
-    for key in ("algo", "model", "ppo", "num_envs", "rollout_steps", "seed", "scene_pool", "pool_refresh"):
-        assert saved[key] == crash_end[key], key
+    for run in ("crash_end_hard/hard__crash-end__1000k", "crash_end_chain/easy", "crash_end_chain/medium",
+                "crash_end_chain/hard"):
+        saved = json.loads((REPO / "results" / "experiments" / run / "config.json").read_text())
+        for key in ("algo", "model", "ppo", "num_envs", "rollout_steps", "seed", "scene_pool", "pool_refresh"):
+            assert saved[key] == crash_end[key], (run, key)
 
 
 def test_a_chain_of_runs_ships_as_one_policy(tmp_path, load_tool):

@@ -125,9 +125,10 @@ def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
     hp = cfg.to_dict()["hp"]  # options added since (reward_split, event_share, ...) at their defaults, off
     assert (cfg.model, cfg.num_envs, {k: hp[k] for k in run["hp"]}) == (run["model"], run["num_envs"], run["hp"])
     ppo = json.loads(json.dumps(load_train_config("ec-informappo", (Stage("hard"),), PRESET).to_dict()))
+    keys = ("algo", "model", "ppo", "num_envs", "rollout_steps", "seed", "scene_pool", "pool_refresh")
     for stage in ("easy__transplant-rmatd3__1000k", "medium__from-run__1000k", "hard__from-run__1000k"):
         saved = json.loads((REPO / "results" / "experiments" / "rmatd3_encoder_ppo" / stage / "config.json").read_text())
-        for key in ("algo", "model", "ppo", "num_envs", "rollout_steps", "seed", "scene_pool", "pool_refresh"):
+        for key in keys:
             assert saved[key] == ppo[key], (stage, key)
     crash_end = json.loads(json.dumps(load_train_config("ec-informappo", (Stage("hard"),),
                                                         PRESET.with_name("train_encoder_crash_end.toml")).to_dict()))
@@ -135,7 +136,7 @@ def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
     for run in ("crash_end_hard/hard__crash-end__1000k", "crash_end_chain/easy", "crash_end_chain/medium",
                 "crash_end_chain/hard"):
         saved = json.loads((REPO / "results" / "experiments" / run / "config.json").read_text())
-        for key in ("algo", "model", "ppo", "num_envs", "rollout_steps", "seed", "scene_pool", "pool_refresh"):
+        for key in keys:
             assert saved[key] == crash_end[key], (run, key)
 
 

@@ -49,22 +49,34 @@ def make_backend(name: str, world: WorldConfig, num_envs: int, nthread: int | No
 
 
 class SceneSource:
-    """Scenes for resets: fresh from seeds (pool_size=None) or drawn from a refreshed pool."""
+    """Scenes for resets: fresh from seeds (pool_size=None) or drawn from a refreshed pool.
+
+    pool_priority > 0 is a failure-prioritised replay of the pool (in the spirit of Jiang et al. 2021,
+    "Prioritized Level Replay"): that share of the draws picks a pool scene with probability proportional to
+    the share of its UAVs that failed (collided or did not arrive) the last time it was flown (`report`); the
+    rest are uniform, as are all draws before any scene has failed. The scene generator is unchanged: only
+    how often the learner meets each pooled scene.
+    """
 
     def __init__(self, scenario: ScenarioConfig, world: WorldConfig, pool_size: int | None = None,
-                 pool_refresh: float = 0.0):
+                 pool_refresh: float = 0.0, pool_priority: float = 0.0):
         if pool_size is not None and pool_size < 1:
             raise ConfigError(f"scene_pool must be >= 1 or None, got {pool_size}")
         if not 0.0 <= pool_refresh <= 1.0:
             raise ConfigError(f"pool_refresh must be in [0, 1], got {pool_refresh}")
+        if not 0.0 <= pool_priority <= 1.0:
+            raise ConfigError(f"pool_priority must be in [0, 1], got {pool_priority}")
+        if pool_priority and not pool_size:
+            raise ConfigError("pool_priority replays pooled scenes: it needs a scene_pool")
         self.scenario, self.world = scenario, world
-        self.pool_size, self.pool_refresh = pool_size, pool_refresh
+        self.pool_size, self.pool_refresh, self.pool_priority = pool_size, pool_refresh, pool_priority
         self.reseed(0)
 
     def reseed(self, seed: int) -> None:
         self._next_seed = int(seed)
         self._rng = np.random.default_rng(seed)
         self._pool = [self._fresh() for _ in range(self.pool_size)] if self.pool_size else None
+        self.failure: dict[int, float] = {}  # pooled scene's seed -> failed share of its last flight
 
     def _fresh(self) -> Scene:
         scene = generate_scene(self.scenario, seed=self._next_seed, world=self.world)
@@ -75,10 +87,26 @@ class SceneSource:
         if self._pool is None:
             return [self._fresh() for _ in range(n)]
         picks = self._rng.integers(len(self._pool), size=n)
+        if self.pool_priority:
+            weight = np.array([self.failure.get(s.seed, 0.0) for s in self._pool])
+            prioritised = self._rng.random(n) < self.pool_priority
+            if weight.sum() > 0 and prioritised.any():
+                picks[prioritised] = self._rng.choice(len(self._pool), size=int(prioritised.sum()),
+                                                      p=weight / weight.sum())
         scenes = [self._pool[i] for i in picks]
         for i in picks[self._rng.random(n) < self.pool_refresh]:
+            self.failure.pop(self._pool[i].seed, None)
             self._pool[i] = self._fresh()
         return scenes
+
+    def report(self, seeds: np.ndarray, failed_share: np.ndarray) -> None:
+        """Record how the flights of the scenes with these seeds ended (pool_priority's weights)."""
+        if not self.pool_priority:
+            return
+        pooled = {s.seed for s in self._pool}
+        for seed, share in zip(seeds.tolist(), failed_share.tolist()):
+            if seed in pooled:
+                self.failure[seed] = float(share)
 
 
 @dataclass
@@ -107,7 +135,7 @@ class BatchedEnv:
 
     def __init__(self, scenario: str | ScenarioConfig = "hard", num_envs: int = 64, backend: str = "mujoco",
                  *, world: WorldConfig | None = None, scene_pool: int | None = None, pool_refresh: float = 0.0,
-                 nthread: int | None = None, vehicle_model: str = "ideal",
+                 pool_priority: float = 0.0, nthread: int | None = None, vehicle_model: str = "ideal",
                  vehicle_params: ArduCopterParams | None = None, vehicle_spread: float = 0.0,
                  **scenario_overrides):
         if num_envs < 1:
@@ -121,7 +149,7 @@ class BatchedEnv:
         self.num_uavs = self.scenario.num_uavs
         self.backend_name = backend
         self.physics = make_backend(backend, self.world, num_envs, nthread=nthread)
-        self.scenes = SceneSource(self.scenario, self.world, scene_pool, pool_refresh)
+        self.scenes = SceneSource(self.scenario, self.world, scene_pool, pool_refresh, pool_priority)
         self._is_wall = np.r_[np.zeros(self.scenario.num_obstacles, bool), np.ones(NUM_WALLS, bool)]
         b, n, m = num_envs, self.num_uavs, self.scenario.num_obstacles + NUM_WALLS
         self.obstacle_center = np.zeros((b, m, 3))
@@ -300,6 +328,8 @@ class BatchedEnv:
                                          collisions=self.ep_collisions[done_ids].copy(),
                                          arrived=self.arrived[done_ids].copy(),
                                          scene_seeds=self.scene_seeds[done_ids].copy())
+            ep = info.episodes
+            self.scenes.report(ep.scene_seeds, 1.0 - (ep.arrived & (ep.collisions == 0)).mean(axis=1))
             self._reset_slots(done_ids)
             obs = self.observe()
         return obs, rewards, truncated.copy(), info

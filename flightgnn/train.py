@@ -148,12 +148,15 @@ class TrainConfig:
     # rollout_steps counts decisions, a decision's reward is sum_i gamma^i r_(t+i), GAE discounts by gamma^k
     encoder_from: str | None = None  # start the actor's graph encoder from this checkpoint's (flightgnn.transfer)
     networks_from: str | None = None  # start actor, critic and value norm from this finished MAPPO run's checkpoint
+    pool_priority: float = 0.0  # share of scene draws that replay pooled scenes by their failures (SceneSource)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ConfigError(f"algo must be one of {list(ALGOS)}, got {self.algo!r}")
         if not self.stages:
             raise ConfigError("at least one stage is needed")
+        if self.pool_priority and not self.scene_pool:
+            raise ConfigError("pool_priority replays pooled scenes: set [run] scene_pool > 0")
         if self.total_steps < 1 or self.num_envs < 1 or self.rollout_steps < 1:
             raise ConfigError("total_steps, num_envs and rollout_steps must be >= 1")
         if self.warm_start is not None and self.algo == "rmappo":
@@ -372,6 +375,7 @@ def _scene_source_state(env: BatchedEnv) -> dict:
         "pool_seeds": None if src._pool is None else [int(s.seed) for s in src._pool],
         "rng": src._rng.bit_generator.state,
         "next_seed": int(src._next_seed),
+        "failure": [[int(k), float(v)] for k, v in src.failure.items()],
     }
 
 
@@ -388,6 +392,7 @@ def _restore_scene_source(env: BatchedEnv, state: dict) -> dict[str, np.ndarray]
         real._pool = [scene(s) for s in state["pool_seeds"]]
     real._rng.bit_generator.state = state["rng"]
     real._next_seed = int(state["next_seed"])
+    real.failure = {int(k): float(v) for k, v in state.get("failure", [])}
     return obs
 
 
@@ -482,7 +487,8 @@ class Trainer:
         stage = self.cfg.stages[stage_idx]
         self.env = BatchedEnv(stage.scenario, num_envs=self.cfg.num_envs, backend=self.cfg.backend,
                               world=self.world, nthread=self.cfg.threads, scene_pool=self.cfg.scene_pool or None,
-                              pool_refresh=self.cfg.pool_refresh, vehicle_model=self.cfg.vehicle_model,
+                              pool_refresh=self.cfg.pool_refresh, pool_priority=self.cfg.pool_priority,
+                              vehicle_model=self.cfg.vehicle_model,
                               vehicle_spread=self.cfg.vehicle_spread, **self.cfg.scenario_overrides)
         obs = _restore_scene_source(self.env, env_state) if env_state else self.env.reset(seed=self._stage_seed(stage_idx))
         self.obs = to_torch(obs)

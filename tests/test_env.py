@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from flightgnn.config import ConfigError
+from flightgnn.config import ConfigError, load_scenario, load_world
 from flightgnn.controllers import greedy
 from flightgnn.env import BatchedEnv, MultiUAVEnv
 from flightgnn.geometry import min_clearance
@@ -179,6 +179,45 @@ def test_truncation_auto_reset_and_episode_stats():
         # the next episode's bookkeeping starts from zero
         _, _, _, info = env.step(np.zeros((2, 5, 3)))
         assert not info.arrived.any()
+
+
+def test_failure_priority_replays_the_scenes_that_failed():
+    """pool_priority: that share of the draws follows the failed share each scene's last flight reported;
+    reports of scenes no longer pooled are dropped, and a refreshed scene loses its weight."""
+    from flightgnn.env import SceneSource
+
+    kw = dict(scenario=load_scenario("easy", num_obstacles=0, num_uavs=1), world=load_world(), pool_size=16)
+    src = SceneSource(**kw, pool_priority=1.0)
+    seeds = [s.seed for s in src._pool]
+    assert [s.seed for s in src.draw(32)] != [seeds[3]] * 32  # nothing reported yet: uniform
+    src.report(np.array([seeds[3], seeds[5], 10**6]), np.array([0.6, 0.0, 1.0]))
+    assert src.failure == {seeds[3]: 0.6, seeds[5]: 0.0}
+    assert [s.seed for s in src.draw(32)] == [seeds[3]] * 32
+    half = SceneSource(**kw, pool_priority=0.5)
+    half.report(np.array([seeds[3]]), np.array([1.0]))
+    share = np.mean([s.seed == seeds[3] for s in half.draw(2000)])
+    assert 0.45 < share < 0.6, share  # half the draws, plus the uniform half's 1/16
+    refreshed = SceneSource(**kw, pool_refresh=1.0, pool_priority=1.0)
+    refreshed.report(np.array([seeds[3]]), np.array([1.0]))
+    assert [s.seed for s in refreshed.draw(1)] == [seeds[3]] and refreshed.failure == {}
+    plain = SceneSource(**kw)
+    plain.report(np.array([seeds[3]]), np.array([1.0]))
+    assert plain.failure == {}
+
+
+def test_the_env_reports_each_finished_scenes_failed_share():
+    with BatchedEnv("easy", num_envs=2, nthread=1, scene_pool=4, pool_priority=0.5) as env:
+        obs = env.reset(seed=3)
+        for _ in range(EPISODE):
+            obs, _, _, info = env.step(np.zeros((2, 5, 3)))  # hovering at the start: every UAV fails
+        ep = info.episodes
+        assert not ep.arrived.any()
+        pooled = {s.seed for s in env.scenes._pool}
+        assert env.scenes.failure == {s: 1.0 for s in ep.scene_seeds.tolist() if s in pooled}
+    with pytest.raises(ConfigError, match="pool_priority"):
+        BatchedEnv("easy", num_envs=1, pool_priority=0.5)
+    with pytest.raises(ConfigError, match="pool_priority"):
+        BatchedEnv("easy", num_envs=1, scene_pool=4, pool_priority=1.5)
 
 
 def test_same_seed_same_flight_and_threads_do_not_change_it():

@@ -77,6 +77,27 @@ def test_resume_continues_step_counter_and_reproduces_the_next_update(tmp_path):
     b.close()
 
 
+def test_resume_with_failure_priority_draws_the_same_scenes(tmp_path):
+    """[run] pool_priority's weights travel in the checkpoint: a run resumed at an episode's end draws the
+    next episode's scenes, and trains on them, as the run that went on."""
+    cfg = _cfg(total_steps=4_000, num_envs=4, scene_pool=8, pool_refresh=0.0, checkpoint_every_steps=2_000,
+               pool_priority=1.0)
+    a = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
+    a.run(max_updates=16)  # a checkpoint at 2000 (episode 2's end), then on past the draw at 3000
+    assert a.env.scenes.failure, "the flights should have reported failures"
+    expected, seeds = _params(a), a.env.scene_seeds.copy()
+    a.close()
+    (tmp_path / "b").mkdir()
+    ck = load_checkpoint(tmp_path / "a" / "last.pt")
+    assert ck["step"] == 2_000
+    (tmp_path / "b" / "last.pt").write_bytes((tmp_path / "a" / "last.pt").read_bytes())
+    b = Trainer(cfg, tmp_path / "b", progress=False, tensorboard=False, log=lambda s: None)
+    b.run(resume=True, max_updates=6)
+    np.testing.assert_array_equal(b.env.scene_seeds, seeds)
+    torch.testing.assert_close(_params(b), expected, rtol=0, atol=0)
+    b.close()
+
+
 def test_resume_takes_the_learning_rate_from_the_runs_config_not_the_saved_optimiser(tmp_path):
     """A run resumed with another [ppo] lr (e.g. to fine-tune what a run distilled) trains at that rate:
     the optimiser's saved state keeps its moments, not its rate (it once silently kept 3e-4)."""

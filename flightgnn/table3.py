@@ -523,17 +523,22 @@ def _record(settings: Settings, cell: Cell, outcome: Outcome) -> None:
     write_json(settings.record_path(cell), record)
 
 
-def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no checkpoint given") -> str:
+def _checkpoint_note(cell: Cell, settings: Settings) -> str:
+    """Where an unfinished cell's run stands ("" when it has no checkpoint): what a rerun resumes from."""
     from flightgnn.checkpoint import CheckpointError, load_checkpoint
 
     last = settings.run_dir(cell) / "last.pt"
+    if not last.exists():
+        return ""
+    try:
+        return f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({last})"
+    except CheckpointError as exc:
+        return f"its last checkpoint is unreadable ({exc})"
+
+
+def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no checkpoint given") -> str:
     record = _read_record(settings, cell)
-    checkpoint = ""
-    if last.exists():
-        try:
-            checkpoint = f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({last})"
-        except CheckpointError as exc:
-            checkpoint = f"its last checkpoint is unreadable ({exc})"
+    checkpoint = _checkpoint_note(cell, settings)
     if record.get("status") == "interrupted" and record.get("attempts") == 0 and not checkpoint:
         return "not trained yet (an earlier sweep was stopped before this cell started)"
     if record.get("status") in ("failed", "interrupted"):
@@ -546,7 +551,8 @@ def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no
 def _missing_reason(cell: Cell, settings: Settings) -> str:
     record = _read_record(settings, cell)
     if record.get("status") in ("failed", "interrupted"):
-        return f"{record['status']}: {record.get('reason', '?')}"
+        checkpoint = _checkpoint_note(cell, settings)
+        return f"{record['status']}: {record.get('reason', '?')}" + (f"; {checkpoint}" if checkpoint else "")
     return "not run"
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from flightgnn import table3
+from flightgnn.checkpoint import save_checkpoint
 from flightgnn.metrics import EpisodeStats, write_json
 from flightgnn.sweep import INTERRUPTED, NOT_STARTED, Event, progress_line, run_cells, stopped_as_by_ctrl_c
 
@@ -220,6 +221,15 @@ def test_seeds_give_mean_and_spread_and_a_failed_seed_is_named(tmp_path):
     m = table["cells"]["RMAPPO/hard"]
     assert m["seeds"] == [0, 1] and m["missing_cells"] == {"RMAPPO/hard/1M/seed2": "failed: ConfigError: bad"}
     assert "RMAPPO/hard/1M/seed2 failed: ConfigError: bad" in table3.markdown(table)
+
+    # a seed stopped part way (a time limit) says where its rerun resumes from
+    save_checkpoint(settings.run_dir(cells[2]) / "last.pt", {"algo": "rmappo", "model": {}, "actor": {},
+                                                             "step": 208_000})
+    write_json(settings.record_path(cells[2]), {"status": "failed", "reason": "time limit of 960 s reached"})
+    reason = table3.assemble(cells, settings, paper)["cells"]["RMAPPO/hard"]["missing_cells"]["RMAPPO/hard/1M/seed2"]
+    assert reason.startswith("failed: time limit of 960 s reached; its last checkpoint is at step 208,000")
+    write_json(settings.record_path(cells[2]), {"status": "failed", "reason": "ConfigError: bad"})
+    (settings.run_dir(cells[2]) / "last.pt").unlink()
 
     # no seed finished: a missing row, with the paper's numbers beside it
     for cell in cells[:2]:

@@ -218,10 +218,10 @@ def test_unknown_override_names_the_field():
 
 
 def test_two_thousand_obstacles_fail_clearly_in_bounded_time(bounded_cpu):
-    # ~13 s of CPU alone, 23.6 s measured once in the full suite beside Ray's workers (a shared core's CPU
-    # time stretches too): the bound is there to catch a generator that never gives up
-    with bounded_cpu(45.0), pytest.raises(SceneError, match="num_obstacles=2000"):
-        generate_scene("easy", seed=0, num_obstacles=2000)
+    # each attempt gives up in ~70 ms of CPU (the default 200 attempts: ~14 s), so 5 attempts show that the
+    # generator gives up and names the cause; the bound catches an attempt that never does
+    with bounded_cpu(10.0), pytest.raises(SceneError, match="num_obstacles=2000"):
+        generate_scene("easy", seed=0, num_obstacles=2000, max_retries=5)
 
 
 def test_fifty_uavs_in_a_tiny_arena_fail_clearly(world, bounded_cpu):

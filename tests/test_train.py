@@ -20,8 +20,10 @@ def _cfg(**kw):
     return load_train_config("ec-informappo", (Stage("easy"),), **base)
 
 
+@pytest.mark.slow
 def test_ec_informappo_learns_the_tiny_scenario(tmp_path):
-    """From ~0 success to a clear threshold in 80k environment steps (50 updates), about a minute on 2 cores."""
+    """From ~0 success to a clear threshold in 80k environment steps (10 logged rounds), ~40 s on 2 cores: in
+    `-m slow` with the other learning checks. It needs all 80k (seed 0: 0 % to 32k, 56 % at 72k, 100 % at 80k)."""
     trainer = Trainer(_cfg(), tmp_path, progress=False, tensorboard=False, log=lambda s: None)
     rows = []
     trainer.run.__func__  # noqa: B018  (the plain loop below records every logged row)

@@ -48,7 +48,7 @@ Work = Callable[[Any, Report], Any]  # work(cell, report) -> result
 LOCAL_OBJECT_STORE_BYTES = 100 * 1024**2  # the cells pass small results only (~100 kB of episode arrays)
 _POLL_S = 0.1  # how often the driver collects events and finished cells
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")  # Ray colours its remote tracebacks
-INTERRUPTED = "interrupted (Ctrl-C or SIGTERM) before it finished; run the sweep again to resume it"
+INTERRUPTED = "stopped (Ctrl-C or SIGTERM) before it finished; run the sweep again to resume it"
 NOT_STARTED = "the sweep was stopped before this cell started; run the sweep again to run it"
 
 

@@ -130,7 +130,7 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
     (out / "cells").mkdir(parents=True)
     for cell, attempts in (("RMATD3__easy__10M__seed0", 0), ("RMADDPG__easy__10M__seed0", 1)):
         (out / "cells" / f"{cell}__2.json").write_text(json.dumps(
-            {"status": "interrupted", "attempts": attempts, "reason": "interrupted (Ctrl-C or SIGTERM) before it finished"}))
+            {"status": "interrupted", "attempts": attempts, "reason": "stopped (Ctrl-C or SIGTERM) before it finished"}))
     args = ["--out", str(out), "--scenarios", "easy", "--episodes", "2", "--ray", "none", "--controllers",
             "--distilled", "none", "--pure-rl", "none", "--given-only", "--use", f"InforMAPPO/easy={ckpt}"]
     assert tool.main(args) == 0
@@ -142,7 +142,7 @@ def test_use_scores_a_given_checkpoint_and_given_only_lists_the_rest(tmp_path, t
     assert data["missing"]["RMAPPO/easy"]["reason"] == "not trained yet (--given-only, no checkpoint given)"
     assert data["missing"]["RMAPPO/hard"]["reason"] == "not trained yet (not in this sweep)"
     assert data["missing"]["RMATD3/easy"]["reason"] == "not trained yet (an earlier sweep was stopped before this cell started)"
-    assert data["missing"]["RMADDPG/easy"]["reason"].startswith("interrupted in an earlier sweep: interrupted (Ctrl-C")
+    assert data["missing"]["RMADDPG/easy"]["reason"].startswith("interrupted in an earlier sweep: stopped (Ctrl-C")
     assert not (out / "runs").exists()  # nothing was trained
     md = (out / "table3.md").read_text()
     assert f"InforMAPPO/easy: `{ckpt}`" in md and "| RMAPPO | **missing** | 87.5 |" in md
@@ -310,7 +310,7 @@ def test_a_sweep_stopped_by_a_signal_marks_the_running_cell_interrupted_and_writ
                 proc.kill()
                 proc.wait()
     data = json.loads((tmp_path / "out" / "table3.json").read_text())
-    assert data["missing"]["RMAPPO/hard"]["cells"]["RMAPPO/hard/100k/seed0"].startswith("interrupted: ")
+    assert data["missing"]["RMAPPO/hard"]["cells"]["RMAPPO/hard/100k/seed0"].startswith("interrupted: stopped (Ctrl-C")
     assert "interrupted" in (tmp_path / "out" / "progress.log").read_text().splitlines()[-1]
 
 

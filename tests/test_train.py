@@ -84,6 +84,7 @@ def test_resume_with_failure_priority_draws_the_same_scenes(tmp_path):
     next episode's scenes, and trains on them, as the run that went on."""
     cfg = _cfg(total_steps=4_000, num_envs=4, scene_pool=8, pool_refresh=0.0, checkpoint_every_steps=2_000,
                pool_priority=1.0)
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, epochs=1))  # exactness needs no more
     a = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
     a.run(max_updates=16)  # a checkpoint at 2000 (episode 2's end), then on past the draw at 3000
     assert a.env.scenes.failure, "the flights should have reported failures"
@@ -135,9 +136,10 @@ def test_resume_across_a_stage_change_reproduces_the_run(tmp_path):
     """The stage changes before the round's checkpoint, so a run stopped there resumes in the new stage;
     a checkpoint from a stage's last round saved before the change (e.g. a run that ended there) changes
     it at once on resume; and a checkpoint from a stage this curriculum lacks is refused."""
-    cfg = dataclasses.replace(_cfg(total_steps=2_000, num_envs=4, scene_pool=4, checkpoint_every_steps=1_000),
-                              stages=(Stage("easy", steps=1_000), Stage("medium")),
-                              scenario_overrides={"num_uavs": 2, "num_obstacles": 3})
+    cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=4, checkpoint_every_steps=1_000)
+    cfg = dataclasses.replace(cfg, stages=(Stage("easy", steps=1_000), Stage("medium")),
+                              scenario_overrides={"num_uavs": 2, "num_obstacles": 3},
+                              ppo=dataclasses.replace(cfg.ppo, epochs=1))  # exactness needs no more
     a = Trainer(cfg, tmp_path / "a", progress=False, tensorboard=False, log=lambda s: None)
     a.run()
     assert a.step == 2_000 and a.stage_idx == 1

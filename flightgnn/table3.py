@@ -531,9 +531,18 @@ def _checkpoint_note(cell: Cell, settings: Settings) -> str:
     if not last.exists():
         return ""
     try:
-        return f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({last})"
+        return f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({_shown(last)})"
     except CheckpointError as exc:
         return f"its last checkpoint is unreadable ({exc})"
+
+
+def _shown(path: Path) -> str:
+    """A path as the table shows it: relative to the working directory when inside it (the repository's
+    layout reads the same on every machine), else absolute."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no checkpoint given") -> str:

@@ -198,7 +198,7 @@ def _fake_cell(settings, cell, success_uavs: int, record: dict | None = None):
                                                               "train_wall_s": 3600.0, "eval_wall_s": 30.0})
 
 
-def test_seeds_give_mean_and_spread_and_a_failed_seed_is_named(tmp_path):
+def test_seeds_give_mean_and_spread_and_a_failed_seed_is_named(tmp_path, monkeypatch):
     settings = table3.Settings(out=tmp_path, budget=0.1, episodes=2)
     cells = table3.plan_cells(["RMAPPO"], ["hard"], [0, 1, 2], 0.1, controllers=())
     for cell, k in zip(cells, (2, 4, 6)):
@@ -228,6 +228,10 @@ def test_seeds_give_mean_and_spread_and_a_failed_seed_is_named(tmp_path):
     write_json(settings.record_path(cells[2]), {"status": "failed", "reason": "time limit of 960 s reached"})
     reason = table3.assemble(cells, settings, paper)["cells"]["RMAPPO/hard"]["missing_cells"]["RMAPPO/hard/1M/seed2"]
     assert reason.startswith("failed: time limit of 960 s reached; its last checkpoint is at step 208,000")
+    assert f"({settings.run_dir(cells[2]) / 'last.pt'})" in reason  # outside the working directory: absolute
+    monkeypatch.chdir(tmp_path)  # inside it: relative, as the repository's layout reads on any machine
+    reason = table3.assemble(cells, settings, paper)["cells"]["RMAPPO/hard"]["missing_cells"]["RMAPPO/hard/1M/seed2"]
+    assert reason.endswith("(runs/RMAPPO/hard/1M/seed2/last.pt)")
     write_json(settings.record_path(cells[2]), {"status": "failed", "reason": "ConfigError: bad"})
     (settings.run_dir(cells[2]) / "last.pt").unlink()
 

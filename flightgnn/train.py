@@ -56,6 +56,7 @@ CSV_FIELDS = ("step", "update", "stage", "scenario", "wall_s", "steps_per_s", "e
 # share of those whose pair's returns differ by more than half a collision's -100 (|G+ - G-| > 50)
 VINE_FIELDS = ("vine_states", "vine_adv", "vine_decisive")
 AUX_FIELDS = ("aux_danger",)  # with ppo.aux_danger: the danger head's mean binary cross-entropy
+LR_FIELDS = ("lr",)  # with ppo.lr_anneal_from: the update's learning rate
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -72,6 +73,8 @@ class PPOConfig:
     ent_coef: float
     max_grad_norm: float
     target_kl: float | None = None  # stop an update's epochs once an epoch's mean approx KL exceeds it
+    lr_anneal_from: int | None = None  # from this environment step (the chain's count) lr falls linearly to 0
+    # at total_steps (CleanRL's anneal_lr over a stage's end); None: lr throughout
     huber_delta: float | None = None  # Huber value loss with this delta (None: squared error)
     critic_warmup_updates: int = 0  # the run's first PPO updates train the critic only (fine-tuning a policy)
     noise_correlation: float = 0.0  # rho of the exploration noise's AR(1) process per UAV and axis (0: white)
@@ -111,6 +114,15 @@ class PPOConfig:
 
     def __post_init__(self) -> None:  # a TOML or JSON list reads back as the same config
         object.__setattr__(self, "value_split", tuple(self.value_split))
+
+
+def learning_rate(p: PPOConfig, step: int, total_steps: int) -> float:
+    """The rate of the update that starts at `step`: p.lr, falling linearly from p.lr at p.lr_anneal_from to 0
+    at total_steps (0 past it, where a run finishes its episodes). A function of the step alone, so a resumed
+    run continues the same schedule."""
+    if p.lr_anneal_from is None or step <= p.lr_anneal_from:
+        return p.lr
+    return p.lr * max(0.0, (total_steps - step) / (total_steps - p.lr_anneal_from))
 
 
 @dataclass(frozen=True)
@@ -200,6 +212,11 @@ class TrainConfig:
             raise ConfigError(f"ppo.noise_correlation must be in [0, 1), got {self.ppo.noise_correlation!r}")
         if not 0.0 <= self.ppo.noise_correlated_share <= 1.0:
             raise ConfigError(f"ppo.noise_correlated_share must be in [0, 1], got {self.ppo.noise_correlated_share!r}")
+        anneal = self.ppo.lr_anneal_from
+        if anneal is not None and (isinstance(anneal, bool) or not isinstance(anneal, int)
+                                   or not 0 <= anneal < self.total_steps):
+            raise ConfigError(f"ppo.lr_anneal_from must be an environment step in [0, total_steps = "
+                              f"{self.total_steps:,}), got {anneal!r}")
         for name in ("target_kl", "huber_delta"):
             value = getattr(self.ppo, name)
             if value is not None and not value > 0:
@@ -330,6 +347,8 @@ def load_train_config(algo: str, stages: tuple[Stage, ...], preset: str | Path |
     for k in ("total_steps", "checkpoint_every_steps"):
         run[k] = parse_steps(run[k])
     ppo = dict(data["ppo"])
+    if ppo.get("lr_anneal_from") is not None:
+        ppo["lr_anneal_from"] = parse_steps(ppo["lr_anneal_from"])
     if ppo.get("value_clip", None) in (0, False):
         ppo["value_clip"] = None
     model = dict(data["model"].get(algo, data["model"].get("default", {})))
@@ -474,7 +493,8 @@ class Trainer:
         self.branch_envs: dict[int, BatchedEnv] = {}  # ppo.vine_states: branch envs by slot count, this stage's scenario
         self.vine_batch: vine.VineBatch | None = None  # the last rollout's branch samples
         self.csv_fields = (CSV_FIELDS + (VINE_FIELDS if cfg.ppo.vine_states else ())
-                           + (AUX_FIELDS if cfg.ppo.aux_danger else ()))
+                           + (AUX_FIELDS if cfg.ppo.aux_danger else ())
+                           + (LR_FIELDS if cfg.ppo.lr_anneal_from is not None else ()))
 
     # ------------------------------------------------------------------ environment
     def _stage_seed(self, stage_idx: int) -> int:
@@ -836,6 +856,7 @@ class Trainer:
         out = {f"{k}_loss" if k in ("policy", "value") else k: s / n_mb for k, s in sums.items()}
         out["explained_variance"] = explained
         out["action_std"] = self.rollout_std
+        out["lr"] = self.optimizer.param_groups[0]["lr"]
         if p.vine_states:
             vb = self.vine_batch
             near_adv = vb.advantages[vb.mask].abs() if vb is not None else torch.zeros(0)
@@ -856,6 +877,11 @@ class Trainer:
         mean, log_std = self.actor.dist(*[vb.obs[key][idx] for key in OBSERVATION_KEYS])
         ratio = (mappo.gaussian_log_prob(vb.actions[idx], mean, log_std) - vb.log_probs[idx]).exp()
         return -(mappo.clipped_surrogate(ratio, adv[idx], self.cfg.ppo.clip) * vb.mask[idx].float()).sum()
+
+    def _set_lr(self, lr: float) -> None:
+        for opt in (self.optimizer, self.q_optimizer):
+            for group in (opt.param_groups if opt is not None else ()):
+                group["lr"] = lr
 
     # ------------------------------------------------------------------ checkpoints
     def payload(self) -> dict:
@@ -1058,6 +1084,7 @@ class Trainer:
             while ((self.step < self.cfg.total_steps or not bool(self.prev_done.all()))
                    and (max_updates is None or updates < max_updates)):
                 t0 = time.perf_counter()
+                self._set_lr(learning_rate(self.cfg.ppo, self.step, self.cfg.total_steps))
                 ro = self.collect()
                 diag_rows.append(self.learn(ro))
                 flown = self.cfg.steps_per_update + (self.vine_batch.env_steps if self.vine_batch is not None else 0)

@@ -117,6 +117,34 @@ def test_resume_takes_the_learning_rate_from_the_runs_config_not_the_saved_optim
     b.close()
 
 
+def test_lr_anneal_falls_linearly_to_zero_from_its_step_and_a_resume_continues_it(tmp_path):
+    """ppo.lr_anneal_from = 400 in a 2,000-step run of 200-step updates: lr until step 400, then
+    lr * (2000 - step) / 1600 at each update's start. The rate is a function of the step, so a run stopped at
+    step 1,000 and resumed trains at the same rates; each logged round (5 updates) carries their mean."""
+    cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000)
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, lr=1e-3, lr_anneal_from=400, epochs=1))
+    seen = []
+    for resume, updates in ((False, 5), (True, None)):
+        t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+        learn = t.learn
+        t.learn = lambda ro, t=t, learn=learn: (seen.append(t.optimizer.param_groups[0]["lr"]), learn(ro))[1]
+        t.run(resume=resume, max_updates=updates)
+        t.close()
+    expected = [1e-3 if s <= 400 else 1e-3 * (2000 - s) / 1600 for s in range(0, 2000, 200)]
+    assert seen == pytest.approx(expected)
+    rows = [r.split(",") for r in (tmp_path / "progress.csv").read_text().splitlines()]
+    lr = rows[0].index("lr")
+    assert [float(r[lr]) for r in rows[1:]] == pytest.approx([np.mean(expected[:5]), np.mean(expected[5:])])
+
+
+@pytest.mark.parametrize("start", [2_000, -1, 1.5, True])
+def test_lr_anneal_from_outside_the_run_is_a_config_error(start):
+    from flightgnn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="lr_anneal_from"):
+        _cfg(total_steps=2_000, ppo_lr_anneal_from=start)
+
+
 def test_curriculum_advances_on_budget_and_transfers_parameters(tmp_path):
     stages = stages_from_budgets([parse_steps("1k")])  # easy 1000 steps, medium 0 -> the rest on hard
     assert [s.scenario for s in stages] == ["easy", "medium", "hard"]

@@ -22,7 +22,7 @@ for another world. Export uses the torch.export-based exporter (onnxscript), ops
 
 Before the file appears, onnxruntime runs the written model on random observations (and random states)
 and on real flights (scenes of every scenario flown by the actor itself through `BatchedEnv`, 40
-consecutive steps, onnxruntime carrying its own state), and must match torch to `tolerance` (1e-5)
+consecutive steps, onnxruntime carrying its own state), and must match torch to `tolerance` (2e-5)
 everywhere, actions and states (for an actor whose head commands a velocity, nets.ModelConfig
 `velocity_gain`, the tolerance is multiplied by the tracking law's amplification of the head's rounding,
 1 + velocity_gain * vel_scale); otherwise `ExportError` and no file. The model is written to a temp file
@@ -50,7 +50,8 @@ from flightgnn.policy_metadata import (INPUT_NAMES, OUTPUT_NAME, STATE_INPUT, ST
                                        policy_metadata)
 
 OPSET = 18
-TOLERANCE = 1e-5
+TOLERANCE = 2e-5  # on actions in [-1, 1]: float32 rounding through the attention and LayerNorm layers reaches
+# ~1e-5 (1.03e-5 for the pure-RL policy shipped 2026-12-25); an export that computes something else is off by >> 1e-3
 _EXAMPLE_SHAPE = (2, 5)  # (batch, uavs) of the tracing example; both axes stay dynamic
 
 

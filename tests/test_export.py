@@ -109,7 +109,7 @@ def test_a_feed_forward_velocity_actor_exports_its_tracking_law(tmp_path):
     ckpt = make_checkpoint(tmp_path / "actor.pt", "ec-informappo", entity_mlp=32, head_ego=True, velocity_gain=8 / 3)
     actor, _ = load_actor_raw(ckpt)
     report = export_onnx(ckpt, tmp_path / "policy.onnx")
-    assert report.tolerance == pytest.approx(1e-5 * (1 + 8 / 3 * 2.0))
+    assert report.tolerance == pytest.approx(2e-5 * (1 + 8 / 3 * 2.0))
     obs = scene_observation()
     got = OnnxPolicy(tmp_path / "policy.onnx")(obs)
     t = [torch.as_tensor(obs[k]).float() for k in ("ego", "nodes", "edges")] + [torch.as_tensor(obs["mask"])]

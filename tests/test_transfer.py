@@ -13,7 +13,7 @@ from flightgnn.checkpoint import CheckpointError, load_checkpoint, save_policy_o
 from flightgnn.cli import main
 from flightgnn.config import ConfigError
 from flightgnn.offpolicy import load_offpolicy_config
-from flightgnn.train import Stage, Trainer, load_train_config
+from flightgnn.train import PPOConfig, Stage, Trainer, load_train_config
 
 REPO = Path(__file__).resolve().parents[1]
 PRESET = REPO / "flightgnn" / "presets" / "train_encoder.toml"
@@ -118,6 +118,18 @@ def test_the_cli_refuses_a_missing_source_and_a_resume_that_would_ignore_it(tmp_
     assert not out.exists()
 
 
+def _as_saved(saved: dict, built: dict, key: str):
+    """built[key] as a config saved before later [ppo] options existed: those options, which must be at
+    their defaults (off), left out."""
+    if key != "ppo":
+        return built[key]
+    defaults = json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(PPOConfig)
+                                      if f.default is not dataclasses.MISSING}))
+    later = set(built["ppo"]) - set(saved["ppo"])
+    assert all(built["ppo"][k] == defaults[k] for k in later), later
+    return {k: v for k, v in built["ppo"].items() if k not in later}
+
+
 def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
     """What `flightgnn train` builds from the presets is what trained the committed runs (tools/ladder.py)."""
     run = json.loads((RMATD3.parent / "config.json").read_text())
@@ -129,7 +141,7 @@ def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
     for stage in ("easy__transplant-rmatd3__1000k", "medium__from-run__1000k", "hard__from-run__1000k"):
         saved = json.loads((REPO / "results" / "experiments" / "rmatd3_encoder_ppo" / stage / "config.json").read_text())
         for key in keys:
-            assert saved[key] == ppo[key], (stage, key)
+            assert saved[key] == _as_saved(saved, ppo, key), (stage, key)
     crash_end = json.loads(json.dumps(load_train_config("ec-informappo", (Stage("hard"),),
                                                         PRESET.with_name("train_encoder_crash_end.toml")).to_dict()))
     assert crash_end["ppo"] == {**ppo["ppo"], "collision_terminal": True}
@@ -137,7 +149,13 @@ def test_the_presets_are_the_networks_the_committed_pure_rl_runs_trained():
                 "crash_end_chain/hard"):
         saved = json.loads((REPO / "results" / "experiments" / run / "config.json").read_text())
         for key in keys:
-            assert saved[key] == crash_end[key], (run, key)
+            assert saved[key] == _as_saved(saved, crash_end, key), (run, key)
+    anneal = json.loads(json.dumps(load_train_config("ec-informappo", (Stage("hard"),),
+                                                     PRESET.with_name("train_encoder_crash_end_anneal.toml")).to_dict()))
+    assert anneal["ppo"] == {**crash_end["ppo"], "lr_anneal_from": 6_000_000}  # the one change
+    saved = json.loads((REPO / "results" / "experiments" / "lr_anneal" / "hard_1M" / "config.json").read_text())
+    for key in keys:  # the shipped policy's hard stage
+        assert saved[key] == anneal[key], ("lr_anneal/hard_1M", key)
 
 
 def test_a_chain_of_runs_ships_as_one_policy(tmp_path, load_tool):

@@ -20,16 +20,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where to write the .onnx model (missing folders are created)")
     p.add_argument("--world", type=Path, help="world TOML the policy was trained in (default: the preset)")
     p.add_argument("--seed", type=int, default=0, help="seed of the verification observations")
-    p.add_argument("--tolerance", type=float, default=1e-5, help="max |onnxruntime - torch| allowed")
+    p.add_argument("--tolerance", type=float, help="max |onnxruntime - torch| allowed (default: flightgnn.export.TOLERANCE, 2e-5)")
 
 
 def run(args: argparse.Namespace) -> int:
     check_paths(args, read=["checkpoint", "world"], write_parents=["out"])
     from flightgnn.config import load_world
-    from flightgnn.export import export_onnx
+    from flightgnn.export import TOLERANCE, export_onnx
 
     report = export_onnx(args.checkpoint, args.out, load_world(args.world), seed=args.seed,
-                         tolerance=args.tolerance)
+                         tolerance=TOLERANCE if args.tolerance is None else args.tolerance)
     print(f"wrote {report.path}: {report.algorithm} actor, step {report.step:,}")
     print(f"verified with onnxruntime: max |onnx - torch| = {report.max_abs_diff_random:.2e} on "
           f"{report.random_samples} random UAV observations, {report.max_abs_diff_real:.2e} on "

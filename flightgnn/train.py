@@ -920,10 +920,14 @@ class Trainer:
         self.critic.load_state_dict(ck["critic"])
         self.optimizer.load_state_dict(ck["optimizer"])
         saved_lr = self.optimizer.param_groups[0]["lr"]
+        lr = learning_rate(self.cfg.ppo, int(ck["step"]), self.cfg.total_steps)
         for group in self.optimizer.param_groups:  # the run's config sets the rate, not the saved optimiser
-            group["lr"] = self.cfg.ppo.lr
-        if saved_lr != self.cfg.ppo.lr:
-            self.log(f"resume: [ppo] lr {self.cfg.ppo.lr:g} from the run's config (the checkpoint's optimiser had {saved_lr:g})")
+            group["lr"] = lr
+        if self.cfg.ppo.lr_anneal_from is not None:
+            self.log(f"resume: [ppo] lr {lr:g} at step {int(ck['step']):,}, on the run's schedule ({self.cfg.ppo.lr:g} "
+                     f"-> 0 from lr_anneal_from {self.cfg.ppo.lr_anneal_from:,} to total_steps {self.cfg.total_steps:,})")
+        elif saved_lr != lr:
+            self.log(f"resume: [ppo] lr {lr:g} from the run's config (the checkpoint's optimiser had {saved_lr:g})")
         self.value_norm.load_state_dict(ck["value_norm"])
         if self.q is not None:
             if "q" not in ck:
@@ -931,7 +935,7 @@ class Trainer:
             self.q.load_state_dict(ck["q"])
             self.q_optimizer.load_state_dict(ck["q_optimizer"])
             for group in self.q_optimizer.param_groups:
-                group["lr"] = self.cfg.ppo.lr
+                group["lr"] = lr
         if self.aux is not None:
             self.aux.load_state_dict(ck["aux"])
         self.gen.set_state(ck["rng"]["torch"])

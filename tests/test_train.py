@@ -124,14 +124,16 @@ def test_lr_anneal_falls_linearly_to_zero_from_its_step_and_a_resume_continues_i
     cfg = _cfg(total_steps=2_000, num_envs=4, scene_pool=8, checkpoint_every_steps=1_000)
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, lr=1e-3, lr_anneal_from=400, epochs=1))
     seen = []
+    logs = []
     for resume, updates in ((False, 5), (True, None)):
-        t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=lambda s: None)
+        t = Trainer(cfg, tmp_path, progress=False, tensorboard=False, log=logs.append)
         learn = t.learn
         t.learn = lambda ro, t=t, learn=learn: (seen.append(t.optimizer.param_groups[0]["lr"]), learn(ro))[1]
         t.run(resume=resume, max_updates=updates)
         t.close()
     expected = [1e-3 if s <= 400 else 1e-3 * (2000 - s) / 1600 for s in range(0, 2000, 200)]
     assert seen == pytest.approx(expected)
+    assert any("lr 0.000625 at step 1,000, on the run's schedule" in line for line in logs), logs
     rows = [r.split(",") for r in (tmp_path / "progress.csv").read_text().splitlines()]
     lr = rows[0].index("lr")
     assert [float(r[lr]) for r in rows[1:]] == pytest.approx([np.mean(expected[:5]), np.mean(expected[5:])])

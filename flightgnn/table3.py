@@ -103,7 +103,8 @@ REFERENCE_NOTES = {
     DISTILLED_ROW: ("DAgger from the reactive controller, its last rounds' escape choices from the privileged "
                     "reactive-guided one (given checkpoint)"),
     PURE_RL_ROW: ("pure RL, no expert: an RMATD3 graph actor's encoder (4M on easy), then MAPPO easy -> medium "
-                  "-> hard, crash-terminal returns in all three (given checkpoint)"),
+                  "-> hard, crash-terminal returns in all three, the hard stage's rate annealed to 0 "
+                  "(given checkpoint)"),
 }
 
 

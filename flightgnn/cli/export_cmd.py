@@ -20,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where to write the .onnx model (missing folders are created)")
     p.add_argument("--world", type=Path, help="world TOML the policy was trained in (default: the preset)")
     p.add_argument("--seed", type=int, default=0, help="seed of the verification observations")
-    p.add_argument("--tolerance", type=float, help="max |onnxruntime - torch| allowed (default: flightgnn.export.TOLERANCE, 2e-5)")
+    p.add_argument("--tolerance", type=float,
+                   help="max |onnxruntime - torch| allowed (default: flightgnn.export.TOLERANCE, 2e-5)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -97,3 +97,13 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
     return path
+
+
+def shown(path: str | Path) -> str:
+    """`path` as a user would type it: relative to the working directory when inside it (so a path under the
+    repository reads the same on every machine), else as given."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)

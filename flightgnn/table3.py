@@ -61,7 +61,7 @@ import numpy as np
 from flightgnn.config import SCENARIOS, ConfigError
 from flightgnn.evaluate import EVAL_SEED_BASE
 from flightgnn.metrics import EpisodeStats, concat_stats, summarize, write_json
-from flightgnn.paths import write_atomic
+from flightgnn.paths import shown, write_atomic
 from flightgnn.sweep import Event, Outcome, progress_line, run_cells
 
 PAPER_STEPS = 10_000_000  # environment steps per run in the paper
@@ -532,18 +532,9 @@ def _checkpoint_note(cell: Cell, settings: Settings) -> str:
     if not last.exists():
         return ""
     try:
-        return f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({_shown(last)})"
+        return f"its last checkpoint is at step {int(load_checkpoint(last)['step']):,} ({shown(last)})"
     except CheckpointError as exc:
         return f"its last checkpoint is unreadable ({exc})"
-
-
-def _shown(path: Path) -> str:
-    """A path as the table shows it: relative to the working directory when inside it (the repository's
-    layout reads the same on every machine), else absolute."""
-    try:
-        return str(path.resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
 
 
 def _not_run_reason(cell: Cell, settings: Settings, why: str = "--given-only, no checkpoint given") -> str:

@@ -921,8 +921,6 @@ class Trainer:
         self.optimizer.load_state_dict(ck["optimizer"])
         saved_lr = self.optimizer.param_groups[0]["lr"]
         lr = learning_rate(self.cfg.ppo, int(ck["step"]), self.cfg.total_steps)
-        for group in self.optimizer.param_groups:  # the run's config sets the rate, not the saved optimiser
-            group["lr"] = lr
         if self.cfg.ppo.lr_anneal_from is not None:
             self.log(f"resume: [ppo] lr {lr:g} at step {int(ck['step']):,}, on the run's schedule ({self.cfg.ppo.lr:g} "
                      f"-> 0 from lr_anneal_from {self.cfg.ppo.lr_anneal_from:,} to total_steps {self.cfg.total_steps:,})")
@@ -934,8 +932,7 @@ class Trainer:
                 raise CheckpointError(f"{path} has no Q critic (ppo.q_gradient): it was trained without one")
             self.q.load_state_dict(ck["q"])
             self.q_optimizer.load_state_dict(ck["q_optimizer"])
-            for group in self.q_optimizer.param_groups:
-                group["lr"] = lr
+        self._set_lr(lr)  # the run's config sets the rate, not the saved optimisers
         if self.aux is not None:
             self.aux.load_state_dict(ck["aux"])
         self.gen.set_state(ck["rng"]["torch"])

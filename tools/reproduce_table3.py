@@ -35,7 +35,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from flightgnn.config import SCENARIOS  # noqa: E402
-from flightgnn.paths import PathError, check_input_path, check_output_path  # noqa: E402
+from flightgnn.paths import PathError, check_input_path, check_output_path, shown  # noqa: E402
 from flightgnn.table3 import (PAPER_ROWS, REFERENCE_CONTROLLERS, Settings, load_paper, parse_use,  # noqa: E402
                               plan_cells, reproduce)
 from flightgnn.train import parse_steps  # noqa: E402
@@ -44,11 +44,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_FILE = ROOT / "results" / "table3" / "paper_table3.json"  # a copy of the shared paper_table3.json
 DISTILLED = ROOT / "models" / "policies" / "ec_informappo_distilled.pt"
 PURE_RL = ROOT / "models" / "policies" / "ec_informappo_cl.pt"
-
-
-def _shown(path: Path) -> str:
-    """A default path as the user would type it: relative when run from inside the project."""
-    return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else str(path)
 
 
 def _ray_default() -> str:
@@ -68,12 +63,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
     p.add_argument("--controllers", nargs="*", default=list(REFERENCE_CONTROLLERS), choices=REFERENCE_CONTROLLERS,
                    help="scripted controllers flown as reference rows (none: give the option without names)")
-    p.add_argument("--distilled", default=_shown(DISTILLED) if DISTILLED.exists() else "none",
+    p.add_argument("--distilled", default=shown(DISTILLED) if DISTILLED.exists() else "none",
                    help="the distilled policy's checkpoint, a reference row ('none': no such row)")
-    p.add_argument("--pure-rl", default=_shown(PURE_RL) if PURE_RL.exists() else "none",
+    p.add_argument("--pure-rl", default=shown(PURE_RL) if PURE_RL.exists() else "none",
                    help="the shipped pure-RL policy's checkpoint (RMATD3's encoder, then MAPPO), a reference row "
                         "('none': no such row)")
-    p.add_argument("--paper", default=_shown(PAPER_FILE),
+    p.add_argument("--paper", default=shown(PAPER_FILE),
                    help="the paper's Table 3 as JSON ('none': no paper column)")
     p.add_argument("--use", action="append", default=[], metavar="ROW[/SCENARIO]=CHECKPOINT",
                    help="score this finished checkpoint instead of training the cell (repeatable)")
